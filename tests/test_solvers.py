@@ -1,0 +1,104 @@
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import lsq_linear, minimize
+
+from torchface.solvers import kkt_residual, solve_box_qp
+
+
+def _problem(seed, B=16, N=30, cond=1e5):
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(3 * N, N, generator=g, dtype=torch.float64)
+    A = A * torch.logspace(0, -0.5 * np.log10(cond), N, dtype=torch.float64)
+    Q = A.T @ A
+    q = 0.3 * torch.randn(B, N, generator=g, dtype=torch.float64)
+    return Q, q
+
+
+@pytest.mark.parametrize("lower, upper", [(0.0, 1.0), (0.0, None), (-0.2, 0.4), (None, None)])
+def test_kkt_and_bounds(lower, upper):
+    Q, q = _problem(0)
+    w = solve_box_qp(Q, q, lower, upper)
+    assert kkt_residual(Q, q, w, lower, upper).max() < 1e-9
+    if lower is not None:
+        assert (w >= lower).all()
+    if upper is not None:
+        assert (w <= upper).all()
+
+
+def test_matches_scipy_lbfgsb():
+    Q, q = _problem(1, B=4)
+    w = solve_box_qp(Q, q, 0.0, 1.0)
+    Qn = Q.numpy()
+    for b in range(4):
+        qn = q[b].numpy()
+        ref = minimize(
+            lambda x, qn=qn: (0.5 * x @ Qn @ x + qn @ x, Qn @ x + qn),
+            np.zeros(len(qn)),
+            jac=True,
+            method="L-BFGS-B",
+            bounds=[(0, 1)] * len(qn),
+            options=dict(ftol=1e-16, gtol=1e-13, maxiter=50000, maxcor=50),
+        )
+        f = 0.5 * w[b] @ Q @ w[b] + q[b] @ w[b]
+        # ours is at least as low as the reference (to 1e-9 of the objective's scale)
+        assert f.item() <= ref.fun + 1e-9 * max(1.0, abs(ref.fun))
+
+
+def test_shift_equals_explicit_ridge():
+    Q, q = _problem(2, B=5)
+    shift = torch.tensor([0.0, 0.1, 1.0, 5.0, 20.0], dtype=torch.float64)
+    w = solve_box_qp(Q, q, 0.0, 1.0, shift=shift)
+    eye = torch.eye(Q.shape[0], dtype=Q.dtype)
+    for b in range(5):
+        wb = solve_box_qp(Q + shift[b] * eye, q[b], 0.0, 1.0)
+        torch.testing.assert_close(w[b], wb, atol=1e-10, rtol=0)
+
+
+def test_batched_equals_per_item_and_init():
+    Q, q = _problem(3, B=12)
+    w = solve_box_qp(Q, q, 0.0, 1.0)
+    for b in range(12):
+        torch.testing.assert_close(w[b], solve_box_qp(Q, q[b], 0.0, 1.0), atol=1e-10, rtol=0)
+    w2 = solve_box_qp(Q, q, 0.0, 1.0, init=w.roll(1, 0))
+    torch.testing.assert_close(w, w2, atol=1e-10, rtol=0)
+    w3 = solve_box_qp(Q.expand(12, -1, -1), q, 0.0, 1.0)  # per-row Q path
+    torch.testing.assert_close(w, w3, atol=1e-10, rtol=0)
+
+
+def test_unbounded_is_the_linear_solve():
+    Q, q = _problem(4, B=3, cond=1e3)
+    w = solve_box_qp(Q, q, None, None)
+    torch.testing.assert_close(w, torch.linalg.solve(Q, -q.T).T, atol=1e-9, rtol=1e-9)
+
+
+def test_least_squares_against_lsq_linear():
+    g = torch.Generator().manual_seed(5)
+    A = torch.randn(60, 12, generator=g, dtype=torch.float64)
+    b = torch.randn(60, generator=g, dtype=torch.float64)
+    w = solve_box_qp(A.T @ A, -(A.T @ b), 0.0, 0.5)
+    ref = lsq_linear(A.numpy(), b.numpy(), bounds=(0, 0.5), method="bvls", tol=1e-14)
+    np.testing.assert_allclose(w.numpy(), ref.x, atol=1e-9)
+
+
+def test_gradcheck():
+    Q, q = _problem(6, B=3, N=8, cond=1e2)
+    q = q.clone().requires_grad_(True)
+    Qp = Q.clone().requires_grad_(True)
+    shift = torch.tensor([0.0, 0.5, 2.0], dtype=torch.float64, requires_grad=True)
+
+    def f(Q_, q_, s_):
+        Qs = 0.5 * (Q_ + Q_.T)
+        return solve_box_qp(Qs, q_, 0.0, 0.6, shift=s_)
+
+    assert torch.autograd.gradcheck(f, (Qp, q, shift), eps=1e-6, atol=1e-6)
+
+
+def test_bad_inputs():
+    Q, q = _problem(7, B=2, N=4)
+    with pytest.raises(ValueError, match="Q must be"):
+        solve_box_qp(Q[0], q)
+    with pytest.raises(ValueError, match="q must be"):
+        solve_box_qp(Q, q[:, :3])
+    with pytest.raises(ValueError, match="lower bound exceeds"):
+        solve_box_qp(Q, q, 1.0, 0.0)

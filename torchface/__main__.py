@@ -1,0 +1,5 @@
+import sys
+
+from torchface.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""Writers of results: CSV, glTF animation, preview video, figures, HTML report."""

@@ -1,0 +1,1 @@
+"""Loaders and writers: rigs (our .npz, ICT FaceKit folders, OBJ folders) and OBJ meshes."""

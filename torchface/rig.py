@@ -1,0 +1,244 @@
+"""The blendshape rig of eq (1): ``S = S0 + sum_i w_i d_i``.
+
+The math is the pure function :func:`blendshape`; :class:`BlendshapeRig` is a thin
+``nn.Module`` that keeps the neutral face, the blendshape deltas, the triangles and the
+landmark vertex sets as buffers, so ``rig.to(device, dtype)`` moves all of it (the smplx
+split of ``lbs`` and ``SMPL``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["BlendshapeRig", "blendshape"]
+
+
+def blendshape(neutral: Tensor, deltas: Tensor, weights: Tensor) -> Tensor:
+    r"""Eq (1): the face of a set of blendshape weights, ``S = S0 + sum_i w_i d_i``.
+
+    Args:
+        neutral: ``(V, 3)`` neutral face ``S0``.
+        deltas: ``(N, V, 3)`` blendshape deltas ``d_i = S_i - S0``.
+        weights: ``(..., N)`` weights ``w_i``; any leading batch shape.
+
+    Returns:
+        ``(..., V, 3)`` vertex positions, in the units of ``neutral``.
+
+    Raises:
+        ValueError: if the shapes do not agree.
+
+    Example:
+        >>> S0, D = torch.zeros(4, 3), torch.ones(2, 4, 3)
+        >>> blendshape(S0, D, torch.tensor([0.5, 0.25])).shape
+        torch.Size([4, 3])
+    """
+    if neutral.ndim != 2 or neutral.shape[-1] != 3:
+        raise ValueError(f"neutral must be (V, 3), got {tuple(neutral.shape)}")
+    if deltas.ndim != 3 or deltas.shape[1:] != neutral.shape:
+        raise ValueError(
+            f"deltas must be (N, V, 3) with V = {neutral.shape[0]}, got {tuple(deltas.shape)}"
+        )
+    if weights.ndim < 1 or weights.shape[-1] != deltas.shape[0]:
+        raise ValueError(
+            f"weights must be (..., N) with N = {deltas.shape[0]} shapes, "
+            f"got {tuple(weights.shape)}"
+        )
+    batch = weights.shape[:-1]
+    flat = weights.reshape(-1, deltas.shape[0]).to(deltas.dtype) @ deltas.reshape(
+        deltas.shape[0], -1
+    )
+    return neutral + flat.reshape(*batch, *neutral.shape)
+
+
+def _as_tensor(x, dtype=None) -> Tensor:
+    return x if isinstance(x, Tensor) else torch.as_tensor(x, dtype=dtype)
+
+
+class BlendshapeRig(nn.Module):
+    r"""A linear blendshape rig (eq 1) as a torch module.
+
+    Buffers (they follow ``.to(device, dtype)``; index buffers stay ``int64``):
+
+    * ``neutral`` ``(V, 3)``: the neutral face ``S0`` (units: whatever the source used, see
+      :attr:`units`; the ICT FaceKit is in centimetres).
+    * ``deltas`` ``(N, V, 3)``: ``d_i = S_i - S0``.
+    * ``faces`` ``(F, 3)``: triangles, 0-based (``(0, 3)`` for a point set such as a subset).
+    * ``landmarks``: a ``dict`` name -> ``(K,)`` vertex indices, e.g. ``"ibug68"``.
+
+    Args:
+        neutral: ``(V, 3)`` array or tensor.
+        deltas: ``(N, V, 3)``.
+        faces: ``(F, 3)`` integer triangles or ``None``.
+        names: ``N`` unique shape names (default ``shape0..``).
+        landmarks: mapping name -> vertex indices.
+        units: length unit of the vertex positions (documentation; ``"cm"`` for ICT).
+
+    Raises:
+        ValueError: wrong shapes, no shapes, NaN/Inf, duplicate names, indices out of range.
+
+    Example:
+        >>> rig = BlendshapeRig(torch.zeros(4, 3), torch.ones(2, 4, 3), names=["a", "b"])
+        >>> rig(torch.rand(8, 2)).shape
+        torch.Size([8, 4, 3])
+    """
+
+    neutral: Tensor
+    deltas: Tensor
+    faces: Tensor
+
+    def __init__(
+        self,
+        neutral,
+        deltas,
+        faces=None,
+        names: Sequence[str] | None = None,
+        landmarks: Mapping[str, object] | None = None,
+        units: str = "unknown",
+    ) -> None:
+        super().__init__()
+        neutral = _as_tensor(neutral)
+        deltas = _as_tensor(deltas)
+        if not neutral.is_floating_point():
+            neutral = neutral.float()
+        deltas = deltas.to(neutral.dtype)
+        if neutral.ndim != 2 or neutral.shape[1] != 3 or neutral.shape[0] == 0:
+            raise ValueError(f"neutral must be (V, 3) with V > 0, got {tuple(neutral.shape)}")
+        if deltas.ndim != 3 or deltas.shape[1:] != neutral.shape:
+            raise ValueError(
+                f"deltas must be (N, V, 3) with V = {neutral.shape[0]} (the neutral's vertex "
+                f"count), got {tuple(deltas.shape)}"
+            )
+        if deltas.shape[0] == 0:
+            raise ValueError("the rig has no blendshapes (deltas is (0, V, 3))")
+        if not torch.isfinite(neutral).all():
+            raise ValueError("neutral has NaN or Inf vertex positions")
+        bad = (~torch.isfinite(deltas)).flatten(1).any(1)
+        if bad.any():
+            raise ValueError(f"deltas of shapes {bad.nonzero().flatten().tolist()} have NaN or Inf")
+        n_shapes, n_verts = deltas.shape[0], neutral.shape[0]
+        if names is None:
+            names = [f"shape{i}" for i in range(n_shapes)]
+        names = [str(n) for n in names]
+        if len(names) != n_shapes:
+            raise ValueError(f"{len(names)} names for {n_shapes} shapes")
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"duplicate shape names: {dup}")
+        if faces is None:
+            faces = torch.zeros(0, 3, dtype=torch.long)
+        faces = _as_tensor(faces).long().to(neutral.device)
+        if faces.ndim != 2 or faces.shape[1] != 3:
+            raise ValueError(f"faces must be (F, 3), got {tuple(faces.shape)}")
+        if faces.numel() and (faces.min() < 0 or faces.max() >= n_verts):
+            raise ValueError(f"faces index vertices outside 0..{n_verts - 1}")
+        self.register_buffer("neutral", neutral)
+        self.register_buffer("deltas", deltas)
+        self.register_buffer("faces", faces)
+        self.names: list[str] = names
+        self.units = units
+        self._landmark_names: list[str] = []
+        for key, idx in (landmarks or {}).items():
+            self.add_landmarks(key, idx)
+        self._cache: dict = {}
+
+    # -- landmarks -------------------------------------------------------------------------
+    def add_landmarks(self, name: str, vertex_ids) -> None:
+        """Register a landmark set ``name`` -> ``(K,)`` vertex indices (checked in range)."""
+        idx = _as_tensor(vertex_ids).long().flatten().to(self.neutral.device)
+        if idx.numel() and (idx.min() < 0 or idx.max() >= self.num_vertices):
+            raise ValueError(
+                f"landmarks {name!r} index vertices outside 0..{self.num_vertices - 1}"
+            )
+        self.register_buffer(f"landmarks_{name}", idx)
+        if name not in self._landmark_names:
+            self._landmark_names.append(name)
+
+    @property
+    def landmarks(self) -> dict[str, Tensor]:
+        """Landmark sets: name -> ``(K,)`` int64 vertex indices."""
+        return {k: getattr(self, f"landmarks_{k}") for k in self._landmark_names}
+
+    # -- sizes -----------------------------------------------------------------------------
+    @property
+    def num_vertices(self) -> int:
+        return self.neutral.shape[0]
+
+    @property
+    def num_shapes(self) -> int:
+        return self.deltas.shape[0]
+
+    @property
+    def device(self) -> torch.device:
+        return self.neutral.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.neutral.dtype
+
+    def index(self, name: str) -> int:
+        """Position of shape ``name`` in :attr:`names` (``KeyError`` naming close matches)."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise KeyError(f"no shape named {name!r}; the rig has {self.names}") from None
+
+    # -- eq (1) ----------------------------------------------------------------------------
+    def forward(self, weights: Tensor) -> Tensor:
+        """Eq (1). ``(..., N)`` weights -> ``(..., V, 3)`` vertex positions."""
+        return blendshape(self.neutral, self.deltas, weights)
+
+    def subset(self, vertex_ids) -> BlendshapeRig:
+        """The rig restricted to ``vertex_ids`` (the paper's simplified mesh).
+
+        Triangles whose three vertices are all kept are kept (re-indexed); landmark sets
+        whose vertices are all kept are re-indexed, others dropped.
+
+        Args:
+            vertex_ids: ``(K,)`` vertex indices (int) or a ``(V,)`` bool mask.
+
+        Returns:
+            A :class:`BlendshapeRig` with ``K`` vertices, same names, device and dtype.
+        """
+        ids = _as_tensor(vertex_ids).to(self.device)
+        if ids.dtype == torch.bool:
+            if ids.shape != (self.num_vertices,):
+                raise ValueError(f"a mask must be ({self.num_vertices},), got {tuple(ids.shape)}")
+            ids = ids.nonzero().flatten()
+        ids = ids.long().flatten()
+        if ids.numel() == 0:
+            raise ValueError("vertex_ids is empty")
+        if ids.min() < 0 or ids.max() >= self.num_vertices:
+            raise ValueError(f"vertex_ids outside 0..{self.num_vertices - 1}")
+        remap = torch.full((self.num_vertices,), -1, dtype=torch.long, device=self.device)
+        remap[ids] = torch.arange(ids.numel(), device=self.device)
+        faces = remap[self.faces] if self.faces.numel() else self.faces
+        faces = faces[(faces >= 0).all(1)] if faces.numel() else faces
+        landmarks = {}
+        for k, v in self.landmarks.items():
+            r = remap[v]
+            if (r >= 0).all():
+                landmarks[k] = r
+        return BlendshapeRig(
+            self.neutral[ids], self.deltas[:, ids], faces, self.names, landmarks, self.units
+        )
+
+    def select_shapes(self, names: Sequence[str]) -> BlendshapeRig:
+        """The rig with only the shapes ``names``, in that order."""
+        idx = [self.index(n) for n in names]
+        return BlendshapeRig(
+            self.neutral, self.deltas[idx], self.faces, list(names), self.landmarks, self.units
+        )
+
+    def _apply(self, fn, recurse=True):
+        self._cache = {}
+        return super()._apply(fn, recurse)
+
+    def extra_repr(self) -> str:
+        lms = ", ".join(f"{k}:{v.numel()}" for k, v in self.landmarks.items())
+        return (
+            f"vertices={self.num_vertices}, shapes={self.num_shapes}, faces={self.faces.shape[0]}, "
+            f"units={self.units!r}, landmarks=[{lms}], dtype={self.dtype}, device={self.device}"
+        )

@@ -1,0 +1,336 @@
+"""An exact, batched solver of box-constrained quadratic programs.
+
+Eq (9) with ``W >= 0`` is the smooth QP ``min 0.5 w^T Q w + q^T w,  lower <= w <= upper`` on the
+``N x N`` Gram matrix (DESIGN.md section 1). The paper solved it with MATLAB's
+trust-region-reflective ``lsqlin``; here it is an active-set method, block principal pivoting
+(Judice & Pires 1994; Kim & Park 2011): guess which weights sit at a bound, solve the others
+*exactly*, swap every weight that breaks a KKT condition, repeat. Once the active set is right
+the answer is exact to round-off; sparse expressions need a handful of iterations and no line
+search.
+
+The Hessian of eq (9) on 68 landmarks has a condition number of about 2.5e5 (DESIGN.md
+section 4): first-order methods crawl there, exact solves on the free set do not care. The
+free sets of sparse expressions are small, so the ``Q_FF`` solves are gathered into padded
+batches per size bucket (4, 8, 16, 32, N) and factored together by a Cholesky loop vectorised
+over the batch: a batch of 10,000 frames costs a few small batched factorisations per
+iteration instead of 10,000 LAPACK calls of size ``N``.
+
+The solve is differentiable by implicit differentiation on the final active set: with ``F`` the
+free variables, ``w_F = -Q_FF^{-1} (q_F + Q_FA w_A)``, so ``dL/dq = -v`` with
+``v_F = Q_FF^{-1} dL/dw_F``, ``v_A = 0``, and ``dL/dQ = -sym(v w^T)``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["solve_box_qp", "kkt_residual"]
+
+_BUCKETS = (4, 8, 16, 32)
+
+
+def _bounds(lower, upper, like: Tensor) -> tuple[Tensor, Tensor]:
+    def as_t(v, default):
+        if v is None:
+            return torch.full((), default, dtype=like.dtype, device=like.device)
+        return torch.as_tensor(v, dtype=like.dtype, device=like.device)
+
+    lo, hi = as_t(lower, -float("inf")), as_t(upper, float("inf"))
+    if (lo > hi).any():
+        raise ValueError("lower bound exceeds upper bound")
+    return torch.broadcast_to(lo, like.shape), torch.broadcast_to(hi, like.shape)
+
+
+def _matvec(Q: Tensor, w: Tensor, shift: Tensor | None = None) -> Tensor:
+    """``(Q + diag(shift)) w`` per row; ``Q`` (N,N) or (B,N,N), ``shift`` (B,) or None."""
+    out = w @ Q.T if Q.ndim == 2 else (Q @ w.unsqueeze(-1)).squeeze(-1)
+    return out if shift is None else out + shift.unsqueeze(-1) * w
+
+
+def _cholesky_solve_small(A: Tensor, b: Tensor) -> Tensor:
+    """Solve ``A x = b`` for a batch of small SPD matrices, ``A`` (B,K,K), ``b`` (B,K).
+
+    A column loop vectorised over the batch: for the small blocks of a sparse expression
+    (K of 4 to 32) this is several times faster on CPU than ``torch.linalg.cholesky``, which
+    makes one LAPACK call per matrix. A pivot that is not positive (a rank-deficient block,
+    e.g. eq 5 on a rig with two identical shapes) is replaced by a tiny one, which gives a
+    minimum-norm-like answer along that direction instead of NaN.
+    """
+    B, K, _ = A.shape
+    L = torch.zeros_like(A)
+    floor = 1e-13 * torch.diagonal(A, dim1=-2, dim2=-1).abs().amax(-1).clamp_min(1e-300)
+    for j in range(K):
+        col = A[:, j:, j]
+        if j:
+            col = col - (L[:, j:, :j] @ L[:, j, :j].unsqueeze(-1)).squeeze(-1)
+        piv = col[:, 0].clamp_min(floor).sqrt()
+        L[:, j:, j] = col / piv.unsqueeze(-1)
+    y = torch.zeros_like(b)
+    for j in range(K):
+        acc = b[:, j]
+        if j:
+            acc = acc - (L[:, j, :j] * y[:, :j]).sum(-1)
+        y[:, j] = acc / L[:, j, j]
+    x = torch.zeros_like(b)
+    for j in range(K - 1, -1, -1):
+        acc = y[:, j]
+        if j < K - 1:
+            acc = acc - (L[:, j + 1 :, j] * x[:, j + 1 :]).sum(-1)
+        x[:, j] = acc / L[:, j, j]
+    return x
+
+
+def _free_solve(Q: Tensor, rhs: Tensor, free: Tensor, shift: Tensor | None = None) -> Tensor:
+    """Solve ``(Q + shift I)_FF x_F = rhs_F`` per row (``x = 0`` off ``F``). ``Q`` (N,N)|(B,N,N)."""
+    B, N = rhs.shape
+    out = torch.zeros_like(rhs)
+    counts = free.sum(1)
+    # the free indices of each row first, then the fixed ones (a stable sort keeps them ordered)
+    order = torch.argsort((~free).to(torch.int8), dim=1, stable=True)
+    prev = 0
+    for size in (*[b for b in _BUCKETS if b < N], N):
+        rows = ((counts > prev) & (counts <= size)).nonzero().flatten()
+        prev = size
+        if rows.numel() == 0:
+            continue
+        idx = order[rows, :size]  # (b, size)
+        valid = torch.arange(size, device=rhs.device) < counts[rows, None]
+        if Q.ndim == 2:
+            sub = Q[idx[:, :, None], idx[:, None, :]]
+        else:
+            sub = Q[rows[:, None, None], idx[:, :, None], idx[:, None, :]]
+        pair = valid[:, :, None] & valid[:, None, :]
+        eye = torch.eye(size, dtype=Q.dtype, device=Q.device)
+        if shift is not None:
+            sub = sub + shift[rows, None, None] * eye
+        sub = torch.where(pair, sub, eye)
+        b = torch.where(valid, rhs[rows[:, None], idx], torch.zeros((), dtype=rhs.dtype))
+        if size <= 32:
+            sol = _cholesky_solve_small(sub, b)
+        else:
+            L, info = torch.linalg.cholesky_ex(sub)
+            sol = torch.cholesky_solve(b.unsqueeze(-1), L).squeeze(-1)
+            bad = info != 0
+            if bad.any():  # singular free block (e.g. eq 5 on a rank-deficient rig)
+                sol[bad] = _cholesky_solve_small(sub[bad], b[bad])
+        sol = torch.where(valid, sol, torch.zeros((), dtype=sol.dtype))
+        block = torch.zeros(rows.numel(), N, dtype=rhs.dtype, device=rhs.device)
+        block.scatter_(1, idx, sol)
+        out[rows] = block
+    return out
+
+
+def kkt_residual(
+    Q: Tensor, q: Tensor, w: Tensor, lower=None, upper=None, shift: Tensor | None = None
+) -> Tensor:
+    """Infinity norm of the projected gradient ``w - clip(w - (Q w + q))``, ``(B,)``.
+
+    Zero exactly at a solution of the box QP (the KKT conditions: ``g_i = 0`` for free
+    variables, ``g_i >= 0`` at a lower bound, ``g_i <= 0`` at an upper bound).
+    """
+    g = _matvec(Q, w, shift) + q
+    lo, hi = _bounds(lower, upper, w)
+    return (w - torch.minimum(torch.maximum(w - g, lo), hi)).abs().amax(-1)
+
+
+def _admm_start(Q, q, lo, hi, shift, iters):
+    """A cheap guess of the active set: ``iters`` steps of over-relaxed ADMM.
+
+    With ``Q = V diag(e) V^T`` factored once (``N x N``), every step is two ``(B, N) @ (N, N)``
+    products for the whole batch, whatever the per-row ``shift``. The penalty
+    ``rho = sqrt(e_min e_max)`` is the classic choice for an ill-conditioned ``Q``.
+    """
+    # only a guess of the active set: float32 halves the memory traffic of the loop
+    out_dtype = q.dtype
+    work = torch.float32 if q.dtype == torch.float64 else q.dtype
+    e, V = torch.linalg.eigh(Q)
+    e, V = e.clamp_min(0).to(work), V.to(work)
+    q, lo, hi = q.to(work), lo.to(work), hi.to(work)
+    if shift is not None:
+        shift = shift.to(work)
+    if shift is not None:
+        e = e + shift.unsqueeze(-1)
+    else:
+        e = e.expand_as(q)
+    rho = (e[..., :1].clamp_min(1e-12 * e[..., -1:]) * e[..., -1:]).sqrt()
+    inv = 1.0 / (e + rho)
+    z = torch.minimum(torch.maximum(torch.zeros_like(q), lo), hi)
+    u = torch.zeros_like(q)
+    relax = 1.6
+    for _ in range(iters):
+        x = ((rho * (z - u) - q) @ V * inv) @ V.T
+        xh = relax * x + (1 - relax) * z
+        z = torch.minimum(torch.maximum(xh + u, lo), hi)
+        u = u + xh - z
+    return z.to(out_dtype)
+
+
+def _solve(Q, q, lo, hi, init, max_iter, tol, shift=None, warm_iters=30):
+    """Block principal pivoting (Kim & Park 2011, after Judice & Pires 1994), box version.
+
+    Every variable is free (F), at its lower bound (L) or at its upper bound (U). Given the
+    partition, the free ones are solved for exactly; then every variable that breaks a KKT
+    condition (a free one outside the box, a bound one whose gradient points inward) switches
+    at once. When the number of such variables stops falling, a backup rule switches only the
+    one of largest index, which makes the method finite for a positive definite ``Q``. The
+    first partition comes from ``init`` or, without one, from a few ADMM steps (shared ``Q``).
+    """
+    B, N = q.shape
+    dev = q.device
+    if init is None and Q.ndim == 2 and warm_iters > 0:
+        w = _admm_start(Q, q, lo, hi, shift, warm_iters)
+        at_lo = torch.isfinite(lo) & (w <= lo)
+        at_hi = torch.isfinite(hi) & (w >= hi) & ~at_lo
+    else:
+        if init is None:
+            w = torch.minimum(torch.maximum(torch.zeros_like(q), lo), hi)
+        else:
+            w = torch.minimum(torch.maximum(init.to(q), lo), hi)
+        at_lo = torch.isfinite(lo) & (w <= lo)
+        at_hi = torch.isfinite(hi) & (w >= hi) & ~at_lo
+        # bound variables that the gradient at the start pushes inward begin free
+        g = _matvec(Q, w, shift) + q
+        at_lo &= g >= 0
+        at_hi &= g <= 0
+    best = torch.full((B,), N + 1, dtype=torch.long, device=dev)
+    budget = torch.full((B,), 3, dtype=torch.long, device=dev)
+    rows = torch.arange(B, device=dev)
+    span = (hi - lo).nan_to_num(0.0, posinf=0.0).abs().clamp(min=1.0)
+    scale = (q.abs().amax(-1, keepdim=True).clamp_min(1.0)) * tol
+    index = torch.arange(N, device=dev)
+    zero = torch.zeros((), dtype=q.dtype, device=dev)
+    for _ in range(max_iter):
+        if rows.numel() == 0:
+            break
+        whole = rows.numel() == B
+        Qr = Q if Q.ndim == 2 else (Q if whole else Q[rows])
+        sr = None if shift is None else (shift if whole else shift[rows])
+        lor, hir, qr = (lo, hi, q) if whole else (lo[rows], hi[rows], q[rows])
+        L, U = (at_lo, at_hi) if whole else (at_lo[rows], at_hi[rows])
+        fixed = torch.where(L, lor, torch.where(U, hir, zero))
+        free = ~(L | U)
+        rhs = -(qr + _matvec(Qr, fixed, sr))
+        wr = torch.where(free, _free_solve(Qr, rhs, free, sr), fixed)
+        gr = _matvec(Qr, wr, sr) + qr
+        tol_w = 1e-12 * (span if whole else span[rows])
+        tol_g = scale if whole else scale[rows]
+        below = free & (wr < lor - tol_w)
+        above = free & (wr > hir + tol_w)
+        bad = below | above | (L & (gr < -tol_g)) | (U & (gr > tol_g))
+        nbad = bad.sum(1)
+        w[rows] = wr
+        done = nbad == 0
+        # backup rule: full exchange while the infeasible count falls (or within 3 tries)
+        br = best[rows]
+        improved = nbad < br
+        best[rows] = torch.where(improved, nbad, br)
+        bud = torch.where(improved, torch.full_like(nbad, 3), budget[rows] - 1)
+        budget[rows] = bud
+        full = improved | (bud >= 0)
+        last = torch.where(bad, index, torch.full_like(index, -1)).amax(1, keepdim=True)
+        flip = torch.where(full.unsqueeze(1), bad, index == last)
+        at_lo[rows] = torch.where(flip, below, L)
+        at_hi[rows] = torch.where(flip, above, U)
+        rows = rows[~done]
+    return torch.minimum(torch.maximum(w, lo), hi)
+
+
+class _BoxQP(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, Q, q, shift, lo, hi, init, max_iter, tol, warm_iters):
+        w = _solve(
+            Q.detach(),
+            q.detach(),
+            lo,
+            hi,
+            init,
+            max_iter,
+            tol,
+            None if shift is None else shift.detach(),
+            warm_iters,
+        )
+        ctx.save_for_backward(Q, q, shift, w, lo, hi)
+        return w
+
+    @staticmethod
+    def backward(ctx, grad_w):
+        Q, q, shift, w, lo, hi = ctx.saved_tensors
+        g = _matvec(Q, w, shift) + q
+        span = (hi - lo).clamp(max=1.0).nan_to_num(1.0, posinf=1.0)
+        tiny = 1e-9 * span
+        active = ((w <= lo + tiny) & (g >= 0)) | ((w >= hi - tiny) & (g <= 0))
+        v = _free_solve(Q, grad_w, ~active, shift)
+        grad_q = -v if ctx.needs_input_grad[1] else None
+        grad_Q = grad_shift = None
+        if ctx.needs_input_grad[0]:
+            outer = v.unsqueeze(-1) * w.unsqueeze(-2)
+            outer = -0.5 * (outer + outer.transpose(-1, -2))
+            grad_Q = outer.sum(0) if Q.ndim == 2 else outer
+        if shift is not None and ctx.needs_input_grad[2]:
+            grad_shift = -(v * w).sum(-1)
+        return grad_Q, grad_q, grad_shift, None, None, None, None, None, None
+
+
+def solve_box_qp(
+    Q: Tensor,
+    q: Tensor,
+    lower=0.0,
+    upper=None,
+    *,
+    shift: Tensor | None = None,
+    init: Tensor | None = None,
+    max_iter: int = 200,
+    tol: float = 1e-10,
+    warm_iters: int = 30,
+) -> Tensor:
+    r"""Solve ``min_w 0.5 w^T (Q + diag(shift)) w + q^T w  s.t.  lower <= w <= upper``, exactly.
+
+    Batched over the rows of ``q``.
+
+    Args:
+        Q: ``(N, N)`` shared or ``(B, N, N)`` per-row symmetric positive (semi-)definite matrix.
+        q: ``(N,)`` or ``(B, N)`` linear term.
+        lower, upper: bounds: ``None`` (unbounded), a float, or a tensor broadcastable to
+            ``(B, N)``.
+        shift: optional ``(B,)`` per-row ridge added to ``Q``'s diagonal (the ``2 lam gamma``
+            of a gamma sweep: one shared ``Q`` serves every gamma).
+        init: ``(B, N)`` starting point (clipped to the box; e.g. the previous frame). Without
+            one, and with a shared ``Q``, ``warm_iters`` ADMM steps guess the active set.
+        max_iter: pivoting iterations (sparse problems take 2-10).
+        tol: relative tolerance of the KKT test on the gradient.
+
+    Returns:
+        ``(B, N)`` (or ``(N,)`` for an unbatched ``q``) minimiser, dtype/device of ``q``.
+        Differentiable w.r.t. ``Q``, ``q`` and ``shift`` (implicit differentiation on the
+        active set).
+
+    Raises:
+        ValueError: inconsistent shapes or ``lower > upper``.
+
+    Example:
+        >>> Q = torch.tensor([[2.0, 0.0], [0.0, 2.0]])
+        >>> solve_box_qp(Q, torch.tensor([-1.0, 1.0]), 0.0, 1.0)
+        tensor([0.5000, 0.0000])
+    """
+    if Q.ndim not in (2, 3) or Q.shape[-1] != Q.shape[-2]:
+        raise ValueError(f"Q must be (N, N) or (B, N, N), got {tuple(Q.shape)}")
+    squeeze = q.ndim == 1
+    if squeeze:
+        q = q.unsqueeze(0)
+    if q.ndim != 2 or q.shape[-1] != Q.shape[-1]:
+        raise ValueError(f"q must be (B, N) with N = {Q.shape[-1]}, got {tuple(q.shape)}")
+    if Q.ndim == 3 and Q.shape[0] != q.shape[0]:
+        if Q.shape[0] == 1:
+            Q = Q[0]
+        else:
+            raise ValueError(f"Q is batched with B = {Q.shape[0]} but q has B = {q.shape[0]}")
+    Q = Q.to(q.dtype)
+    if shift is not None:
+        shift = torch.as_tensor(shift, dtype=q.dtype, device=q.device).flatten()
+        shift = torch.broadcast_to(shift, (q.shape[0],))
+    lo, hi = _bounds(lower, upper, q)
+    if init is not None:
+        init = torch.broadcast_to(init.detach().to(q), q.shape)
+    w = _BoxQP.apply(Q, q, shift, lo.contiguous(), hi.contiguous(), init, max_iter, tol, warm_iters)
+    return w[0] if squeeze else w
