@@ -1,0 +1,113 @@
+"""The built-in rig: deterministic, anatomically sane, and its AUs recoverable (known-AU F1)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from torchface.builtin import AU_NAMES, BUILTIN_PATH, builtin_regions, facs_name, load_builtin_rig
+from torchface.builtin.generate import EYE_X, MOUTH_Y, generate
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return load_builtin_rig(dtype=torch.float64)
+
+
+def test_generation_is_deterministic_and_matches_shipped_file():
+    a, b = generate(), generate()
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    assert BUILTIN_PATH.exists(), "run python -m torchface.builtin.generate"
+    with np.load(BUILTIN_PATH) as shipped:
+        for k in ("neutral", "deltas", "faces", "landmarks_ibug68"):
+            np.testing.assert_allclose(shipped[k], a[k], atol=1e-6, err_msg=k)
+
+
+def test_contents(rig):
+    from torchface.io.rigs import load_rig
+
+    assert 3000 <= rig.num_vertices <= 8000
+    assert rig.num_shapes >= 30 and rig.names == AU_NAMES
+    assert rig.units == "cm"
+    for code in ["AU1", "AU2", "AU4", "AU5", "AU6", "AU7", "AU9", "AU10", "AU12", "AU14",
+                 "AU15", "AU20", "AU45"]:
+        assert code + "L" in rig.names and code + "R" in rig.names
+    for code in ["AU17", "AU23", "AU24", "AU25", "AU26", "AU27"]:
+        assert code in rig.names
+    assert facs_name("AU12L") == "Lip Corner Puller (left)"
+    lm = rig.landmarks["ibug68"]
+    assert lm.shape == (68,) and len(set(lm.tolist())) == 68
+    assert load_rig("builtin").num_vertices == rig.num_vertices
+    # the faces make a mesh with holes for the eyes and the mouth: boundary loops exist
+    f = rig.faces.numpy()
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1)
+    _, counts = np.unique(e, axis=0, return_counts=True)
+    assert (counts <= 2).all(), "non-manifold edges"
+
+
+def _moved(rig, name, thr=0.05):
+    d = rig.deltas[rig.index(name)].norm(dim=-1)
+    return rig.neutral[d > thr]
+
+
+def test_aus_move_the_right_regions(rig):
+    for side, sign in (("L", 1), ("R", -1)):
+        brow = _moved(rig, "AU1" + side)
+        assert (brow[:, 1] > 0.6).all() and (sign * brow[:, 0] > -0.5).all()
+        assert (rig.deltas[rig.index("AU1" + side)][:, 1] >= -1e-6).all(), "brows go up"
+        corner = _moved(rig, "AU12" + side)
+        assert corner[:, 1].mean() < -4 and sign * corner[:, 0].mean() > 1.5
+        assert (_moved(rig, "AU45" + side)[:, 1].abs() < 2.0).all()
+    jaw = rig.deltas[rig.index("AU26")]
+    chin = rig.landmarks["ibug68"][8]
+    assert jaw[chin, 1] < -0.5, "jaw drop moves the chin down"
+    nose_tip = rig.landmarks["ibug68"][30]
+    assert jaw[nose_tip].norm() < 1e-3, "the nose does not move with the jaw"
+
+
+def test_lids_close_and_mouth_opens(rig):
+    lm = rig.landmarks["ibug68"]
+    for name, upper, lower in (("AU45L", [43, 44], [47, 46]), ("AU45R", [37, 38], [41, 40])):
+        w = torch.zeros(rig.num_shapes, dtype=rig.dtype)
+        gap0 = (rig.neutral[lm[upper], 1] - rig.neutral[lm[lower], 1]).mean()
+        w[rig.index(name)] = 1.0
+        s = rig(w)
+        gap1 = (s[lm[upper], 1] - s[lm[lower], 1]).mean()
+        assert gap0 > 0.4 and abs(gap1) < 0.12 * gap0, (name, gap0, gap1)
+    w = torch.zeros(rig.num_shapes, dtype=rig.dtype)
+    w[rig.index("AU26")] = 1.0
+    s = rig(w)
+    assert (s[lm[66], 1] - rig.neutral[lm[66], 1]) < -1.0  # inner lower lip down
+    assert (s[lm[62], 1] - rig.neutral[lm[62], 1]).abs() < 0.05  # inner upper lip stays
+    # the eyes sit where the layout says and the mouth line is at MOUTH_Y
+    assert abs(float(rig.neutral[lm[[42, 45]], 0].mean()) - EYE_X) < 0.2
+    assert abs(float(rig.neutral[lm[[62, 66]], 1].mean()) - MOUTH_Y) < 0.1
+    assert set(builtin_regions()) == {"skin", "eyeballs", "mouth_cavity"}
+
+
+def test_known_au_recovery_full_mesh(rig):
+    """The core benchmark protocol: 1-6 active shapes, weights in [0.2, 1], noise, twists."""
+    from torchface.optimize import fit_weights
+
+    g = torch.Generator().manual_seed(0)
+    n, v = rig.num_shapes, rig.num_vertices
+    trials = 300
+    W = torch.zeros(trials, n, dtype=torch.float64)
+    for t in range(trials):
+        k = int(torch.randint(1, 7, (1,), generator=g))
+        idx = torch.randperm(n, generator=g)[:k]
+        W[t, idx] = 0.2 + 0.8 * torch.rand(k, generator=g, dtype=torch.float64)
+    sk = rig(W) + 0.03 * torch.randn(trials, v, 3, generator=g, dtype=torch.float64)
+    for t in range(trials):
+        for _ in range(3):  # twists: smooth 2.5 mm bumps an artist leaves
+            c = rig.neutral[int(torch.randint(0, v, (1,), generator=g))]
+            d = torch.randn(3, generator=g, dtype=torch.float64)
+            fall = torch.exp(-((rig.neutral - c) ** 2).sum(-1))
+            sk[t] += fall[:, None] * (0.25 * d / d.norm())
+    est = fit_weights(rig, sk)
+    pred, true = est > 0.1, W > 0
+    tp = (pred & true).sum().item()
+    f1 = 2 * tp / (2 * tp + (pred & ~true).sum().item() + (~pred & true).sum().item())
+    assert f1 >= 0.95, f1

@@ -1,0 +1,231 @@
+"""``torchface demo``: the method end to end on the built-in rig, no download, no data."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "run the paper's experiments on the built-in rig and write figures and report.html"
+DESCRIPTION = (
+    "Three sketched expressions (AU combinations with twisted vertices, one pushed past the AU "
+    "peak) are optimised with Algorithm 1 on the full mesh and on the 68 landmarks (Laplacian "
+    "rebuild); a synthetic landmark track with known weights and head motion is tracked frame "
+    "by frame. Writes PNG figures like the paper's Fig. 5-8, the results as JSON and a "
+    "self-contained report.html with a gamma slider per sketch. Needs nothing but the package."
+)
+
+#: sketch name -> (AU weights, description); the third is pushed past the AU peak (w > 1)
+SKETCHES = {
+    "smile": ({"AU12L": 0.85, "AU12R": 0.75, "AU6L": 0.5, "AU6R": 0.45, "AU25": 0.35},
+              "a smile with raised cheeks and parted lips"),
+    "surprise": ({"AU1L": 0.8, "AU1R": 0.8, "AU2L": 0.7, "AU2R": 0.65, "AU5L": 0.6,
+                  "AU5R": 0.6, "AU26": 0.6}, "raised brows, wide eyes, dropped jaw"),
+    "extreme anger": ({"AU4L": 1.35, "AU4R": 1.35, "AU9L": 1.2, "AU9R": 1.1, "AU10L": 1.2,
+                       "AU10R": 1.0, "AU17": 1.25, "AU23": 1.3},
+                      "anger pushed past the AU peaks (weights above 1: the paper's boundary)"),
+}
+SHOWN_GAMMAS = (0, 10, 30, 100)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="torchface-demo", metavar="DIR",
+                        help="output folder (default ./torchface-demo)")
+    parser.add_argument("--size", type=int, default=240, help="render size in pixels")
+    parser.add_argument("--frames", type=int, default=90, help="frames of the synthetic track")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the twists and noise")
+
+
+def twist(rig, sketch, *, count: int = 4, amplitude: float = 0.25, radius: float = 1.0,
+          generator=None):
+    """Artist's offsets: ``count`` smooth bumps of ``amplitude`` (rig units) added to a sketch
+    ``(V, 3)`` around random skin vertices (Gaussian fall-off of ``radius``)."""
+    import torch
+
+    from torchface.builtin import builtin_regions
+
+    skin = builtin_regions()["skin"] if rig.num_vertices == _builtin_vertices() else None
+    pool = skin if skin is not None else torch.arange(rig.num_vertices)
+    out = sketch.clone()
+    for _ in range(count):
+        c = rig.neutral[pool[int(torch.randint(0, len(pool), (1,), generator=generator))]]
+        d = torch.randn(3, generator=generator, dtype=sketch.dtype)
+        d = amplitude * d / d.norm()
+        fall = torch.exp(-((rig.neutral - c) ** 2).sum(-1) / radius**2)
+        out += fall[:, None] * d
+    return out
+
+
+def _builtin_vertices() -> int:
+    from torchface.builtin import _data
+
+    return len(_data()["neutral"])
+
+
+def synthetic_track(rig, frames: int, *, fps: float = 30.0, image_size=(640, 480), seed=0):
+    """A landmark track made from the rig: known weight curves and head motion.
+
+    Returns ``(LandmarkTrack, true_weights (T, N), true_pose (T, 6))``.
+    """
+    import math
+
+    import numpy as np
+    import torch
+
+    from torchface.landmarks import LandmarkTrack
+    from torchface.lift import camera_matrix, project
+
+    t = torch.arange(frames, dtype=torch.float64) / fps
+    dur = frames / fps
+    W = torch.zeros(frames, rig.num_shapes, dtype=torch.float64)
+
+    def bump(center, width, height):
+        return height * torch.exp(-(((t - center * dur) / (width * dur)) ** 2))
+
+    curves = {
+        "AU12L": bump(0.3, 0.12, 0.9), "AU12R": bump(0.3, 0.12, 0.8),
+        "AU26": bump(0.65, 0.1, 0.8), "AU1L": bump(0.65, 0.12, 0.7),
+        "AU1R": bump(0.65, 0.12, 0.7), "AU45L": bump(0.5, 0.03, 1.0),
+        "AU45R": bump(0.5, 0.03, 1.0), "AU4L": bump(0.88, 0.07, 0.7),
+        "AU4R": bump(0.88, 0.07, 0.7),
+    }
+    for name, c in curves.items():
+        if name in rig.names:
+            W[:, rig.index(name)] = c
+    ids = rig.landmarks["ibug68"]
+    pts = rig.neutral.double()[ids] + torch.einsum("tn,nkc->tkc", W, rig.deltas.double()[:, ids])
+    pose = torch.zeros(frames, 6, dtype=torch.float64)
+    pose[:, 0] = 0.12 * torch.sin(2 * math.pi * t / dur)  # pitch
+    pose[:, 1] = 0.25 * torch.sin(2 * math.pi * 0.7 * t / dur + 0.4)  # yaw
+    pose[:, 2] = 0.05 * torch.sin(2 * math.pi * 1.3 * t / dur)
+    pose[:, 3] = 1.5 * torch.sin(2 * math.pi * t / dur)
+    pose[:, 5] = -55.0
+    cam = camera_matrix(image_size, dtype=torch.float64)
+    px = project(pts, pose, cam)
+    g = torch.Generator().manual_seed(seed)
+    px = px + 0.4 * torch.randn(px.shape, generator=g, dtype=torch.float64)
+    track = LandmarkTrack(
+        landmarks=px.numpy().astype(np.float32), scheme="ibug68", fps=fps,
+        image_size=tuple(image_size), valid=np.ones(frames, bool),
+    )
+    return track, W.float(), pose.float()
+
+
+def run(args) -> int:
+    import json
+    import sys
+    import time
+    from pathlib import Path
+
+    import torch
+    from tqdm.auto import tqdm
+
+    from torchface.algorithm import optimize_expression
+    from torchface.builtin import builtin_vertex_colors, load_builtin_rig
+    from torchface.export.figures import expression_figure, png_bytes, rms_figure, track_figure
+    from torchface.export.report import GammaSlider, write_report
+    from torchface.render import fit_camera, render_mesh
+
+    t0 = time.perf_counter()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(args.seed)
+    rig = load_builtin_rig()
+    colors = builtin_vertex_colors()
+    camera = fit_camera(rig.neutral, args.size, margin=0.04)
+    gammas = list(range(0, 101))
+    slider_gammas = list(range(0, 101, 5))
+
+    def render(v):
+        return render_mesh(v, rig.faces, image_size=args.size, camera=camera, color=colors)
+
+    steps = len(SKETCHES) * 2 + 2
+    bar = tqdm(total=steps, desc="torchface demo", file=sys.stderr, disable=None)
+    g = torch.Generator().manual_seed(args.seed)
+    results, sliders, expr_figs, curves = {}, [], [], {}
+    for name, (aus, desc) in SKETCHES.items():
+        w_true = torch.zeros(rig.num_shapes)
+        for au, v in aus.items():
+            w_true[rig.index(au)] = v
+        sketch = twist(rig, rig(w_true), generator=g)
+        sketch_img = render(sketch)
+        for mode, kwargs in (("full mesh", {}),
+                             ("68 landmarks", {"vertices": "ibug68", "rebuild": "laplacian"})):
+            bar.set_postfix_str(f"{name}, {mode}")
+            res = optimize_expression(rig, sketch, gammas=gammas, **kwargs)
+            key = f"{name} ({mode})"
+            results[key] = {**res.to_dict(), "true_weights": dict(aus), "description": desc}
+            shown = sorted(set(SHOWN_GAMMAS) | {int(res.best_gamma)})
+            idx = [gammas.index(x) for x in shown]
+            imgs = render(res.meshes[idx])
+            slug = (name.replace(" ", "_") + "_" + mode.split()[0]).lower()
+            fig = expression_figure(
+                out / f"expression_{slug}.png", sketch_img, list(imgs), res.weights[idx],
+                shown, rig.names, title=f"{name} ({desc}): {mode}", true_weights=w_true,
+                best_gamma=res.best_gamma,
+            )
+            expr_figs.append((f"{key}: sketch (true AU weights in red) and the optimised face "
+                              f"for several gamma (AU weights in blue)", fig))
+            curves[key] = (res.gammas, res.rms, res.best_gamma)
+            sidx = [gammas.index(x) for x in slider_gammas]
+            simgs = render(res.meshes[sidx])
+            sliders.append(GammaSlider(
+                title=key, gammas=slider_gammas, images=[png_bytes(im) for im in simgs],
+                weights=res.weights[sidx], names=rig.names, rms=res.rms[sidx].tolist(),
+                best_index=int(torch.argmin(res.rms[sidx])), sketch_image=png_bytes(sketch_img),
+                units=rig.units,
+                note=f"{desc}. Suggested gamma over 0..100: {res.best_gamma:g} "
+                     f"(e_rms {float(res.rms[res.best_index]):.4f} {rig.units}).",
+            ))
+            bar.update(1)
+    rms_png = rms_figure(out / "rms_vs_gamma.png", curves, units=rig.units)
+    bar.set_postfix_str("frame-by-frame track")
+
+    track, w_true_t, _ = synthetic_track(rig, args.frames, seed=args.seed)
+    est = _track(track, rig)
+    times = torch.arange(args.frames) / track.fps
+    track_png = track_figure(out / "track_weights.png", times, w_true_t, est, rig.names,
+                             title="synthetic landmark track: tracked (solid) vs truth (dashed)")
+    err = float((est - w_true_t).abs().mean())
+    results["track"] = {"frames": args.frames, "mean_abs_weight_error": err}
+    bar.update(1)
+
+    bar.set_postfix_str("report")
+    neutral_png = png_bytes(render(rig.neutral))
+    (out / "neutral.png").write_bytes(neutral_png)
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    report = write_report(
+        out / "report.html",
+        title="torchface demo: regression-based facial expression optimisation",
+        intro=("Yu & Liu (2014), Algorithm 1, on torchface's built-in procedural FACS rig "
+               f"({rig.num_vertices} vertices, {rig.num_shapes} Action Units, {rig.units}). "
+               "Each sketch is an AU combination with twisted vertices; gamma is swept 0..100 "
+               "and the gamma of least full-mesh e_rms is suggested."),
+        sections=[
+            ("Built-in rig", "The neutral face of the built-in rig.", [("neutral", neutral_png)]),
+            ("Sketches and optimised faces (Fig. 5-7)", "", expr_figs),
+            ("e_rms against gamma (Fig. 8)", "", [("e_rms vs gamma, all sketches", rms_png)]),
+            ("sliders", "Move a slider to see the optimised face and its AU weights for that "
+                        "gamma; the suggested gamma is the one of least e_rms.", []),
+            ("Frame by frame", f"A synthetic iBUG-68 landmark track ({args.frames} frames, "
+                               f"known weights and head motion) tracked with "
+                               f"torchface.sequence.track; mean absolute weight error {err:.3f}.",
+             [("recovered weight curves over the truth", track_png)]),
+        ],
+        sliders=sliders,
+    )
+    bar.update(1)
+    bar.close()
+    written = sorted(p.name for p in out.iterdir())
+    print(f"torchface demo: wrote {len(written)} files to {out.resolve()} "
+          f"in {time.perf_counter() - t0:.1f} s")
+    print(f"  open {report.resolve()}")
+    for n in written:
+        print(f"  {n}")
+    return 0
+
+
+def _track(track, rig):
+    """Weights ``(T, N)`` tracked from a landmark track by :func:`torchface.sequence.track`."""
+    from torchface.sequence import track as track_fn
+
+    res = track_fn(track, rig, progress=False)
+    return res.weights.float()

@@ -1,0 +1,45 @@
+"""``torchface info [RIG]``: a summary of a rig."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "print a rig summary (vertices, shapes, names, landmarks, units)"
+DESCRIPTION = (
+    "Print what a rig holds: vertex, triangle and shape counts, units, landmark sets, the shape "
+    "names (with their FACS names for the built-in rig) and the size of each shape's largest "
+    "vertex displacement. RIG is a .npz, an ICT FaceKit folder, an OBJ folder or 'builtin' "
+    "(the default)."
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("rig", nargs="?", default="builtin",
+                        help="rig file or folder, or 'builtin' (default)")
+
+
+def run(args) -> int:
+    from torchface.io.rigs import load_rig
+
+    rig = load_rig(args.rig)
+    facs = None
+    if args.rig == "builtin":
+        from torchface.builtin import facs_name
+
+        facs = facs_name
+    print(f"rig: {args.rig}")
+    print(f"  vertices:  {rig.num_vertices}")
+    print(f"  triangles: {rig.faces.shape[0]}")
+    print(f"  shapes:    {rig.num_shapes}")
+    print(f"  units:     {rig.units}")
+    lms = ", ".join(f"{k} ({v.numel()} points)" for k, v in rig.landmarks.items()) or "none"
+    print(f"  landmarks: {lms}")
+    lo, hi = rig.neutral.amin(0).tolist(), rig.neutral.amax(0).tolist()
+    ext = " x ".join(f"{b - a:.2f}" for a, b in zip(lo, hi, strict=True))
+    print(f"  extent:    {ext} {rig.units} (x, y, z)")
+    print("  shapes (largest vertex displacement):")
+    disp = rig.deltas.norm(dim=-1).amax(-1)
+    for i, name in enumerate(rig.names):
+        label = f"  {facs(name)}" if facs is not None else ""
+        print(f"    {i:3d} {name:<18s} {float(disp[i]):6.2f} {rig.units}{label}")
+    return 0
