@@ -52,7 +52,7 @@ def _scipy_reference(rig, sketch, lam, gamma, vertices, upper=1.0):
 @pytest.mark.parametrize("where", ["full", "landmarks"])
 def test_exact_matches_scipy_in_objective(ict_rig, sketches, gamma, where):
     vertices = None if where == "full" else ict_rig.landmarks["ibug68"]
-    lam = torchface.DEFAULT_LAMBDA
+    lam = torchface.default_lambda(ict_rig.num_vertices if vertices is None else len(vertices))
     for b in range(3):
         w = fit_weights(ict_rig, sketches[1][b], lam=lam, gamma=gamma, vertices=vertices)
         _, ref, f = _scipy_reference(ict_rig, sketches[1][b], lam, gamma, vertices)
@@ -95,7 +95,7 @@ def test_upper_none_and_plain_least_squares(ict_rig64, sketches):
     assert (w_up >= 0).all() and w_up.max() > 1.0  # an exaggerated sketch goes past the peak
     # negative weights allowed: l1 splitting gives KKT-optimal answer of the |w| objective
     wneg = fit_weights(rig, S[lm], vertices=lm, lower=-1.0, upper=1.0)
-    reg = ExpressionRegression(rig, torchface.DEFAULT_LAMBDA, 0.0, -1.0, 1.0, vertices=lm)
+    reg = ExpressionRegression(rig, torchface.default_lambda(68), 0.0, -1.0, 1.0, vertices=lm)
     base = reg(wneg, S[lm])
     g = torch.Generator().manual_seed(3)
     for _ in range(5):

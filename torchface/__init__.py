@@ -32,6 +32,7 @@ _EXPORTS = {
     "sweep_gamma": "torchface.optimize",
     "SweepResult": "torchface.optimize",
     "DEFAULT_LAMBDA": "torchface.optimize",
+    "default_lambda": "torchface.optimize",
     # Laplacian (eq 11-15) and Algorithm 1
     "laplacian_matrix": "torchface.laplacian",
     "LaplacianDeformer": "torchface.laplacian",

@@ -9,6 +9,7 @@ simplified mesh is :func:`torchface.algorithm.optimize_expression`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -19,12 +20,35 @@ from torchface.regression import ExpressionRegression, rms_error, select_sketch,
 from torchface.rig import BlendshapeRig
 from torchface.solvers import solve_box_qp
 
-__all__ = ["DEFAULT_LAMBDA", "fit_weights", "sweep_gamma", "SweepResult"]
+__all__ = ["DEFAULT_LAMBDA", "default_lambda", "fit_weights", "sweep_gamma", "SweepResult"]
 
-#: Default ``lambda`` of eq (9), chosen with ``benchmarks/known_au.py`` (see the README):
-#: the paper's Algorithm 1 starts at 0.01, and on the ICT rig that value keeps F1 >= 0.95 on the
-#: full mesh while giving the best support recovery on the 68 landmarks.
-DEFAULT_LAMBDA = 0.01
+#: ``lam=None`` (the default everywhere) means :func:`default_lambda` of the vertex count.
+DEFAULT_LAMBDA = None
+
+#: ``lambda`` that recovers the active shapes best on 68 landmarks (``benchmarks/known_au.py``)
+LAMBDA_AT_68 = 0.02
+
+
+def default_lambda(num_vertices: int) -> float:
+    """The default ``lambda`` of eq (9) for a fit on ``num_vertices`` vertices.
+
+    ``0.02 * sqrt(68 / n)``: 0.02 on the 68 iBUG landmarks, about 0.0017 on the 9,409-vertex ICT
+    face. The known-AU benchmark (``benchmarks/known_au.py``) shows why one constant cannot
+    serve both: on the full mesh the best support F1 comes at lambda ~ 1e-3 (0.99, falling to
+    0.93 at 0.02), on 68 landmarks at ~0.02 (0.81, falling to 0.44 at 1e-3). The data term of
+    eq (9) is a mean over ``n`` vertices, so the noise it carries falls like ``1/sqrt(n)``, and
+    so does the penalty needed to keep noise out of the support.
+    """
+    if num_vertices <= 0:
+        raise ValueError("num_vertices must be positive")
+    return LAMBDA_AT_68 * math.sqrt(68.0 / num_vertices)
+
+
+def _resolve_lambda(lam, rig, vertices) -> float:
+    if lam is not None:
+        return float(lam)
+    n = rig.num_vertices if vertices is None else torch.as_tensor(vertices).numel()
+    return default_lambda(n)
 
 
 def _check_bounds(lower, upper):
@@ -61,7 +85,7 @@ def fit_weights(
     rig: BlendshapeRig,
     sketch: Tensor,
     *,
-    lam: float = DEFAULT_LAMBDA,
+    lam: float | None = DEFAULT_LAMBDA,
     gamma: float = 0.0,
     lower: float | None = 0.0,
     upper: float | None = 1.0,
@@ -79,8 +103,8 @@ def fit_weights(
         sketch: the sketched mesh ``(..., V, 3)``, or with ``vertices`` given the positions of
             those vertices ``(..., K, 3)`` (a full ``(..., V, 3)`` sketch is accepted too).
             Rig units. Any leading batch shape (frames).
-        lam: ``lambda`` (default :data:`DEFAULT_LAMBDA`); ``lam=0, lower=None, upper=None`` is
-            the plain least squares of eq (5).
+        lam: ``lambda``; ``None`` (default): :func:`default_lambda` of the number of vertices
+            fitted. ``lam=0, lower=None, upper=None`` is the plain least squares of eq (5).
         gamma: ``gamma`` of eq (8), a float.
         lower, upper: the box (``None`` for no bound). Default ``[0, 1]``: no cancelling
             negative combinations, nothing past the AU peak.
@@ -105,6 +129,7 @@ def fit_weights(
         >>> w = fit_weights(rig, sketch)                  # (V, 3) -> (53,)      # doctest: +SKIP
     """
     _check_bounds(lower, upper)
+    lam = _resolve_lambda(lam, rig, vertices)
     if lam < 0 or gamma < 0:
         raise ValueError(f"lam and gamma must be >= 0, got lam={lam}, gamma={gamma}")
     sk = select_sketch(rig, sketch, vertices)
@@ -234,7 +259,7 @@ class SweepResult:
             rig units.
         best_index: ``(...)`` index of the least e_rms; ``best_gamma``: its gamma;
             ``best_weights``: ``(..., N)`` its weights.
-        lam: the ``lambda`` used; names: the rig's shape names.
+        lam: the ``lambda`` used (resolved from ``None``); names: the rig's shape names.
     """
 
     gammas: Tensor
@@ -252,7 +277,7 @@ def sweep_gamma(
     sketch: Tensor,
     gammas: Iterable[float] | Tensor = range(0, 101),
     *,
-    lam: float = DEFAULT_LAMBDA,
+    lam: float | None = DEFAULT_LAMBDA,
     vertices=None,
     lower: float | None = 0.0,
     upper: float | None = 1.0,
@@ -278,6 +303,7 @@ def sweep_gamma(
         :class:`SweepResult`.
     """
     _check_bounds(lower, upper)
+    lam = _resolve_lambda(lam, rig, vertices)
     sk = select_sketch(rig, sketch, vertices)
     dtype = torch.promote_types(rig.dtype, sk.dtype)
     sk = sk.to(dtype)
