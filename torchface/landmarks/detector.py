@@ -1,0 +1,449 @@
+"""MediaPipe's face detector and face mesh, run by OpenCV's DNN module alone.
+
+Two TFLite models (see :mod:`torchface.landmarks.models`), read with
+``cv2.dnn.readNetFromTFLite`` (OpenCV 4.8+ and 5.x):
+
+* **BlazeFace short range** (:class:`BlazeFace`): a 128 x 128 RGB image in ``[-1, 1]``
+  (letterboxed), 896 SSD anchors (stride 8: a 16 x 16 grid with 2 anchors a cell; stride 16:
+  8 x 8 with 6 a cell), per anchor a box and 6 key points (right eye, left eye, nose tip, mouth,
+  right ear, left ear) relative to the anchor, and a score logit; weighted non-maximum
+  suppression merges the overlapping boxes.
+* **Face mesh** (:class:`FaceMeshModel`): a 192 x 192 RGB crop in ``[0, 1]`` -> 468 x
+  ``(x, y, z)`` in crop pixels and a face-presence logit.
+
+:class:`FaceTracker` chains them the way MediaPipe's face-mesh graph does: detect, crop a square
+1.5 x the face box, rotated so the eye line is level; on the next frame crop around the previous
+landmarks (eye corners 33 and 263 give the rotation) and run the detector again only when the
+face score drops below ``min_tracking_score``. Blobs go in as NCHW; outputs are picked by size,
+because their order differs between OpenCV versions.
+
+Landmarks are returned in image pixels: ``x`` right, ``y`` down, ``z`` the model's relative depth
+(smaller is nearer the camera) scaled by the same factor as ``x`` and ``y`` -- MediaPipe's
+normalised ``z`` times the image width.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from torchface.landmarks.models import model_path
+
+__all__ = [
+    "BlazeFace",
+    "FaceDetection",
+    "FaceMesh",
+    "FaceMeshModel",
+    "FaceTracker",
+    "Roi",
+    "ssd_anchors",
+    "weighted_nms",
+]
+
+#: landmarks of the two outer eye corners in the 468 scheme (subject's right, subject's left)
+EYE_CORNERS = (33, 263)
+
+
+def _check_image(image: np.ndarray) -> np.ndarray:
+    if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3:
+        shape = getattr(image, "shape", type(image).__name__)
+        raise ValueError(f"image must be a (H, W, 3) BGR uint8 array, got {shape}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"image must be uint8 (BGR, as cv2 reads it), got {image.dtype}")
+    return image
+
+
+def _load_net(path) -> cv2.dnn.Net:
+    net = cv2.dnn.readNetFromTFLite(str(path))
+    return net
+
+
+def _forward_by_size(net: cv2.dnn.Net, blob: np.ndarray, sizes: tuple) -> list:
+    """Run ``net`` and return its outputs flattened, ordered as the element counts ``sizes``."""
+    net.setInput(blob)
+    outs = [np.asarray(o).reshape(-1) for o in net.forward(net.getUnconnectedOutLayersNames())]
+    picked = []
+    for n in sizes:
+        match = [o for o in outs if o.size == n]
+        if not match:
+            raise RuntimeError(
+                f"model output sizes {[o.size for o in outs]} do not include {n}: "
+                "is this the right model file?"
+            )
+        picked.append(match[0])
+    return picked
+
+
+# ----------------------------------------------------------------------------- detector
+
+
+def ssd_anchors(
+    input_size: int = 128, strides: tuple = (8, 16, 16, 16), offset: float = 0.5
+) -> np.ndarray:
+    """SSD anchor centres of BlazeFace (MediaPipe's ``SsdAnchorsCalculator``, fixed size).
+
+    Consecutive layers with the same stride share one grid; each layer adds two anchors a cell
+    (aspect ratio 1 and the interpolated scale), so strides ``(8, 16, 16, 16)`` give 2 anchors
+    a cell on the 16 x 16 grid and 6 on the 8 x 8 grid: 512 + 384 = 896 anchors.
+
+    Returns:
+        ``(A, 2)`` float32 centres ``(x, y)`` in ``[0, 1]`` of the input image; every anchor
+        has width and height 1.
+    """
+    centres = []
+    i = 0
+    while i < len(strides):
+        stride, per_cell = strides[i], 0
+        while i < len(strides) and strides[i] == stride:
+            per_cell += 2
+            i += 1
+        cells = math.ceil(input_size / stride)
+        ys, xs = np.meshgrid(np.arange(cells), np.arange(cells), indexing="ij")
+        grid = np.stack([(xs + offset) / cells, (ys + offset) / cells], -1).reshape(-1, 1, 2)
+        centres.append(np.repeat(grid, per_cell, axis=1).reshape(-1, 2))
+    return np.concatenate(centres).astype(np.float32)
+
+
+def _iou(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """IoU of one ``(4,)`` box ``(x0, y0, x1, y1)`` with ``(M, 4)`` boxes."""
+    lo = np.maximum(box[:2], boxes[:, :2])
+    hi = np.minimum(box[2:], boxes[:, 2:])
+    inter = np.prod(np.clip(hi - lo, 0, None), axis=1)
+    area = np.prod(box[2:] - box[:2])
+    areas = np.prod(boxes[:, 2:] - boxes[:, :2], axis=1)
+    return inter / np.maximum(area + areas - inter, 1e-12)
+
+
+def weighted_nms(
+    boxes: np.ndarray, keypoints: np.ndarray, scores: np.ndarray, iou_threshold: float = 0.3
+) -> list:
+    """MediaPipe's weighted non-maximum suppression.
+
+    The best-scoring box absorbs every box overlapping it by more than ``iou_threshold``
+    (IoU); the merged box and key points are the score-weighted mean of the group, the score
+    is the best one's.
+
+    Args:
+        boxes: ``(M, 4)`` ``(x0, y0, x1, y1)``.
+        keypoints: ``(M, P, 2)``.
+        scores: ``(M,)``.
+
+    Returns:
+        list of ``(box (4,), keypoints (P, 2), score)``, best first.
+    """
+    order = np.argsort(-scores)
+    boxes, keypoints, scores = boxes[order], keypoints[order], scores[order]
+    out = []
+    remaining = np.arange(len(scores))
+    while remaining.size:
+        first = remaining[0]
+        group = remaining[_iou(boxes[first], boxes[remaining]) > iou_threshold]
+        group = group if group.size else remaining[:1]
+        w = scores[group][:, None]
+        box = (boxes[group] * w).sum(0) / w.sum()
+        kps = (keypoints[group] * w[:, :, None]).sum(0) / w.sum()
+        out.append((box, kps, float(scores[first])))
+        # still sorted by score: the arrays were sorted and setdiff1d returns sorted indices
+        remaining = np.setdiff1d(remaining, group, assume_unique=True)
+    return out
+
+
+@dataclass
+class FaceDetection:
+    """One BlazeFace detection, in image pixels.
+
+    Attributes:
+        box: ``(4,)`` ``(x0, y0, x1, y1)``.
+        keypoints: ``(6, 2)`` right eye, left eye, nose tip, mouth centre, right ear, left ear
+            (the subject's right and left).
+        score: detection confidence in ``[0, 1]``.
+    """
+
+    box: np.ndarray
+    keypoints: np.ndarray
+    score: float
+
+
+class BlazeFace:
+    """MediaPipe's short-range face detector (faces within about 2 m of the camera).
+
+    Args:
+        models_dir: model cache folder (default: see :func:`~torchface.landmarks.model_path`).
+        min_score: detections below this confidence are dropped (MediaPipe: 0.5).
+        iou_threshold: IoU above which weighted NMS merges boxes (MediaPipe: 0.3).
+
+    Raises:
+        ModelNotInstalledError: the model is not installed (run ``torchface models install``).
+    """
+
+    input_size = 128
+
+    def __init__(self, models_dir=None, *, min_score: float = 0.5, iou_threshold: float = 0.3):
+        self.net = _load_net(model_path("detector", models_dir))
+        self.anchors = ssd_anchors(self.input_size)
+        self.min_score = float(min_score)
+        self.iou_threshold = float(iou_threshold)
+
+    def detect(self, image: np.ndarray) -> list:
+        """Faces in a BGR image.
+
+        Args:
+            image: ``(H, W, 3)`` uint8 BGR.
+
+        Returns:
+            list of :class:`FaceDetection`, best score first (empty when no face).
+        """
+        image = _check_image(image)
+        h, w = image.shape[:2]
+        n = self.input_size
+        # letterbox: keep the aspect ratio, pad with black (as MediaPipe's ImageToTensor)
+        scale = n / max(w, h)
+        pad_x, pad_y = (n - w * scale) / 2, (n - h * scale) / 2
+        m = np.array([[scale, 0, pad_x], [0, scale, pad_y]], np.float64)
+        inp = cv2.warpAffine(image, m, (n, n), flags=cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+        blob = cv2.dnn.blobFromImage(inp, 1 / 127.5, (n, n), (127.5, 127.5, 127.5), swapRB=True)
+        a = len(self.anchors)
+        raw, logits = _forward_by_size(self.net, blob, (a * 16, a))
+        raw = raw.reshape(a, 16)
+        scores = 1 / (1 + np.exp(-np.clip(logits.astype(np.float64), -100, 100)))
+        keep = scores >= self.min_score
+        if not keep.any():
+            return []
+        raw, scores, anchors = raw[keep], scores[keep], self.anchors[keep]
+        centre = anchors + raw[:, 0:2] / n
+        half = raw[:, 2:4] / n / 2
+        boxes = np.concatenate([centre - half, centre + half], 1)
+        kps = anchors[:, None, :] + raw[:, 4:16].reshape(-1, 6, 2) / n
+        out = []
+        for box, kp, score in weighted_nms(boxes, kps, scores, self.iou_threshold):
+            # undo the letterbox: input-normalised -> image pixels
+            box = (box.reshape(2, 2) * n - (pad_x, pad_y)) / scale
+            kp = (kp * n - (pad_x, pad_y)) / scale
+            out.append(FaceDetection(box.reshape(4).astype(np.float32),
+                                     kp.astype(np.float32), score))
+        return out
+
+    __call__ = detect
+
+
+# ----------------------------------------------------------------------------- face mesh
+
+
+@dataclass
+class Roi:
+    """A square, rotated region of the image that the face mesh looks at.
+
+    Attributes:
+        center: ``(cx, cy)`` in pixels.
+        size: side length in pixels.
+        angle: rotation in radians (image coordinates, y down: positive turns x towards y).
+    """
+
+    center: tuple
+    size: float
+    angle: float
+
+    def crop_to_image(self, crop_size: int) -> np.ndarray:
+        """``(2, 3)`` affine map from crop pixels to image pixels."""
+        c, s = math.cos(self.angle), math.sin(self.angle)
+        k = self.size / crop_size
+        rot = np.array([[c, -s], [s, c]]) * k
+        t = np.asarray(self.center, np.float64) - rot @ np.array([crop_size / 2, crop_size / 2])
+        return np.concatenate([rot, t[:, None]], 1)
+
+    @staticmethod
+    def from_points(
+        points: np.ndarray, start: np.ndarray, end: np.ndarray, scale: float = 1.5
+    ) -> Roi:
+        """The ROI MediaPipe derives from a box or landmarks: the axis-aligned bounding box of
+        ``points`` ``(P, 2)``, rotated so that ``start -> end`` is level, its long side times
+        ``scale``, squared."""
+        lo, hi = points.min(0), points.max(0)
+        d = np.asarray(end, np.float64) - np.asarray(start, np.float64)
+        angle = math.atan2(d[1], d[0])
+        size = float(max(hi - lo)) * scale
+        return Roi(center=tuple(((lo + hi) / 2).tolist()), size=size, angle=angle)
+
+
+class FaceMeshModel:
+    """MediaPipe's face-mesh model: 468 landmarks and a face score from a face crop.
+
+    Args:
+        models_dir: model cache folder.
+
+    Raises:
+        ModelNotInstalledError: the model is not installed (run ``torchface models install``).
+    """
+
+    input_size = 192
+    num_landmarks = 468
+
+    def __init__(self, models_dir=None):
+        self.net = _load_net(model_path("mesh", models_dir))
+
+    def crop(self, image: np.ndarray, roi: Roi) -> np.ndarray:
+        """The ``(192, 192, 3)`` BGR crop of ``roi`` (border pixels replicated)."""
+        n = self.input_size
+        m = roi.crop_to_image(n)
+        return cv2.warpAffine(image, m, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_REPLICATE)
+
+    def run(self, image: np.ndarray, roi: Roi) -> tuple:
+        """Landmarks of the face in ``roi``.
+
+        Args:
+            image: ``(H, W, 3)`` uint8 BGR.
+            roi: the region to look at (see :meth:`Roi.from_points`).
+
+        Returns:
+            ``(landmarks (468, 3) float32 image pixels, score float in [0, 1])``; ``z`` is
+            scaled like ``x`` and ``y`` (MediaPipe's normalised z times the image width).
+        """
+        n = self.input_size
+        crop = self.crop(_check_image(image), roi)
+        blob = cv2.dnn.blobFromImage(crop, 1 / 255.0, (n, n), (0, 0, 0), swapRB=True)
+        raw, logit = _forward_by_size(self.net, blob, (self.num_landmarks * 3, 1))
+        pts = raw.reshape(self.num_landmarks, 3).astype(np.float64)
+        m = roi.crop_to_image(n)
+        xy = pts[:, :2] @ m[:, :2].T + m[:, 2]
+        z = pts[:, 2] * (roi.size / n)
+        score = float(1 / (1 + math.exp(-float(np.clip(logit[0], -100, 100)))))
+        return np.concatenate([xy, z[:, None]], 1).astype(np.float32), score
+
+    __call__ = run
+
+
+# ----------------------------------------------------------------------------- tracker
+
+
+@dataclass
+class FaceMesh:
+    """The face found in one frame.
+
+    Attributes:
+        landmarks: ``(468, 3)`` float32, image pixels (``z`` relative depth, same scale).
+        score: face-mesh confidence in ``[0, 1]``.
+        roi: the crop the landmarks came from.
+        detected: ``True`` when the detector ran on this frame (``False``: tracked).
+        box: ``(4,)`` ``(x0, y0, x1, y1)`` detector box when ``detected``, else ``None``.
+    """
+
+    landmarks: np.ndarray
+    score: float
+    roi: Roi
+    detected: bool = False
+    box: np.ndarray | None = field(default=None, repr=False)
+
+
+class FaceTracker:
+    """468 face-mesh landmarks frame after frame, as MediaPipe's face-mesh graph does it.
+
+    The detector runs on the first frame and whenever the face is lost; otherwise the crop
+    follows the previous frame's landmarks (rotated by the eye-corner line 33 -> 263), which is
+    both faster and steadier than detecting every frame.
+
+    Args:
+        models_dir: model cache folder (default ``$TORCHFACE_HOME/models``, ...).
+        min_detection_score: BlazeFace confidence to accept a face (MediaPipe: 0.5).
+        min_tracking_score: face-mesh score below which the face counts as lost and the
+            detector runs again (MediaPipe: 0.5).
+        static: treat every call as a new image (always detect; for unrelated photos).
+        haar_fallback: when BlazeFace finds nothing, try OpenCV's Haar cascade boxes as crops
+            (faces too small or too large for the short-range detector); a face counts only if
+            the face mesh scores it above ``min_tracking_score``.
+        num_threads: OpenCV threads (default: leave OpenCV's setting).
+
+    Raises:
+        ModelNotInstalledError: the models are not installed (run ``torchface models install``).
+
+    Example:
+        >>> tracker = FaceTracker()                     # doctest: +SKIP
+        >>> face = tracker(frame_bgr)                   # doctest: +SKIP
+        >>> face.landmarks.shape if face else None      # doctest: +SKIP
+        (468, 3)
+    """
+
+    def __init__(
+        self,
+        models_dir=None,
+        *,
+        min_detection_score: float = 0.5,
+        min_tracking_score: float = 0.5,
+        static: bool = False,
+        haar_fallback: bool = False,
+        num_threads: int | None = None,
+    ):
+        if num_threads is not None:
+            cv2.setNumThreads(int(num_threads))
+        self.detector = BlazeFace(models_dir, min_score=min_detection_score)
+        self.mesh = FaceMeshModel(models_dir)
+        self.min_tracking_score = float(min_tracking_score)
+        self.static = bool(static)
+        self._haar = None
+        if haar_fallback:
+            from torchface.landmarks.haar import HaarFaceDetector
+
+            self._haar = HaarFaceDetector()
+        self._previous: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """Forget the tracked face (the next frame runs the detector)."""
+        self._previous = None
+
+    def _from_roi(self, image, roi, detected, box=None) -> FaceMesh | None:
+        landmarks, score = self.mesh.run(image, roi)
+        if score < self.min_tracking_score:
+            return None
+        return FaceMesh(landmarks, score, roi, detected, box)
+
+    def _detect(self, image) -> FaceMesh | None:
+        for det in self.detector.detect(image)[:1]:
+            kp = det.keypoints
+            roi = Roi.from_points(det.box.reshape(2, 2), kp[0], kp[1])
+            face = self._from_roi(image, roi, True, det.box)
+            if face is not None:
+                return face
+        if self._haar is not None:
+            for x, y, w, h in self._haar.detect(image)[:3]:
+                box = np.array([[x, y], [x + w, y + h]], np.float32)
+                # Haar boxes are tighter than BlazeFace's and give no rotation
+                roi = Roi.from_points(box, (0.0, 0.0), (1.0, 0.0), scale=1.3)
+                face = self._from_roi(image, roi, True, box.reshape(4))
+                if face is not None:
+                    # one more pass from the mesh's own points gives the usual rotated crop
+                    lm = face.landmarks
+                    roi = Roi.from_points(lm[:, :2], lm[EYE_CORNERS[0], :2],
+                                          lm[EYE_CORNERS[1], :2])
+                    return self._from_roi(image, roi, True, box.reshape(4)) or face
+        return None
+
+    def process(self, image: np.ndarray) -> FaceMesh | None:
+        """The face in one frame.
+
+        Args:
+            image: ``(H, W, 3)`` uint8 BGR frame.
+
+        Returns:
+            :class:`FaceMesh` (landmarks ``(468, 3)`` float32 pixels, score), or ``None`` when
+            no face is found.
+
+        Raises:
+            ValueError: ``image`` is not an ``(H, W, 3)`` uint8 array.
+        """
+        image = _check_image(image)
+        face = None
+        if self._previous is not None and not self.static:
+            lm = self._previous
+            roi = Roi.from_points(lm[:, :2], lm[EYE_CORNERS[0], :2], lm[EYE_CORNERS[1], :2])
+            face = self._from_roi(image, roi, False)
+        if face is None:
+            face = self._detect(image)
+        self._previous = None if face is None else face.landmarks
+        return face
+
+    __call__ = process
+

@@ -1,0 +1,351 @@
+"""Landmark schemes and their correspondence to rig vertices.
+
+Two schemes:
+
+* ``"ibug68"``: the 68 iBUG / Multi-PIE points (dlib, OpenFace, FAN); 0-16 jaw line, 17-26
+  brows, 27-35 nose, 36-47 eyes, 48-67 lips. A rig maps them through
+  ``rig.landmarks["ibug68"]``.
+* ``"mediapipe468"``: MediaPipe's face mesh. :data:`MEDIAPIPE_TO_IBUG68` names the mesh point
+  that stands for each iBUG point (:func:`mediapipe_to_ibug68`).
+
+:func:`scheme_vertices` answers, for a rig and a scheme, which points of the scheme are used and
+which rig vertex each one moves. For ``mediapipe468`` the answer is (first that applies):
+
+1. the rig's own ``rig.landmarks["mediapipe468"]`` (468 vertex ids), if it has them;
+2. ``method="render"``: the face-mesh model itself places its points on the rig. The rig's
+   neutral is rendered frontally (pinhole camera, Phong shading, :mod:`torchface.render`), the
+   model runs on the render (crop refined from its own output, as when tracking), and every
+   point takes the nearest vertex that is visible in the render (z-buffer test) within 3 % of
+   the face height; points with no vertex that near (e.g. off the mesh) are left out. The
+   result is computed once per rig and cached, in memory and on disk
+   (``$TORCHFACE_HOME/cache`` or ``~/.cache/torchface/cache``, keyed by a hash of the rig's
+   neutral, triangles and the model file).
+3. ``method="ibug68"``: only the 68 points of :data:`MEDIAPIPE_TO_IBUG68`, each on the rig's
+   ``ibug68`` vertex.
+
+``method="auto"`` (default) picks 2 when the rig has triangles and the models are installed,
+else 3 (with a warning).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = [
+    "IBUG68_GROUPS",
+    "MEDIAPIPE_TO_IBUG68",
+    "SCHEMES",
+    "default_cache_dir",
+    "mediapipe_correspondence",
+    "mediapipe_to_ibug68",
+    "scheme_vertices",
+]
+
+#: number of points of each landmark scheme
+SCHEMES = {"ibug68": 68, "mediapipe468": 468}
+
+#: for iBUG point i, the MediaPipe face-mesh point that stands for it. Eye corners (36/39,
+#: 42/45), mouth corners (48/54), lip middles (51/57/62/66), nose tip (30) and chin (8) are
+#: the same anatomical points; the jaw line (0-16) follows the mesh's fixed face-oval points,
+#: which sit near, not on, the silhouette that 2D detectors trace.
+MEDIAPIPE_TO_IBUG68 = np.array([
+    127, 234, 93, 132, 58, 136, 150, 176, 152, 400, 379, 365, 288, 361, 323, 454, 356,  # jaw
+    70, 63, 105, 66, 107,                       # right brow, outer -> inner
+    336, 296, 334, 293, 300,                    # left brow, inner -> outer
+    168, 197, 5, 4,                             # nose bridge -> tip
+    75, 97, 2, 326, 305,                        # nostrils, right -> left
+    33, 160, 158, 133, 153, 144,                # right eye (outer corner 33)
+    362, 385, 387, 263, 373, 380,               # left eye (outer corner 263)
+    61, 39, 37, 0, 267, 269, 291, 405, 314, 17, 84, 181,  # outer lips
+    78, 82, 13, 312, 308, 317, 14, 87,          # inner lips
+], dtype=np.int64)
+
+#: iBUG 68 index ranges of the facial parts
+IBUG68_GROUPS = {
+    "jaw": range(0, 17), "right_brow": range(17, 22), "left_brow": range(22, 27),
+    "nose": range(27, 36), "right_eye": range(36, 42), "left_eye": range(42, 48),
+    "outer_lips": range(48, 60), "inner_lips": range(60, 68),
+}
+
+
+def mediapipe_to_ibug68(points):
+    """The 68 iBUG points of MediaPipe face-mesh landmarks (see :data:`MEDIAPIPE_TO_IBUG68`).
+
+    Args:
+        points: ``(..., 468, D)`` ndarray or tensor (any ``D``, e.g. 2 or 3).
+
+    Returns:
+        ``(..., 68, D)``, same type, dtype and device.
+
+    Raises:
+        ValueError: the point axis is not 468 long.
+
+    Example:
+        >>> mediapipe_to_ibug68(np.zeros((10, 468, 3))).shape
+        (10, 68, 3)
+    """
+    shape = tuple(points.shape)
+    if len(shape) < 2 or shape[-2] != 468:
+        raise ValueError(f"points must be (..., 468, D) face-mesh landmarks, got {shape}")
+    if isinstance(points, Tensor):
+        return points[..., torch.as_tensor(MEDIAPIPE_TO_IBUG68, device=points.device), :]
+    return np.asarray(points)[..., MEDIAPIPE_TO_IBUG68, :]
+
+
+def default_cache_dir() -> Path:
+    """``$TORCHFACE_HOME/cache``, else ``~/.cache/torchface/cache``."""
+    if os.environ.get("TORCHFACE_HOME"):
+        return Path(os.environ["TORCHFACE_HOME"]).expanduser() / "cache"
+    return Path.home() / ".cache" / "torchface" / "cache"
+
+
+def _rig_ibug68(rig) -> Tensor | None:
+    lms = getattr(rig, "landmarks", None) or {}
+    return lms.get("ibug68")
+
+
+def _full_ibug68(rig) -> Tensor | None:
+    ids = _rig_ibug68(rig)
+    return ids if ids is not None and ids.numel() == 68 else None
+
+
+def _need_ibug68(rig) -> Tensor:
+    ids = _rig_ibug68(rig)
+    if ids is None:
+        have = ", ".join(sorted(getattr(rig, "landmarks", {}) or {})) or "none"
+        raise ValueError(
+            "the rig has no 'ibug68' landmarks (it has: "
+            f"{have}); add them with rig.add_landmarks('ibug68', vertex_ids)"
+        )
+    if ids.numel() != 68:
+        raise ValueError(f"the rig's 'ibug68' landmarks have {ids.numel()} entries, expected 68")
+    return ids
+
+
+_MEMORY_CACHE: dict = {}
+CORRESPONDENCE_VERSION = "render-v1"
+
+
+def _rig_key(rig, model_digest: str) -> str:
+    h = hashlib.sha1(CORRESPONDENCE_VERSION.encode())
+    h.update(rig.neutral.detach().cpu().to(torch.float32).contiguous().numpy().tobytes())
+    h.update(rig.faces.detach().cpu().to(torch.int64).contiguous().numpy().tobytes())
+    ibug = _rig_ibug68(rig)
+    if ibug is not None:
+        h.update(ibug.detach().cpu().to(torch.int64).numpy().tobytes())
+    h.update(model_digest.encode())
+    return h.hexdigest()[:20]
+
+
+def _face_frame(neutral: np.ndarray, ibug: np.ndarray | None):
+    """Rotation (rows: right, up, towards the viewer), centre and face height of a neutral."""
+    if ibug is None:
+        lo, hi = neutral.min(0), neutral.max(0)
+        return np.eye(3), (lo + hi) / 2, float(hi[1] - lo[1]) * 0.8
+    p = neutral[ibug]
+    x = p[45] - p[36]  # the subject's left eye corner minus the right: image right
+    up = p[36:48].mean(0) - p[48:68].mean(0)
+    x /= np.linalg.norm(x)
+    up -= x * (up @ x)
+    up /= np.linalg.norm(up)
+    fwd = np.cross(x, up)
+    if (p[30] - p[[36, 45]].mean(0)) @ fwd < 0:  # mirrored mesh: the nose must point at us
+        fwd = -fwd
+    centre = p.mean(0)
+    height = float(np.ptp((p - centre) @ up))
+    return np.stack([x, up, fwd]), centre, height
+
+
+def render_neutral(rig, *, image_size: int = 512, supersample: int = 2):
+    """A frontal shaded render of the rig's neutral, as the face-mesh model is shown it.
+
+    Returns:
+        ``(image_bgr (S, S, 3) uint8, project (callable (P, 3) rig points -> (P, 3) pixels u, v
+        and camera depth), visible (V,) bool, face_height_px float)``.
+    """
+    from torchface.render import PinholeCamera, project, rasterize, render_mesh
+
+    neutral = rig.neutral.detach().cpu().double().numpy()
+    faces = rig.faces.detach().cpu().long()
+    ibug = _full_ibug68(rig)
+    rot, centre, height = _face_frame(neutral, None if ibug is None else ibug.cpu().numpy())
+    canon = torch.as_tensor((neutral - centre) @ rot.T)
+    big = image_size * supersample
+    dist = 8.0 * height  # a mild perspective, as a phone at arm's length
+    focal = 0.42 * big * dist / height
+    cam = PinholeCamera(focal=focal, translation=(0.0, 0.0, dist))
+    img = render_mesh(canon, faces, image_size=big, camera=cam, color=(0.78, 0.62, 0.52),
+                      background=(0.12, 0.12, 0.12), light_dir=(0.0, 0.25, 1.0),
+                      ambient=0.3, diffuse=0.7, specular=0.05)
+    import cv2
+
+    bgr = cv2.resize(np.ascontiguousarray(img.numpy()[..., ::-1]), (image_size, image_size),
+                     interpolation=cv2.INTER_AREA)
+    screen = project(canon, cam, big)
+    frags = rasterize(screen, faces, big, perspective=True)
+    zbuf = frags.depth[0]
+    uv = screen[:, :2].floor().long()
+    inside = (uv >= 0).all(1) & (uv < big).all(1)
+    zpix = torch.full((len(canon),), float("inf"), dtype=zbuf.dtype)
+    zpix[inside] = zbuf[uv[inside, 1], uv[inside, 0]]
+    # 1 % of the face height: a vertex this close behind the surface still counts as seen
+    visible = inside & (screen[:, 2] <= zpix + 0.01 * height)
+
+    def to_pixels(points):
+        pts = torch.as_tensor((np.asarray(points, np.float64) - centre) @ rot.T)
+        s = project(pts, cam, big).numpy()
+        s[:, :2] /= supersample
+        return s
+
+    return bgr, to_pixels, visible.numpy(), 0.42 * image_size
+
+
+def mediapipe_correspondence(rig, models_dir=None, *, cache: bool = True) -> dict:
+    """Place MediaPipe's 468 face-mesh points on a rig by running the model on its render.
+
+    See the module docstring (``method="render"``) for the procedure.
+
+    Args:
+        rig: a :class:`~torchface.rig.BlendshapeRig` with triangles (``rig.faces``).
+        models_dir: model cache folder.
+        cache: use and fill the memory and disk caches.
+
+    Returns:
+        dict with ``point_ids`` ``(K',)`` and ``vertex_ids`` ``(K',)`` int64 ndarrays,
+        ``distance_px`` ``(K',)`` (point to its vertex in the render), ``score`` (face-mesh
+        confidence on the render), ``landmarks_px`` ``(468, 3)`` (the model's points on the
+        render) and ``key`` (the cache key).
+
+    Raises:
+        ValueError: the rig has no triangles.
+        ModelNotInstalledError: the models are missing.
+        RuntimeError: the model does not see a face in the render.
+    """
+    from torchface.landmarks.detector import EYE_CORNERS, FaceMeshModel, Roi
+    from torchface.landmarks.models import model_sha256
+
+    if rig.faces.numel() == 0:
+        raise ValueError("the rig has no triangles: cannot render it to place the 468 "
+                         "face-mesh points (use method='ibug68')")
+    key = _rig_key(rig, model_sha256("mesh", models_dir))
+    disk = default_cache_dir() / f"mediapipe468_{key}.npz"
+    if cache and key in _MEMORY_CACHE:
+        return _MEMORY_CACHE[key]
+    if cache and disk.is_file():
+        try:
+            with np.load(disk) as z:
+                result = {k: z[k] for k in z.files}
+            result["key"] = key
+            result["score"] = float(result["score"])
+            _MEMORY_CACHE[key] = result
+            return result
+        except Exception:  # noqa: BLE001 - a broken cache file is recomputed
+            pass
+
+    image, to_pixels, visible, face_px = render_neutral(rig)
+    model = FaceMeshModel(models_dir)
+    ibug = _full_ibug68(rig)
+    if ibug is not None:
+        pts = to_pixels(rig.neutral.detach().cpu().double().numpy()[ibug.cpu().numpy()])[:, :2]
+        roi = Roi.from_points(pts, pts[36], pts[45])
+    else:
+        s = image.shape[0]
+        roi = Roi(center=(s / 2, s / 2), size=face_px * 1.6, angle=0.0)
+    for _ in range(3):  # refine the crop from the model's own points, as tracking does
+        landmarks, score = model.run(image, roi)
+        roi = Roi.from_points(landmarks[:, :2], landmarks[EYE_CORNERS[0], :2],
+                              landmarks[EYE_CORNERS[1], :2])
+    if score < 0.5:
+        raise RuntimeError(
+            f"the face-mesh model does not see a face in the render of this rig (score "
+            f"{score:.2f}); give the rig 'mediapipe468' landmarks or use method='ibug68'"
+        )
+    from scipy.spatial import cKDTree
+
+    neutral = rig.neutral.detach().cpu().double().numpy()
+    vis_ids = np.flatnonzero(visible)
+    tree = cKDTree(to_pixels(neutral[vis_ids])[:, :2])
+    dist, nearest = tree.query(landmarks[:, :2].astype(np.float64))
+    keep = dist <= 0.03 * face_px
+    result = {
+        "key": key,
+        "point_ids": np.flatnonzero(keep).astype(np.int64),
+        "vertex_ids": vis_ids[nearest[keep]].astype(np.int64),
+        "distance_px": dist[keep].astype(np.float32),
+        "score": float(score),
+        "landmarks_px": landmarks.astype(np.float32),
+    }
+    if cache:
+        _MEMORY_CACHE[key] = result
+        try:
+            disk.parent.mkdir(parents=True, exist_ok=True)
+            tmp = disk.with_suffix(".tmp.npz")
+            np.savez(tmp, **{k: v for k, v in result.items() if k != "key"})
+            os.replace(tmp, disk)
+        except OSError:  # a read-only home: the memory cache still holds it
+            pass
+    return result
+
+
+def scheme_vertices(rig, scheme: str, *, method: str = "auto", models_dir=None) -> tuple:
+    """Which points of a landmark scheme drive which rig vertices.
+
+    Args:
+        rig: a :class:`~torchface.rig.BlendshapeRig`.
+        scheme: ``"ibug68"`` or ``"mediapipe468"``.
+        method: for ``mediapipe468`` without the rig's own ``mediapipe468`` landmarks:
+            ``"render"`` (run the face mesh on a render of the rig, cached), ``"ibug68"`` (the
+            68 points of :data:`MEDIAPIPE_TO_IBUG68` on the rig's ``ibug68`` vertices) or
+            ``"auto"`` (render when possible, else ibug68); ignored for ``ibug68``.
+        models_dir: model cache folder (for ``render``).
+
+    Returns:
+        ``(point_ids (K',), vertex_ids (K',))`` int64 tensors on the rig's device: landmark
+        ``point_ids[k]`` of the scheme is at rig vertex ``vertex_ids[k]``.
+
+    Raises:
+        ValueError: an unknown scheme or method, or a rig without the landmarks the scheme
+            needs (``ibug68``).
+
+    Example:
+        >>> pts, verts = scheme_vertices(rig, "ibug68")     # doctest: +SKIP
+        >>> sketch_2d = track.landmarks[:, pts]              # doctest: +SKIP
+    """
+    if scheme not in SCHEMES:
+        raise ValueError(f"unknown landmark scheme {scheme!r}; expected one of {sorted(SCHEMES)}")
+    if method not in ("auto", "render", "ibug68"):
+        raise ValueError(f"unknown method {method!r}; expected 'auto', 'render' or 'ibug68'")
+    device = rig.neutral.device
+    if scheme == "ibug68":
+        ids = _need_ibug68(rig).to(device)
+        return torch.arange(68, device=device), ids.long()
+    own = (getattr(rig, "landmarks", None) or {}).get("mediapipe468")
+    if own is not None:
+        if own.numel() != 468:
+            raise ValueError(f"the rig's 'mediapipe468' landmarks have {own.numel()} entries, "
+                             "expected 468")
+        return torch.arange(468, device=device), own.to(device).long()
+    if method == "auto":
+        from torchface.landmarks.models import models_installed
+
+        method = "render" if rig.faces.numel() and models_installed(models_dir) else "ibug68"
+        if method == "ibug68":
+            warnings.warn(
+                "mediapipe468 on this rig uses only the 68 iBUG-equivalent points ("
+                + ("the rig has no triangles" if not rig.faces.numel()
+                   else "models not installed: run `torchface models install`") + ")",
+                stacklevel=2,
+            )
+    if method == "ibug68":
+        ids = _need_ibug68(rig).to(device).long()
+        return torch.as_tensor(MEDIAPIPE_TO_IBUG68, device=device), ids
+    corr = mediapipe_correspondence(rig, models_dir)
+    return (torch.as_tensor(corr["point_ids"], device=device),
+            torch.as_tensor(corr["vertex_ids"], device=device))
