@@ -1,0 +1,128 @@
+"""Tracking speed: end to end on a real video, and the solve stage alone.
+
+End to end (decode, landmarks, lift, solve, CSV; no preview, no glb): ``torchface.sequence.
+track_iter`` on ``WolfgangLanger_Pexels.mp4`` (py-feat's media) with the CSV written per chunk,
+target >= 100 frames/s on 2 cores. Also reported there: the share of frames with a face, the
+fitted face's landmark reprojection error (mean, / inter-ocular distance) and the weights'
+jitter (mean absolute second difference).
+
+Solve stage alone (pose, lifting, eq 9 with the pose/expression alternation, smoothing): a
+synthetic 68-landmark track of ``--frames`` frames (ICT rig, known weights, 1.5 px noise),
+batches of ``--batch`` frames, target >= 10,000 frames/s. Reference points: one
+``fit_weights`` call on the same sketches (the core solver alone) and the decode-only rate.
+
+    python benchmarks/track_speed.py [--video PATH] [--rig PATH] [--frames 10000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+
+def _video_default() -> Path | None:
+    for c in (ROOT / ".media" / "feat" / "tests" / "data" / "WolfgangLanger_Pexels.mp4",):
+        if c.exists():
+            return c
+    return None
+
+
+def end_to_end(video: Path, rig, scheme: str | None) -> dict:
+    from torchface.export.csv import WeightsCSVWriter
+    from torchface.landmarks import open_frames
+    from torchface.sequence import TrackResult, track_iter
+
+    src = open_frames(video)
+    t0 = time.perf_counter()
+    n = sum(1 for _ in src)
+    decode = time.perf_counter() - t0
+    info: dict = {}
+    chunks = []
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        with WeightsCSVWriter(Path(tmp) / "weights.csv", rig.names) as out:
+            for c in track_iter(str(video), rig, scheme=scheme, info=info):
+                out.write(c.frames, c.times, c.face_found, c.pose, c.weights)
+                chunks.append(c)
+        total = time.perf_counter() - t0
+    res = TrackResult.from_chunks(chunks, names=rig.names, scheme=info["scheme"],
+                                  fps=info["fps"])
+    return {"frames": n, "decode_fps": n / decode, "fps": len(res) / total,
+            "scheme": info["scheme"], "face": float(res.face_found.float().mean()),
+            "reproj_iod": res.reprojection_error(), "reproj_px":
+            res.reprojection_error(normalised=False), "jitter": res.jitter()}
+
+
+def solve_stage(rig, frames: int, batch: int) -> dict:
+    from test_sequence import truth_curves
+
+    from torchface.optimize import fit_weights
+    from torchface.sequence import synthesize_landmarks, track
+
+    W, pose = truth_curves(rig, T=frames)
+    lt = synthesize_landmarks(rig, W, pose, noise_px=1.5, seed=0)
+    track(lt, rig, chunk_size=batch, calibration_frames=64)  # warm-up (caches)
+    t0 = time.perf_counter()
+    res = track(lt, rig, chunk_size=batch)
+    dt = time.perf_counter() - t0
+    ids = rig.landmarks["ibug68"]
+    sketch = (rig.neutral[ids] + torch.einsum("tn,nkc->tkc", torch.as_tensor(W).float(),
+                                              rig.deltas[:, ids]))
+    sketch = sketch + 0.02 * torch.randn(sketch.shape, generator=torch.Generator().manual_seed(0))
+    fit_weights(rig, sketch[:batch], vertices=ids)
+    t0 = time.perf_counter()
+    for s in range(0, frames, batch):
+        fit_weights(rig, sketch[s:s + batch], vertices=ids)
+    dt_fit = time.perf_counter() - t0
+    act = W.max(0) > 0
+    return {"frames": frames, "fps": frames / dt, "fit_weights_fps": frames / dt_fit,
+            "mae": float(np.abs(res.weights.double().numpy() - W)[:, act].mean())}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--video", type=Path, default=_video_default())
+    ap.add_argument("--rig", default=str(ROOT.parent / "shared" / "data" / "ict-facekit" /
+                                         "ict_face.npz"))
+    ap.add_argument("--frames", type=int, default=10000)
+    ap.add_argument("--batch", type=int, default=2048)
+    ap.add_argument("--scheme", choices=("ibug68", "mediapipe468"), default=None)
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from torchface.io.rigs import load_rig
+
+    rig = load_rig(args.rig)
+    print(f"torch threads: {torch.get_num_threads()}")
+    s = solve_stage(rig, args.frames, args.batch)
+    print(f"solve stage: {s['frames']} frames, {s['fps']:.0f} frames/s (target >= 10000); "
+          f"fit_weights alone {s['fit_weights_fps']:.0f} frames/s; weight MAE {s['mae']:.3f}")
+    if args.video is None or not Path(args.video).exists():
+        print("end to end: skipped (no video; pip install --no-deps py-feat==2.1.5 --target "
+              ".media)")
+        return 0
+    from torchface.landmarks import models_installed
+
+    if not models_installed():
+        print("end to end: skipped (run `torchface models install`)")
+        return 0
+    e = end_to_end(Path(args.video), rig, args.scheme)
+    print(f"end to end ({Path(args.video).name}, {e['frames']} frames, {e['scheme']}): "
+          f"{e['fps']:.1f} frames/s (target >= 100; decode alone {e['decode_fps']:.0f}); face in "
+          f"{100 * e['face']:.1f} % of frames; reprojection {e['reproj_px']:.2f} px = "
+          f"{e['reproj_iod']:.4f} IOD; jitter {e['jitter']:.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,217 @@
+"""Sequence tracking with known truth: the ICT rig driven by known weights and head motion,
+seen by a pinhole camera (68 iBUG landmarks, 1.5 px noise), with a different identity."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from torchface.sequence import (
+    jitter,
+    smoothing_margin,
+    synthesize_landmarks,
+    track,
+    track_iter,
+    whittaker_smooth,
+)
+
+ACTIVE = ["jawOpen", "mouthSmile_L", "mouthSmile_R", "eyeBlink_L", "eyeBlink_R",
+          "browInnerUp_L", "browInnerUp_R", "mouthPucker"]
+T = 180
+
+
+def truth_curves(rig, T=T, fps=30.0, seed=0):
+    """Smooth weight bumps with rests between them, a neutral start, a moving head."""
+    g = np.random.default_rng(seed)
+    t = np.arange(T) / fps
+    W = np.zeros((T, rig.num_shapes))
+    for j, name in enumerate(ACTIVE):
+        f = 0.25 + (0.1 * j) % 0.4
+        W[:, rig.index(name)] = 0.8 * np.clip(np.sin(2 * np.pi * f * t + g.uniform(0, 6.3)),
+                                              0, None) ** 2
+    W[:20] = 0
+    pose = np.stack([0.15 * np.sin(2 * np.pi * 0.13 * t), 0.3 * np.sin(2 * np.pi * 0.1 * t + 1),
+                     0.08 * np.sin(2 * np.pi * 0.17 * t), 3 * np.sin(2 * np.pi * 0.07 * t),
+                     2 * np.sin(2 * np.pi * 0.09 * t), -60 + 5 * np.sin(2 * np.pi * 0.05 * t)],
+                    1)
+    return W, pose
+
+
+@pytest.fixture(scope="module")
+def person(ict_face_path):
+    """Another identity: the ICT neutral plus its identity modes with N(0, 1) coefficients."""
+    d = np.load(ict_face_path)
+    c = np.random.default_rng(1).standard_normal(d["identity_modes"].shape[0])
+    return d["neutral"] + np.einsum("k,kvc->vc", c, d["identity_modes"])
+
+
+@pytest.fixture(scope="module")
+def synthetic(ict_rig, person, tmp_path_factory):
+    from torchface.landmarks import read_landmarks, write_landmarks
+
+    W, pose = truth_curves(ict_rig)
+    lt = synthesize_landmarks(ict_rig, W, pose, noise_px=1.5, neutral=person, seed=2)
+    path = write_landmarks(tmp_path_factory.mktemp("synthetic") / "track.npz", lt)
+    return W, pose, path, read_landmarks(path)
+
+
+def _xy_error(a, b):
+    """Mean image-plane (x, y) distance of two centred point sets."""
+    a0, b0 = a - a.mean(0), b - b.mean(0)
+    return float(np.linalg.norm((a0 - b0)[:, :2], axis=1).mean())
+
+
+def _mae(rig, result, W):
+    act = [rig.index(n) for n in ACTIVE]
+    return float(np.abs(result.weights.double().numpy() - W)[:, act].mean())
+
+
+def test_known_truth_accuracy_and_smoothing(ict_rig, synthetic):
+    W, pose, path, _ = synthetic
+    raw = track(path, ict_rig, smooth=0)
+    smooth = track(path, ict_rig, smooth=1.0)
+    assert raw.weights.shape == (T, ict_rig.num_shapes) and raw.pose.shape == (T, 6)
+    assert bool(raw.face_found.all())
+    mae_raw, mae_s = _mae(ict_rig, raw, W), _mae(ict_rig, smooth, W)
+    assert mae_s <= 0.1, mae_s
+    assert mae_raw <= 0.1, mae_raw
+    # smoothing at least halves the jitter, and does not lag (accuracy does not drop)
+    assert smooth.jitter() <= 0.5 * raw.jitter(), (smooth.jitter(), raw.jitter())
+    assert mae_s <= mae_raw + 0.01
+    # head pose within a degree on average, the fitted face close to the landmarks
+    assert np.degrees(np.abs(smooth.pose[:, :3].double().numpy() - pose[:, :3]).mean()) < 1.0
+    assert smooth.reprojection_error(normalised=False) < 3.0  # pixels, with 1.5 px noise
+    assert smooth.reprojection_error() < 0.02  # of the inter-ocular distance
+    assert ((smooth.weights >= 0) & (smooth.weights <= 1)).all()
+    assert smooth.names == ict_rig.names and smooth.fps == 30.0
+
+
+def test_neutral_frame_and_person_neutral(ict_rig, synthetic, person):
+    W, _, _, lt = synthetic
+    res = track(lt, ict_rig, neutral_frame=0)
+    assert _mae(ict_rig, res, W) <= 0.1
+    # without the person's own neutral, their identity is read as expression
+    ids = ict_rig.landmarks["ibug68"]
+    auto = track(lt, ict_rig)
+    rigs_own = list(track_iter(lt, ict_rig, neutral=ict_rig.neutral[ids]))
+    w_rig = torch.cat([c.weights for c in rigs_own]).double().numpy()
+    inactive = [i for i, n in enumerate(ict_rig.names) if n not in ACTIVE]
+    false_auto = np.abs(auto.weights.double().numpy()[:, inactive]).mean()
+    false_rig = np.abs(w_rig[:, inactive]).mean()
+    assert _mae(ict_rig, auto, W) < np.abs(w_rig - W)[:, [ict_rig.index(n) for n in ACTIVE]].mean()
+    assert false_auto < 0.7 * false_rig, (false_auto, false_rig)
+    # and the estimate is nearer the person's face than the rig's is (in the image plane:
+    # from 2D landmarks the depth stays the rig's)
+    P = person[ids.numpy()]
+    err_person = _xy_error(auto.neutral.double().numpy(), P)
+    err_rig = _xy_error(ict_rig.neutral[ids].numpy().astype(np.float64), P)
+    assert err_person < 0.8 * err_rig, (err_person, err_rig)
+
+
+def test_gaps_flagged_held_and_interpolated(ict_rig, synthetic):
+    from torchface.landmarks import LandmarkTrack
+
+    W, _, _, lt = synthetic
+    valid = np.ones(T, bool)
+    valid[:5] = False  # no face yet
+    valid[60:70] = False  # a hand over the face
+    lm = lt.landmarks.copy()
+    lm[~valid] = np.nan
+    gappy = LandmarkTrack(lm, "ibug68", lt.fps, lt.image_size, valid)
+    res = track(gappy, ict_rig, smooth=0)
+    np.testing.assert_array_equal(res.face_found.numpy(), valid)
+    w = res.weights.double().numpy()
+    assert np.isfinite(w).all() and np.isfinite(res.pose.numpy()).all()
+    assert (w[:5] == 0).all()  # before the first face: rest, not invented
+    # inside the gap: between the neighbours (linear interpolation with smooth=0)
+    lo, hi = np.minimum(w[59], w[70]), np.maximum(w[59], w[70])
+    assert ((w[60:70] >= lo - 1e-6) & (w[60:70] <= hi + 1e-6)).all()
+    assert np.isnan(res.residual_px[60:70].numpy()).all()
+    assert np.isnan(res.landmarks[60:70].numpy()).all()
+    # a face that leaves for good: held at the last face frame's values
+    valid2 = np.ones(T, bool)
+    valid2[150:] = False
+    lm2 = lt.landmarks.copy()
+    res2 = track(LandmarkTrack(lm2, "ibug68", lt.fps, lt.image_size, valid2), ict_rig,
+                 smooth=1.0)
+    w2 = res2.weights.numpy()
+    assert np.allclose(w2[150:], w2[149])
+
+
+def test_streaming_matches_whole_sequence(ict_rig, synthetic):
+    _, _, _, lt = synthetic
+    whole = track(lt, ict_rig, smooth=1.0)
+    chunks = list(track_iter(lt, ict_rig, smooth=1.0, chunk_size=32))
+    assert all(len(c) <= 32 for c in chunks)
+    frames = torch.cat([c.frames for c in chunks]).numpy()
+    np.testing.assert_array_equal(frames, np.arange(T))
+    w = torch.cat([c.weights for c in chunks])
+    assert (w - whole.weights).abs().max() < 2e-3
+    # starting later (--resume) yields exactly the remaining frames
+    later = list(track_iter(lt, ict_rig, smooth=1.0, chunk_size=32, start=100,
+                            neutral=whole.neutral))
+    f2 = torch.cat([c.frames for c in later]).numpy()
+    np.testing.assert_array_equal(f2, np.arange(100, T))
+    assert (torch.cat([c.weights for c in later]) - whole.weights[100:]).abs().max() < 2e-3
+
+
+def test_lbfgs_solver_option(ict_rig, synthetic):
+    W, _, _, lt = synthetic
+    from torchface.landmarks import LandmarkTrack
+
+    short = LandmarkTrack(lt.landmarks[:40], "ibug68", lt.fps, lt.image_size, lt.valid[:40])
+    a = track(short, ict_rig, solver="exact", neutral_frame=0)
+    b = track(short, ict_rig, solver="lbfgs", neutral_frame=0)
+    assert (a.weights - b.weights).abs().mean() < 0.02
+
+
+def test_bad_inputs(ict_rig, synthetic):
+    from torchface.landmarks import LandmarkTrack
+    from torchface.rig import BlendshapeRig
+
+    _, _, _, lt = synthetic
+    bare = BlendshapeRig(ict_rig.neutral, ict_rig.deltas, ict_rig.faces, ict_rig.names)
+    with pytest.raises(ValueError, match="ibug68"):
+        track(lt, bare)
+    empty = LandmarkTrack(np.zeros((0, 68, 2), np.float32), "ibug68", 30, (640, 480),
+                          np.zeros(0, bool))
+    with pytest.raises(ValueError, match="no frames"):
+        track(empty, ict_rig)
+    with pytest.raises(ValueError, match="smooth"):
+        track(lt, ict_rig, smooth=-1)
+    with pytest.raises(ValueError, match="neutral frame"):
+        valid = lt.valid.copy()
+        valid[3] = False
+        track(LandmarkTrack(lt.landmarks, "ibug68", 30, lt.image_size, valid), ict_rig,
+              neutral_frame=3)
+
+
+def test_no_face_at_all_warns(ict_rig, synthetic):
+    from torchface.landmarks import LandmarkTrack
+
+    _, _, _, lt = synthetic
+    none = LandmarkTrack(lt.landmarks[:20], "ibug68", 30, lt.image_size, np.zeros(20, bool))
+    with pytest.warns(UserWarning, match="no face"):
+        res = track(none, ict_rig)
+    assert not bool(res.face_found.any()) and (res.weights == 0).all()
+
+
+def test_whittaker_zero_lag():
+    t = np.arange(200, dtype=np.float64)
+    ramp = 0.01 * t + 0.2
+    assert np.allclose(whittaker_smooth(ramp, 3.0), ramp, atol=1e-8)  # 2nd differences of a line
+    wave = np.sin(2 * np.pi * t / 50)
+    g = np.random.default_rng(0)
+    sm = whittaker_smooth(wave + 0.2 * g.standard_normal(200), 2.0)
+    lag = np.argmax(np.correlate(sm - sm.mean(), wave, "full")) - (len(t) - 1)
+    assert lag == 0
+    assert jitter(sm[:, None]) < 0.2 * jitter((wave + 0.2 * g.standard_normal(200))[:, None])
+    # gaps are filled smoothly from both sides
+    v = np.ones(200, bool)
+    v[90:110] = False
+    filled = whittaker_smooth(np.where(v, ramp, 0.0), 2.0, v)
+    assert np.allclose(filled, ramp, atol=1e-6)
+    assert smoothing_margin(0) == 8 and smoothing_margin(2.0) > smoothing_margin(1.0)
+    with pytest.raises(ValueError):
+        whittaker_smooth(ramp, -1.0)
