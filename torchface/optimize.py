@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torchface.regression import ExpressionRegression, rms_error, select_sketch, system
+from torchface.regression import ExpressionRegression, select_sketch, system
 from torchface.rig import BlendshapeRig
 from torchface.solvers import solve_box_qp
 
@@ -248,6 +248,22 @@ def _fit_lbfgs(rig, sketch, lam, gamma, lower, upper, vertices, init, max_iter):
     return w
 
 
+def _fit_rms(s, weights: Tensor, sketch: Tensor) -> Tensor:
+    """e_rms (eq 10) of ``S0 + D W`` against ``sketch`` on the system's vertices, without
+    building the meshes: ``||D w - dev||^2 = w'Gw - 2 w'D'dev + dev'dev`` (float64).
+
+    ``weights`` ``(B, G, N)``, ``sketch`` ``(B, n, 3)`` -> ``(B, G)`` in the sketch's dtype.
+    """
+    if s._basis64 is None:
+        s._basis64 = s.basis.double()
+    dev = s.deviation(sketch.double())
+    b = dev @ s._basis64.T
+    c = dev.square().sum(-1)
+    w = weights.double()
+    sq = ((w @ s.gram) * w).sum(-1) - 2.0 * (w * b[:, None]).sum(-1) + c[:, None]
+    return (sq.clamp_min(0.0) / s.num_vertices).sqrt().to(sketch.dtype)
+
+
 @dataclass
 class SweepResult:
     """Algorithm 1's gamma loop on the fitted vertices.
@@ -361,9 +377,7 @@ def sweep_gamma(
         w = torch.stack(cols, 1)
     else:
         raise ValueError(f"solver must be 'exact' or 'lbfgs', got {solver!r}")
-    s = system(r, vertices)
-    fit = (s.neutral.flatten() + w @ s.basis).reshape(B, G, -1, 3)
-    rms = rms_error(fit, flat[:, None])
+    rms = _fit_rms(system(r, vertices), w, flat)
     best = rms.argmin(-1)
     best_w = w[torch.arange(B), best]
     return SweepResult(

@@ -11,9 +11,9 @@ search.
 The Hessian of eq (9) on 68 landmarks has a condition number of about 2.5e5 (DESIGN.md
 section 4): first-order methods crawl there, exact solves on the free set do not care. The
 free sets of sparse expressions are small, so the ``Q_FF`` solves are gathered into padded
-batches per size bucket (4, 8, 16, 32, N) and factored together by a Cholesky loop vectorised
-over the batch: a batch of 10,000 frames costs a few small batched factorisations per
-iteration instead of 10,000 LAPACK calls of size ``N``.
+batches per size bucket (2, 4, 6, 8, 11, 16, 23, 32, N) and factored together by one
+batched ``cholesky_ex``: a batch of 10,000 frames costs a few batched factorisations of
+blocks of 2 to 32 per iteration instead of 10,000 factorisations of size ``N``.
 
 The solve is differentiable by implicit differentiation on the final active set: with ``F`` the
 free variables, ``w_F = -Q_FF^{-1} (q_F + Q_FA w_A)``, so ``dL/dq = -v`` with
@@ -27,7 +27,7 @@ from torch import Tensor
 
 __all__ = ["solve_box_qp", "kkt_residual"]
 
-_BUCKETS = (4, 8, 16, 32)
+_BUCKETS = (2, 4, 6, 8, 11, 16, 23, 32)
 
 
 def _bounds(lower, upper, like: Tensor) -> tuple[Tensor, Tensor]:
@@ -48,36 +48,21 @@ def _matvec(Q: Tensor, w: Tensor, shift: Tensor | None = None) -> Tensor:
     return out if shift is None else out + shift.unsqueeze(-1) * w
 
 
-def _cholesky_solve_small(A: Tensor, b: Tensor) -> Tensor:
-    """Solve ``A x = b`` for a batch of small SPD matrices, ``A`` (B,K,K), ``b`` (B,K).
+def _spd_solve(A: Tensor, b: Tensor) -> Tensor:
+    """Solve ``A x = b`` for a batch of SPD matrices ``A`` (B,K,K), ``b`` (B,K).
 
-    A column loop vectorised over the batch: for the small blocks of a sparse expression
-    (K of 4 to 32) this is several times faster on CPU than ``torch.linalg.cholesky``, which
-    makes one LAPACK call per matrix. A pivot that is not positive (a rank-deficient block,
-    e.g. eq 5 on a rig with two identical shapes) is replaced by a tiny one, which gives a
-    minimum-norm-like answer along that direction instead of NaN.
+    A block that is not numerically positive definite (eq 5 on a rig with two identical
+    shapes, say) is retried with a tiny ridge, which picks a minimum-norm-like answer along the
+    flat direction instead of returning NaN.
     """
-    B, K, _ = A.shape
-    L = torch.zeros_like(A)
-    floor = 1e-13 * torch.diagonal(A, dim1=-2, dim2=-1).abs().amax(-1).clamp_min(1e-300)
-    for j in range(K):
-        col = A[:, j:, j]
-        if j:
-            col = col - (L[:, j:, :j] @ L[:, j, :j].unsqueeze(-1)).squeeze(-1)
-        piv = col[:, 0].clamp_min(floor).sqrt()
-        L[:, j:, j] = col / piv.unsqueeze(-1)
-    y = torch.zeros_like(b)
-    for j in range(K):
-        acc = b[:, j]
-        if j:
-            acc = acc - (L[:, j, :j] * y[:, :j]).sum(-1)
-        y[:, j] = acc / L[:, j, j]
-    x = torch.zeros_like(b)
-    for j in range(K - 1, -1, -1):
-        acc = y[:, j]
-        if j < K - 1:
-            acc = acc - (L[:, j + 1 :, j] * x[:, j + 1 :]).sum(-1)
-        x[:, j] = acc / L[:, j, j]
+    L, info = torch.linalg.cholesky_ex(A)
+    x = torch.cholesky_solve(b.unsqueeze(-1), L).squeeze(-1)
+    bad = info != 0
+    if bad.any():
+        Ab = A[bad]
+        ridge = 1e-12 * torch.diagonal(Ab, dim1=-2, dim2=-1).abs().amax(-1).clamp_min(1e-300)
+        eye = torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
+        x[bad] = torch.linalg.solve(Ab + ridge[:, None, None] * eye, b[bad])
     return x
 
 
@@ -106,14 +91,7 @@ def _free_solve(Q: Tensor, rhs: Tensor, free: Tensor, shift: Tensor | None = Non
             sub = sub + shift[rows, None, None] * eye
         sub = torch.where(pair, sub, eye)
         b = torch.where(valid, rhs[rows[:, None], idx], torch.zeros((), dtype=rhs.dtype))
-        if size <= 32:
-            sol = _cholesky_solve_small(sub, b)
-        else:
-            L, info = torch.linalg.cholesky_ex(sub)
-            sol = torch.cholesky_solve(b.unsqueeze(-1), L).squeeze(-1)
-            bad = info != 0
-            if bad.any():  # singular free block (e.g. eq 5 on a rank-deficient rig)
-                sol[bad] = _cholesky_solve_small(sub[bad], b[bad])
+        sol = _spd_solve(sub, b)
         sol = torch.where(valid, sol, torch.zeros((), dtype=sol.dtype))
         block = torch.zeros(rows.numel(), N, dtype=rhs.dtype, device=rhs.device)
         block.scatter_(1, idx, sol)
@@ -158,15 +136,25 @@ def _admm_start(Q, q, lo, hi, shift, iters):
     z = torch.minimum(torch.maximum(torch.zeros_like(q), lo), hi)
     u = torch.zeros_like(q)
     relax = 1.6
-    for _ in range(iters):
-        x = ((rho * (z - u) - q) @ V * inv) @ V.T
-        xh = relax * x + (1 - relax) * z
-        z = torch.minimum(torch.maximum(xh + u, lo), hi)
-        u = u + xh - z
+    if shift is None:
+        # one shared (Q + rho I)^-1: a single (B, N) @ (N, N) product per step
+        M = (V * inv[:1]) @ V.T
+        qM = q @ M
+        for _ in range(iters):
+            x = (rho * (z - u)) @ M - qM
+            xh = relax * x + (1 - relax) * z
+            z = torch.minimum(torch.maximum(xh + u, lo), hi)
+            u = u + xh - z
+    else:
+        for _ in range(iters):
+            x = ((rho * (z - u) - q) @ V * inv) @ V.T
+            xh = relax * x + (1 - relax) * z
+            z = torch.minimum(torch.maximum(xh + u, lo), hi)
+            u = u + xh - z
     return z.to(out_dtype)
 
 
-def _solve(Q, q, lo, hi, init, max_iter, tol, shift=None, warm_iters=30):
+def _solve(Q, q, lo, hi, init, max_iter, tol, shift=None, warm_iters=20):
     """Block principal pivoting (Kim & Park 2011, after Judice & Pires 1994), box version.
 
     Every variable is free (F), at its lower bound (L) or at its upper bound (U). Given the
@@ -282,7 +270,7 @@ def solve_box_qp(
     init: Tensor | None = None,
     max_iter: int = 200,
     tol: float = 1e-10,
-    warm_iters: int = 30,
+    warm_iters: int = 20,
 ) -> Tensor:
     r"""Solve ``min_w 0.5 w^T (Q + diag(shift)) w + q^T w  s.t.  lower <= w <= upper``, exactly.
 
