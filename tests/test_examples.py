@@ -38,3 +38,30 @@ def test_sketch_to_expression_ict_folder(ict_mini_path, tmp_path, capsys):
                                            "--expressions", "jawOpen", "mouthSmile_L",
                                            "eyeBlink_R", "--out", str(tmp_path / "o.obj")], capsys)
     assert "suggested gamma" in out
+
+
+def test_video_to_avatar_real_video(feat_media, tmp_path, capsys):
+    from torchface.landmarks.models import models_installed
+
+    if not models_installed():
+        pytest.skip("face models not installed: run `torchface models install`")
+    import numpy as np
+    import pygltflib
+
+    from torchface.export.csv import read_weights_csv
+
+    out = _run("video_to_avatar.py", [str(feat_media / "single_face.mp4"), "--rig", "builtin",
+                                      "--out", str(tmp_path), "--max-frames", "24"], capsys)
+    assert "animation.glb" in out and "weights.csv" in out
+    data = read_weights_csv(tmp_path / "weights.csv")
+    assert data["frame"].tolist() == list(range(24)) and data["face_found"].all()
+    assert np.isfinite(data["weights"]).all() and np.isfinite(data["pose"]).all()
+    gltf = pygltflib.GLTF2().load(str(tmp_path / "animation.glb"))
+    prim = gltf.meshes[0].primitives[0]
+    assert len(prim.targets) == len(data["names"]) >= 30
+    assert gltf.meshes[0].extras["targetNames"] == data["names"]
+    assert gltf.accessors[gltf.animations[0].samplers[0].input].count == 24
+    assert (tmp_path / "curves.png").stat().st_size > 0
+    # the person breaks into a broad smile from about frame 15: the lip corner pullers follow
+    w = data["weights"][:, [data["names"].index("AU12L"), data["names"].index("AU12R")]]
+    assert w[-4:].mean() > 0.3 > w[:8].mean()
