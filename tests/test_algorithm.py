@@ -1,0 +1,128 @@
+"""Algorithm 1 end to end on the ICT rig (gamma sweep, full-mesh rebuild, e_rms, best gamma)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchface.algorithm import ExpressionResult, laplacian_deformer, optimize_expression
+from torchface.laplacian import LaplacianDeformer
+from torchface.optimize import default_lambda, fit_weights, sweep_gamma
+from torchface.regression import rms_error
+
+from ._sketches import known_au_sketches
+
+
+@pytest.fixture(scope="module")
+def sketches(ict_rig):
+    """Three sketches made like the known-AU benchmark (tests/_sketches.py): 1-6 random shapes,
+    weights in [0.2, 1], 0.05 cm noise, 5 % of the vertices twisted by 0.3 cm."""
+    W, S = known_au_sketches(ict_rig, 3, seed=0)
+    return [(S[i], W[i]) for i in range(3)]
+
+
+def test_landmarks_both_rebuilds_give_sensible_full_mesh_rms(ict_rig, sketches):
+    lm = ict_rig.landmarks["ibug68"]
+    assert lm.numel() == 68
+    ratios = []
+    for sketch, w_true in sketches:
+        noise = float(rms_error(ict_rig(w_true), sketch))  # what a perfect fit leaves
+        neutral = float(rms_error(ict_rig.neutral, sketch))  # what doing nothing leaves
+        by_rig = optimize_expression(ict_rig, sketch, vertices=lm, rebuild="blendshape")
+        by_lap = optimize_expression(ict_rig, sketch, vertices="ibug68", rebuild="laplacian")
+        for res in (by_rig, by_lap):
+            assert isinstance(res, ExpressionResult)
+            G, N, V = 101, ict_rig.num_shapes, ict_rig.num_vertices
+            assert res.gammas.shape == (G,) and res.weights.shape == (G, N)
+            assert res.rms.shape == (G,) and res.fit_rms.shape == (G,)
+            assert res.meshes.shape == (G, V, 3)
+            assert res.best_index == int(res.rms.argmin())
+            assert res.best_gamma == float(res.gammas[res.best_index])
+            assert torch.equal(res.best_weights, res.weights[res.best_index])
+            assert torch.equal(res.best_mesh, res.meshes[res.best_index])
+            # e_rms is measured on the full sketch, against the mesh that was rebuilt
+            assert torch.allclose(res.rms, rms_error(res.meshes, sketch), atol=1e-6)
+            assert ((res.weights >= 0) & (res.weights <= 1)).all()
+            # on the fitted vertices the error only grows with gamma (DESIGN.md section 4)
+            assert res.fit_rms[0] <= res.fit_rms[-1] + 1e-6
+            assert res.names == ict_rig.names and res.units == "cm"
+        assert by_rig.rebuild == "blendshape" and by_rig.anchor_residual is None
+        assert by_lap.rebuild == "laplacian" and by_lap.anchor_residual.shape == (101,)
+        # 68 landmarks explain the whole face about as well as the truth does ...
+        assert float(by_rig.rms[by_rig.best_index]) < 1.15 * noise
+        # ... while the paper's Laplacian rebuild from those landmarks is rougher, but much
+        # better than the neutral and with anchors met to a fraction of a millimetre
+        lap = float(by_lap.rms[by_lap.best_index])
+        assert noise < lap < neutral
+        assert float(by_lap.anchor_residual[by_lap.best_index]) < 0.05
+        ratios.append(lap / neutral)
+    assert sum(ratios) / len(ratios) < 0.8  # about 0.55-0.65 over seeds 0-3
+
+
+def test_sweep_and_rebuild_are_what_they_say(ict_rig, sketches):
+    sketch, _ = sketches[1]
+    lm = ict_rig.landmarks["ibug68"]
+    gammas = [0.0, 5.0, 30.0]
+    res = optimize_expression(ict_rig, sketch, vertices=lm, rebuild="laplacian", gammas=gammas,
+                              lam=0.02)
+    sweep = sweep_gamma(ict_rig, sketch[lm], gammas, lam=0.02, vertices=lm)
+    assert torch.allclose(res.weights, sweep.weights)
+    assert torch.allclose(res.fit_rms, sweep.rms)
+    w5 = fit_weights(ict_rig, sketch, gamma=5.0, lam=0.02, vertices=lm)
+    assert (res.weights[1] - w5).abs().max() < 1e-4
+    # the Laplacian rebuild: anchors = feature points S0 + D W on the landmarks
+    deformer = LaplacianDeformer(ict_rig.neutral, ict_rig.faces, lm, alpha=0.5)
+    features = ict_rig(res.weights[2])[lm]
+    assert (res.meshes[2] - deformer(features)).abs().max() < 1e-5
+    # one factorisation for the rig + subset, reused by later calls
+    cached = laplacian_deformer(ict_rig, lm)
+    assert laplacian_deformer(ict_rig, lm.clone()) is cached
+    assert laplacian_deformer(ict_rig, lm, alpha=1.0) is not cached
+
+
+def test_full_mesh_path(ict_rig64):
+    rig = ict_rig64
+    w = torch.zeros(rig.num_shapes, dtype=torch.float64)
+    w[rig.index("jawOpen")] = 0.6
+    w[rig.index("mouthSmile_L")] = 0.4
+    w[rig.index("browInnerUp_R")] = 0.3
+    sketch = rig(w)
+    res = optimize_expression(rig, sketch, gammas=range(0, 101, 25), rebuild="laplacian",
+                              lam=1e-3)
+    assert res.vertices is None and res.rebuild == "blendshape"  # nothing to rebuild
+    assert torch.allclose(res.rms, res.fit_rms)
+    assert res.weights.dtype == torch.float64 and res.meshes.dtype == torch.float64
+    assert res.best_gamma == 0.0  # a clean sketch: the least penalty fits best
+    assert (res.best_weights - w).abs().max() < 0.02  # the L1 term shrinks a little
+    dominant = [name for name, _ in res.dominant(3)]
+    assert dominant == ["jawOpen", "mouthSmile_L", "browInnerUp_R"]
+    d = res.to_dict()
+    assert d["best_gamma"] == 0.0 and len(d["weights"]) == rig.num_shapes
+    assert d["gammas"] == [0.0, 25.0, 50.0, 75.0, 100.0] and d["units"] == "cm"
+
+
+def test_vertex_mask_and_cotangent(ict_rig, sketches):
+    sketch, _ = sketches[0]
+    mask = torch.zeros(ict_rig.num_vertices, dtype=torch.bool)
+    mask[ict_rig.landmarks["ibug68"]] = True
+    res = optimize_expression(ict_rig, sketch, vertices=mask, rebuild="laplacian",
+                              gammas=[0, 10], kind="cotangent")
+    assert res.vertices.numel() == 68
+    assert res.lam == pytest.approx(default_lambda(68))  # lam=None: chosen by the vertex count
+    assert res.rms.shape == (2,) and torch.isfinite(res.meshes).all()
+
+
+def test_errors(ict_rig, sketches):
+    sketch, _ = sketches[0]
+    with pytest.raises(ValueError, match="full mesh"):
+        optimize_expression(ict_rig, sketch[:68], vertices="ibug68")
+    with pytest.raises(ValueError, match="rebuild"):
+        optimize_expression(ict_rig, sketch, vertices="ibug68", rebuild="rbf")
+    with pytest.raises(ValueError, match="landmark set"):
+        optimize_expression(ict_rig, sketch, vertices="mediapipe478")
+    with pytest.raises(ValueError, match="outside"):
+        optimize_expression(ict_rig, sketch, vertices=[0, 10**6])
+    bad = sketch.clone()
+    bad[5, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        optimize_expression(ict_rig, bad)

@@ -1,0 +1,316 @@
+"""``torchface fit``: Algorithm 1 on one sketched mesh (weights, best gamma, optimised mesh)."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "fit blendshape weights to a sketched mesh (Algorithm 1: gamma sweep, best e_rms)"
+
+DESCRIPTION = """\
+Explain a sketched expression with the rig's blendshapes (Yu & Liu 2014, Algorithm 1).
+For every gamma, eq (9) is solved on the chosen vertices, the full face is rebuilt (rig(W), or
+Laplacian deformation of the neutral from the fitted feature points), and e_rms against the
+full sketch picks the gamma. Writes DIR/result.json, DIR/optimized.obj, DIR/gamma_curve.png.
+
+The sketch must have the rig's vertices in the rig's order. A sketch of another face (own
+topology) needs --neutral TARGET_NEUTRAL.obj: the intermediate model space (registration).
+
+Index files (--vertices FILE, --landmarks FILE) hold 0-based vertex indices: a text file of
+integers (whitespace or comma separated, '#' starts a comment), a JSON list (or an object with
+a "landmarks", "indices" or "vertices" list), or a .npy integer array.
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--rig", required=True, help="rig: .npz, rig folder, or 'builtin'")
+    parser.add_argument("--sketch", required=True, help="sketched expression mesh (.obj)")
+    parser.add_argument(
+        "--vertices", default="all",
+        help="vertices to fit: 'all' (default), 'landmarks' (the rig's ibug68 set), the name of "
+             "another landmark set of the rig, or an index FILE (a simplified mesh)",
+    )
+    parser.add_argument("--lam", type=float, default=None,
+                        help="lambda of eq (9) (default: chosen by the number of vertices fitted, "
+                             "torchface.optimize.default_lambda)")
+    g = parser.add_mutually_exclusive_group()
+    g.add_argument("--gamma", type=float, default=None, help="fix gamma (no sweep)")
+    g.add_argument("--gammas", default="0:100:1",
+                   help="sweep START:STOP:STEP, STOP included (default 0:100:1, the paper's)")
+    parser.add_argument("--rebuild", choices=["blendshape", "laplacian"], default="blendshape",
+                        help="full-mesh rebuild after fitting a vertex subset (default blendshape)")
+    parser.add_argument("--alpha", type=float, default=0.5,
+                        help="anchor weight of eq (12) for --rebuild laplacian (default 0.5)")
+    parser.add_argument("--laplacian", choices=["uniform", "cotangent"], default="uniform",
+                        help="Laplacian weights for --rebuild laplacian (default uniform)")
+    parser.add_argument("--lower", type=float, default=0.0, help="lower weight bound (default 0)")
+    parser.add_argument("--upper", type=float, default=1.0, help="upper weight bound (default 1)")
+    parser.add_argument("--neutral", default=None,
+                        help="the target's own neutral mesh: fit a sketch of another face through "
+                             "the intermediate model space (registration)")
+    parser.add_argument("--landmarks", default=None,
+                        help="with --neutral: index FILE of the target's landmark vertices")
+    parser.add_argument("--top", type=int, default=8, help="shapes shown in the table (default 8)")
+    parser.add_argument("--out", required=True, help="output folder")
+
+
+def parse_gammas(text: str) -> list[float]:
+    """``"START:STOP:STEP"`` (STOP included when a step lands on it) or ``"a,b,c"`` -> floats."""
+    import numpy as np
+
+    from torchface.cli import CommandError
+
+    text = text.strip()
+    try:
+        if ":" in text:
+            parts = [float(p) for p in text.split(":")]
+            if len(parts) == 2:
+                parts.append(1.0)
+            if len(parts) != 3:
+                raise ValueError
+            start, stop, step = parts
+            if step <= 0 or stop < start:
+                raise CommandError(f"--gammas {text!r}: need STOP >= START and STEP > 0")
+            n = int(np.floor((stop - start) / step + 1e-9)) + 1
+            values = [start + i * step for i in range(n)]
+        else:
+            values = [float(p) for p in text.replace(",", " ").split()]
+    except ValueError:
+        raise CommandError(f"--gammas {text!r}: expected START:STOP:STEP (e.g. 0:100:1)") from None
+    if not values:
+        raise CommandError("--gammas is empty")
+    if min(values) < 0:
+        raise CommandError(f"--gammas {text!r}: gamma must be >= 0")
+    return values
+
+
+def read_index_file(path) -> list[int]:
+    """Vertex indices from a text, JSON or ``.npy`` file (see the command's description)."""
+    import json
+    from pathlib import Path
+
+    import numpy as np
+
+    from torchface.cli import CommandError
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no such index file")
+    try:
+        if p.suffix.lower() == ".npy":
+            arr = np.load(p, allow_pickle=False)
+        elif p.suffix.lower() == ".json":
+            data = json.loads(p.read_text())
+            if isinstance(data, dict):
+                key = next((k for k in ("landmarks", "indices", "vertices") if k in data), None)
+                if key is None:
+                    raise CommandError(
+                        f"{p}: a JSON object needs a 'landmarks', 'indices' or 'vertices' list"
+                    )
+                data = data[key]
+            arr = np.asarray(data)
+        else:
+            lines = [ln.split("#", 1)[0] for ln in p.read_text().splitlines()]
+            tokens = " ".join(lines).replace(",", " ").split()
+            arr = np.asarray([float(t) for t in tokens])
+    except (ValueError, json.JSONDecodeError) as exc:
+        raise CommandError(f"{p}: cannot read vertex indices ({exc})") from None
+    arr = np.asarray(arr).reshape(-1)
+    if arr.size == 0:
+        raise CommandError(f"{p}: no vertex indices")
+    if arr.dtype.kind == "f":
+        if not np.all(np.isfinite(arr)) or not np.all(arr == np.round(arr)):
+            raise CommandError(f"{p}: vertex indices must be integers")
+    elif arr.dtype.kind not in "iu":
+        raise CommandError(f"{p}: vertex indices must be integers, got {arr.dtype}")
+    ids = arr.astype(np.int64)
+    if ids.min() < 0:
+        raise CommandError(f"{p}: vertex indices must be >= 0 (0-based)")
+    return ids.tolist()
+
+
+def _resolve_rig_vertices(rig, spec: str):
+    from pathlib import Path
+
+    from torchface.cli import CommandError
+
+    if spec == "all":
+        return None
+    sets = rig.landmarks
+    if spec == "landmarks":
+        if "ibug68" in sets:
+            return sets["ibug68"]
+        if len(sets) == 1:
+            return next(iter(sets.values()))
+        raise CommandError(
+            f"--vertices landmarks: the rig has no 'ibug68' landmark set (it has "
+            f"{sorted(sets) or 'none'}); name one or give an index file"
+        )
+    if spec in sets:
+        return sets[spec]
+    if Path(spec).exists():
+        ids = read_index_file(spec)
+        if max(ids) >= rig.num_vertices:
+            raise CommandError(
+                f"--vertices {spec}: index {max(ids)} is outside the rig's {rig.num_vertices} "
+                "vertices"
+            )
+        return ids
+    raise CommandError(
+        f"--vertices {spec!r}: not 'all', 'landmarks', a landmark set of the rig "
+        f"({sorted(sets) or 'none'}) or an existing index file"
+    )
+
+
+def _check_topology(rig, verts, faces, path) -> None:
+    """A sketch in another vertex count or order than the rig's is a clear error."""
+    import numpy as np
+
+    from torchface.cli import CommandError
+
+    if verts.shape[0] != rig.num_vertices:
+        raise CommandError(
+            f"{path}: the sketch has {verts.shape[0]} vertices but the rig has "
+            f"{rig.num_vertices}; a sketch must share the rig's topology (for another face, "
+            "give its neutral with --neutral to go through the intermediate model space)"
+        )
+    rf = rig.faces.cpu().numpy()
+    if faces.size == 0 or rf.size == 0:
+        return
+
+    def edges(f):
+        e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+        e.sort(axis=1)
+        return np.unique(e[:, 0] * (rig.num_vertices + 1) + e[:, 1])
+
+    # another triangulation of the same polygons still shares most edges; another vertex
+    # order shares almost none
+    shared = np.isin(edges(rf), edges(faces)).mean()
+    if shared < 0.5:
+        raise CommandError(
+            f"{path}: the sketch's triangles do not match the rig's ({shared:.0%} of the rig's "
+            "edges found): its vertex order differs from the rig's"
+        )
+
+
+def _table(names, weights, top: int) -> str:
+    import numpy as np
+
+    w = np.asarray(weights, dtype=np.float64)
+    order = [i for i in np.argsort(-w, kind="stable") if w[i] > 1e-3][:top]
+    if not order:
+        return "  (all weights are ~0: the sketch is explained by the neutral)"
+    width = max(len(names[i]) for i in order)
+    lines = [f"  {'shape':<{width}}  weight"]
+    for i in order:
+        lines.append(f"  {names[i]:<{width}}  {w[i]:6.3f}  {'#' * int(round(20 * min(w[i], 1)))}")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    import json
+    import sys
+    from pathlib import Path
+
+    import torch
+
+    from torchface.cli import CommandError
+    from torchface.export.gamma_plot import plot_gamma_curve
+    from torchface.io.obj import read_obj, write_obj
+    from torchface.io.rigs import load_rig
+    from torchface.optimize import DEFAULT_LAMBDA
+
+    lam = DEFAULT_LAMBDA if args.lam is None else args.lam
+    if lam is not None and lam < 0:
+        raise CommandError(f"--lam must be >= 0, got {lam}")
+    if args.gamma is not None and args.gamma < 0:
+        raise CommandError(f"--gamma must be >= 0, got {args.gamma}")
+    if args.alpha <= 0:
+        raise CommandError(f"--alpha must be > 0, got {args.alpha}")
+    if args.landmarks is not None and args.neutral is None:
+        raise CommandError("--landmarks needs --neutral (the target face's landmark vertices)")
+    gammas = [args.gamma] if args.gamma is not None else parse_gammas(args.gammas)
+    out = Path(args.out)
+    rig = load_rig(args.rig)
+    sketch_v, sketch_f = read_obj(args.sketch)
+
+    if args.neutral is not None:
+        try:
+            from torchface.intermediate import optimize_sketch
+        except ModuleNotFoundError as exc:
+            if exc.name and exc.name.startswith("torchface"):
+                raise CommandError(
+                    "--neutral needs the intermediate model space (torchface.intermediate), "
+                    "which this installation lacks"
+                ) from None
+            raise
+        import trimesh
+
+        neutral_v, neutral_f = read_obj(args.neutral)
+        if neutral_v.shape[0] != sketch_v.shape[0]:
+            raise CommandError(
+                f"the target neutral ({neutral_v.shape[0]} vertices) and the sketch "
+                f"({sketch_v.shape[0]}) must share one topology"
+            )
+        target_neutral = trimesh.Trimesh(neutral_v, neutral_f, process=False)
+        target_sketch = trimesh.Trimesh(sketch_v, neutral_f if sketch_f.size == 0 else sketch_f,
+                                        process=False)
+        landmarks = None
+        if args.landmarks is not None:
+            landmarks = read_index_file(args.landmarks)
+            if max(landmarks) >= neutral_v.shape[0]:
+                raise CommandError(
+                    f"--landmarks: index {max(landmarks)} is outside the target's "
+                    f"{neutral_v.shape[0]} vertices"
+                )
+        res = optimize_sketch(rig, target_neutral, target_sketch, landmarks=landmarks,
+                              gammas=gammas, lam=lam, gamma=args.gamma)
+        names = list(res.names)
+        weights = [float(x) for x in torch.as_tensor(res.weights).double().flatten()]
+        res_gammas = [float(x) for x in torch.as_tensor(res.gammas).double().flatten()]
+        rms = [float(x) for x in torch.as_tensor(res.rms).double().flatten()]
+        best_gamma = float(res.best_gamma)
+        mesh_v, mesh_f = res.mesh.vertices, res.mesh.faces
+        result = {
+            "names": names, "weights": weights, "best_gamma": best_gamma, "gammas": res_gammas,
+            "rms": rms, "units": "the target mesh's", "lam": None if lam is None else float(lam),
+            "path": "intermediate", "landmarks": None if landmarks is None else len(landmarks),
+        }
+        if getattr(res, "mesh_rms", None) is not None:
+            result["mesh_rms"] = float(res.mesh_rms)
+        fit_rms = None
+    else:
+        _check_topology(rig, sketch_v, sketch_f, args.sketch)
+        from torchface.algorithm import optimize_expression
+
+        vertices = _resolve_rig_vertices(rig, args.vertices)
+        sketch = torch.as_tensor(sketch_v, dtype=rig.dtype)
+        res = optimize_expression(
+            rig, sketch, vertices=vertices, gammas=gammas, lam=lam, alpha=args.alpha,
+            rebuild=args.rebuild, lower=args.lower, upper=args.upper, kind=args.laplacian,
+        )
+        result = res.to_dict()
+        result["path"] = "direct"
+        names, weights = result["names"], result["weights"]
+        res_gammas, rms, best_gamma = result["gammas"], result["rms"], result["best_gamma"]
+        fit_rms = result["fit_rms"] if vertices is not None else None
+        mesh_v, mesh_f = res.best_mesh, rig.faces
+
+    result.update(rig=str(args.rig), sketch=str(args.sketch))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
+    write_obj(out / "optimized.obj", mesh_v, mesh_f)
+    title = f"{Path(args.sketch).name}: e_rms against gamma"
+    units = rig.units if args.neutral is None else ""
+    plot_gamma_curve(res_gammas, rms, out / "gamma_curve.png", best_gamma=best_gamma,
+                     fit_rms=fit_rms, units=units, title=title)
+
+    best_i = min(range(len(res_gammas)), key=lambda i: abs(res_gammas[i] - best_gamma))
+    unit = "" if units in ("", "unknown") else f" {units}"
+    lam_used = result.get("lam")
+    lam_text = "default" if lam_used is None else f"{lam_used:.4g}"
+    print(f"best gamma {best_gamma:g} of {len(res_gammas)}  e_rms {rms[best_i]:.4g}{unit}  "
+          f"(lambda {lam_text})")
+    print(_table(names, weights, args.top))
+    print(f"wrote {out / 'result.json'}, {out / 'optimized.obj'}, {out / 'gamma_curve.png'}",
+          file=sys.stderr)
+    return 0
