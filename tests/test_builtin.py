@@ -88,26 +88,15 @@ def test_lids_close_and_mouth_opens(rig):
 
 
 def test_known_au_recovery_full_mesh(rig):
-    """The core benchmark protocol: 1-6 active shapes, weights in [0.2, 1], noise, twists."""
+    """The core benchmark's protocol (``benchmarks/known_au.py``): 1-6 active shapes, weights
+    in [0.2, 1], 0.05 cm noise on every vertex, 5 % of the vertices twisted by 0.3 cm."""
+    from tests._sketches import known_au_sketches
     from torchface.optimize import fit_weights
 
-    g = torch.Generator().manual_seed(0)
-    n, v = rig.num_shapes, rig.num_vertices
-    trials = 300
-    W = torch.zeros(trials, n, dtype=torch.float64)
-    for t in range(trials):
-        k = int(torch.randint(1, 7, (1,), generator=g))
-        idx = torch.randperm(n, generator=g)[:k]
-        W[t, idx] = 0.2 + 0.8 * torch.rand(k, generator=g, dtype=torch.float64)
-    sk = rig(W) + 0.03 * torch.randn(trials, v, 3, generator=g, dtype=torch.float64)
-    for t in range(trials):
-        for _ in range(3):  # twists: smooth 2.5 mm bumps an artist leaves
-            c = rig.neutral[int(torch.randint(0, v, (1,), generator=g))]
-            d = torch.randn(3, generator=g, dtype=torch.float64)
-            fall = torch.exp(-((rig.neutral - c) ** 2).sum(-1))
-            sk[t] += fall[:, None] * (0.25 * d / d.norm())
+    W, sk = known_au_sketches(rig, 300, seed=0)
     est = fit_weights(rig, sk)
-    pred, true = est > 0.1, W > 0
+    pred, true = est > 0.05, W > 0.05
     tp = (pred & true).sum().item()
-    f1 = 2 * tp / (2 * tp + (pred & ~true).sum().item() + (~pred & true).sum().item())
+    f1 = 2 * tp / (pred.sum().item() + true.sum().item())
     assert f1 >= 0.95, f1
+    assert (est - W).abs().mean() <= 0.03
