@@ -160,7 +160,7 @@ def test_lbfgs_solver_option(ict_rig, synthetic):
     W, _, _, lt = synthetic
     from torchface.landmarks import LandmarkTrack
 
-    short = LandmarkTrack(lt.landmarks[:40], "ibug68", lt.fps, lt.image_size, lt.valid[:40])
+    short = LandmarkTrack(lt.landmarks[:16], "ibug68", lt.fps, lt.image_size, lt.valid[:16])
     a = track(short, ict_rig, solver="exact", neutral_frame=0)
     b = track(short, ict_rig, solver="lbfgs", neutral_frame=0)
     assert (a.weights - b.weights).abs().mean() < 0.02

@@ -38,6 +38,7 @@ _EXPORTS = {
     "LaplacianDeformer": "torchface.laplacian",
     "optimize_expression": "torchface.algorithm",
     "ExpressionResult": "torchface.algorithm",
+    "plot_gamma_curve": "torchface.export.gamma_plot",
     # intermediate model space
     "register": "torchface.registration",
     "barycentric_map": "torchface.registration",
@@ -45,7 +46,19 @@ _EXPORTS = {
     "optimize_sketch": "torchface.intermediate",
     # video
     "track": "torchface.sequence",
+    "track_iter": "torchface.sequence",
     "TrackResult": "torchface.sequence",
+    "synthesize_landmarks": "torchface.sequence",
+    "open_frames": "torchface.landmarks.sources",
+    "FaceTracker": "torchface.landmarks.detector",
+    "detect_landmarks": "torchface.landmarks.track",
+    "LandmarkTrack": "torchface.landmarks.files",
+    "read_landmarks": "torchface.landmarks.files",
+    "write_landmarks": "torchface.landmarks.files",
+    "scheme_vertices": "torchface.landmarks.schemes",
+    # built-in rig and pictures
+    "load_builtin_rig": "torchface.builtin",
+    "render_mesh": "torchface.render",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]
