@@ -44,6 +44,10 @@ _EXPORTS = {
     "barycentric_map": "torchface.registration",
     "transfer_blendshapes": "torchface.transfer",
     "optimize_sketch": "torchface.intermediate",
+    "IntermediateSpace": "torchface.intermediate",
+    "SketchResult": "torchface.intermediate",
+    "RegistrationResult": "torchface.registration",
+    "BarycentricMap": "torchface.registration",
     # video
     "track": "torchface.sequence",
     "track_iter": "torchface.sequence",

@@ -492,10 +492,15 @@ class Lifter:
 
     def pose(self, image_points: Tensor, weights: Tensor | None = None,
              init: Tensor | None = None) -> Tensor:
-        """``(B, K, 2)`` pixels -> ``(B, 6)`` poses of the person's face with ``weights``."""
+        """``(B, K, 2)`` pixels -> ``(B, 6)`` poses of the person's face with ``weights``.
+
+        Started from ``init`` (the pose of the previous alternation) the pose is already
+        close, and a third of the Levenberg-Marquardt iterations suffice.
+        """
         X = self.shape(weights).expand(image_points.shape[0], -1, -1)
+        iters = self.pose_iterations if init is None else max(2, self.pose_iterations // 3)
         return solve_pose(X, image_points, self.camera, weights=self.rigidity, init=init,
-                          iterations=self.pose_iterations)
+                          iterations=iters)
 
     def sketch(self, image_points: Tensor, pose: Tensor, weights: Tensor | None = None,
                z: Tensor | None = None) -> Tensor:

@@ -112,7 +112,7 @@ def kkt_residual(
     return (w - torch.minimum(torch.maximum(w - g, lo), hi)).abs().amax(-1)
 
 
-def _admm_start(Q, q, lo, hi, shift, iters):
+def _admm_start(Q, q, lo, hi, shift, iters, z0=None):
     """A cheap guess of the active set: ``iters`` steps of over-relaxed ADMM.
 
     With ``Q = V diag(e) V^T`` factored once (``N x N``), every step is two ``(B, N) @ (N, N)``
@@ -133,7 +133,8 @@ def _admm_start(Q, q, lo, hi, shift, iters):
         e = e.expand_as(q)
     rho = (e[..., :1].clamp_min(1e-12 * e[..., -1:]) * e[..., -1:]).sqrt()
     inv = 1.0 / (e + rho)
-    z = torch.minimum(torch.maximum(torch.zeros_like(q), lo), hi)
+    z = torch.zeros_like(q) if z0 is None else z0.to(q)
+    z = torch.minimum(torch.maximum(z, lo), hi)
     u = torch.zeros_like(q)
     relax = 1.6
     if shift is None:
@@ -166,8 +167,9 @@ def _solve(Q, q, lo, hi, init, max_iter, tol, shift=None, warm_iters=20):
     """
     B, N = q.shape
     dev = q.device
-    if init is None and Q.ndim == 2 and warm_iters > 0:
-        w = _admm_start(Q, q, lo, hi, shift, warm_iters)
+    if Q.ndim == 2 and warm_iters > 0:
+        # from init (e.g. the previous frame), ADMM refines the guess of the active set
+        w = _admm_start(Q, q, lo, hi, shift, warm_iters, init)
         at_lo = torch.isfinite(lo) & (w <= lo)
         at_hi = torch.isfinite(hi) & (w >= hi) & ~at_lo
     else:
@@ -283,8 +285,9 @@ def solve_box_qp(
             ``(B, N)``.
         shift: optional ``(B,)`` per-row ridge added to ``Q``'s diagonal (the ``2 lam gamma``
             of a gamma sweep: one shared ``Q`` serves every gamma).
-        init: ``(B, N)`` starting point (clipped to the box; e.g. the previous frame). Without
-            one, and with a shared ``Q``, ``warm_iters`` ADMM steps guess the active set.
+        init: ``(B, N)`` starting point (clipped to the box; e.g. the previous frame). With a
+            shared ``Q``, ``warm_iters`` ADMM steps from it (or from zero) guess the active
+            set; with per-row ``Q`` the guess is ``init`` itself.
         max_iter: pivoting iterations (sparse problems take 2-10).
         tol: relative tolerance of the KKT test on the gradient.
 

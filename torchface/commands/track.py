@@ -30,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lam", type=float, default=None, help="lambda of eq (9)")
     parser.add_argument("--gamma", type=float, default=0.0, help="gamma of eq (9) (default 0)")
     parser.add_argument("--solver", choices=("exact", "lbfgs"), default="exact")
+    parser.add_argument("--iterations", type=int, default=3,
+                        help="pose/expression alternations per frame (default 3; 2 is about "
+                             "20%% faster, a little less accurate)")
     parser.add_argument("--focal", type=float, default=None,
                         help="focal length in pixels (default max(W, H))")
     parser.add_argument("--scheme", choices=("ibug68", "mediapipe468"), default=None,
@@ -43,7 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _settings(args) -> dict:
     return {"smooth": float(args.smooth), "lam": -1.0 if args.lam is None else float(args.lam),
             "gamma": float(args.gamma), "solver": args.solver,
-            "focal": -1.0 if args.focal is None else float(args.focal)}
+            "focal": -1.0 if args.focal is None else float(args.focal),
+            "iterations": int(args.iterations)}
 
 
 def run(args) -> int:
@@ -65,6 +69,8 @@ def run(args) -> int:
         raise CommandError(f"--smooth must be >= 0, got {args.smooth}")
     if args.chunk < 1:
         raise CommandError(f"--chunk must be >= 1, got {args.chunk}")
+    if args.iterations < 1:
+        raise CommandError(f"--iterations must be >= 1, got {args.iterations}")
     rig = load_rig(args.rig)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, state_path = out / "weights.csv", out / "track_state.npz"
@@ -77,7 +83,7 @@ def run(args) -> int:
         if state_path.exists():
             st = np.load(state_path, allow_pickle=False)
             old = {k: st[k].item() for k in settings if k in st.files}
-            if old and old != settings:
+            if old and old != {k: settings[k] for k in old}:
                 writer.close()
                 raise CommandError(
                     f"cannot resume {out}: it was tracked with other settings {old}; run "
@@ -96,6 +102,7 @@ def run(args) -> int:
                                 neutral_frame=args.neutral_frame, solver=args.solver,
                                 lam=args.lam, gamma=args.gamma, focal=args.focal,
                                 scheme=args.scheme, chunk_size=args.chunk, start=start,
+                                iterations=args.iterations,
                                 neutral=neutral, progress=None, info=info):
             if n_rows == 0 and not (args.resume and state_path.exists()):
                 sol = info["solver"]
