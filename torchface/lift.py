@@ -29,6 +29,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+from kornia.geometry import conversions as _kc
 from torch import Tensor
 
 __all__ = [
@@ -83,81 +84,28 @@ def camera_matrix(image_size: Sequence[int], focal: float | None = None, *, dtyp
     )
 
 
-def _skew(v: Tensor) -> Tensor:
-    """``(..., 3)`` -> ``(..., 3, 3)`` cross-product matrices ``[v]_x``."""
-    z = torch.zeros_like(v[..., 0])
-    x, y, w = v.unbind(-1)
-    return torch.stack(
-        [torch.stack([z, -w, y], -1), torch.stack([w, z, -x], -1), torch.stack([-y, x, z], -1)],
-        -2,
-    )
-
-
 def axis_angle_to_matrix(r: Tensor) -> Tensor:
     """Rodrigues' formula: ``(..., 3)`` axis-angle (radians) -> ``(..., 3, 3)`` rotations.
 
-    Exact and differentiable at ``r = 0`` (a Taylor expansion below 1e-4 rad).
+    kornia's ``axis_angle_to_rotation_matrix`` (exact and differentiable at ``r = 0``).
     """
-    theta2 = (r * r).sum(-1, keepdim=True)
-    theta = theta2.clamp_min(1e-24).sqrt()
-    small = theta2 < 1e-8
-    # sin(t)/t and (1 - cos t)/t^2 with their series near 0
-    a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
-    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / theta2.clamp_min(1e-24))
-    K = _skew(r)
-    eye = torch.eye(3, dtype=r.dtype, device=r.device).expand(K.shape)
-    return eye + a[..., None] * K + b[..., None] * (K @ K)
+    return _kc.axis_angle_to_rotation_matrix(r)
 
 
 def matrix_to_axis_angle(R: Tensor) -> Tensor:
     """``(..., 3, 3)`` rotations -> ``(..., 3)`` axis-angle with angle in ``[0, pi]``.
 
-    Goes through a unit quaternion (numerically safe at 0 and near pi).
+    kornia's ``rotation_matrix_to_axis_angle`` (through a unit quaternion: safe at 0 and pi).
     """
-    q = _matrix_to_quaternion(R)  # (w, x, y, z), w >= 0
-    v = q[..., 1:]
-    s = v.norm(dim=-1, keepdim=True)
-    angle = 2 * torch.atan2(s, q[..., :1])
-    scale = torch.where(s > 1e-12, angle / s.clamp_min(1e-12), 2.0 / q[..., :1].clamp_min(1e-12))
-    return v * scale
-
-
-def _matrix_to_quaternion(R: Tensor) -> Tensor:
-    """``(..., 3, 3)`` -> ``(..., 4)`` unit quaternions ``(w, x, y, z)`` with ``w >= 0``."""
-    m = R
-    t = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
-    cands = torch.stack(
-        [
-            torch.stack([1 + t, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
-                         m[..., 1, 0] - m[..., 0, 1]], -1),
-            torch.stack([m[..., 2, 1] - m[..., 1, 2],
-                         1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
-                         m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], -1),
-            torch.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0],
-                         1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2],
-                         m[..., 1, 2] + m[..., 2, 1]], -1),
-            torch.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0],
-                         m[..., 1, 2] + m[..., 2, 1],
-                         1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2]], -1),
-        ],
-        -2,
-    )  # (..., 4 candidates, 4)
-    # the candidate with the largest diagonal term is the well-conditioned one
-    diag = torch.stack(
-        [t, m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]], -1
-    )
-    best = diag.argmax(-1, keepdim=True)
-    q = torch.gather(cands, -2, best[..., None].expand(*best.shape, 4)).squeeze(-2)
-    q = q / q.norm(dim=-1, keepdim=True)
-    return torch.where(q[..., :1] < 0, -q, q)
+    return _kc.rotation_matrix_to_axis_angle(R)
 
 
 def quaternion_from_axis_angle(r: Tensor) -> Tensor:
-    """``(..., 3)`` axis-angle -> ``(..., 4)`` unit quaternions ``(x, y, z, w)`` (glTF order)."""
-    theta = r.norm(dim=-1, keepdim=True)
-    half = theta / 2
-    s = torch.where(theta > 1e-12, torch.sin(half) / theta.clamp_min(1e-12), 0.5 - theta**2 / 48)
-    return torch.cat([r * s, torch.cos(half)], -1)
+    """``(..., 3)`` axis-angle -> ``(..., 4)`` unit quaternions ``(x, y, z, w)`` (glTF order).
+
+    kornia's ``axis_angle_to_quaternion`` gives ``(w, x, y, z)``; glTF wants ``w`` last.
+    """
+    return _kc.axis_angle_to_quaternion(r).roll(-1, -1)
 
 
 # --------------------------------------------------------------------------------------------
