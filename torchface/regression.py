@@ -77,10 +77,12 @@ class RegressionSystem:
 
     @property
     def num_vertices(self) -> int:
+        """``n``, the vertices used."""
         return self.neutral.shape[0]
 
     @property
     def num_shapes(self) -> int:
+        """``N``, the blendshapes."""
         return self.basis.shape[0]
 
     def deviation(self, sketch: Tensor) -> Tensor:
@@ -217,6 +219,7 @@ class ExpressionRegression(nn.Module):
         self.vertices = None if vertices is None else torch.as_tensor(vertices).long().flatten()
 
     def system(self) -> RegressionSystem:
+        """The rig on the vertices used, with its cached Gram matrix."""
         return system(self.rig, self.vertices)
 
     def select(self, sketch: Tensor) -> Tensor:
@@ -224,6 +227,7 @@ class ExpressionRegression(nn.Module):
         return select_sketch(self.rig, sketch, self.vertices)
 
     def forward(self, weights: Tensor, sketch: Tensor) -> Tensor:
+        """Eq (9)'s objective: ``weights (B, N)``, ``sketch (B, V|K, 3)`` -> ``(B,)``."""
         s = self.system()
         deltas = s.basis.reshape(s.num_shapes, s.num_vertices, 3)
         return regression_objective(

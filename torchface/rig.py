@@ -164,18 +164,22 @@ class BlendshapeRig(nn.Module):
     # -- sizes -----------------------------------------------------------------------------
     @property
     def num_vertices(self) -> int:
+        """``V``, the number of vertices."""
         return self.neutral.shape[0]
 
     @property
     def num_shapes(self) -> int:
+        """``N``, the number of blendshapes."""
         return self.deltas.shape[0]
 
     @property
     def device(self) -> torch.device:
+        """Device of the buffers."""
         return self.neutral.device
 
     @property
     def dtype(self) -> torch.dtype:
+        """Floating dtype of ``neutral`` and ``deltas``."""
         return self.neutral.dtype
 
     def index(self, name: str) -> int:
