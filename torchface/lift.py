@@ -415,7 +415,7 @@ class Lifter:
         rigidity: ``(K,)`` pose weights (:func:`rigidity_weights`).
     """
 
-    def __init__(self, rig, vertex_ids, camera: Tensor, *, pose_iterations: int = 8) -> None:
+    def __init__(self, rig, vertex_ids, camera: Tensor, *, pose_iterations: int = 4) -> None:
         ids = torch.as_tensor(vertex_ids, dtype=torch.long, device=rig.device)
         self.vertex_ids = ids
         self.rig_neutral = rig.neutral[ids]
@@ -446,7 +446,7 @@ class Lifter:
         close, and a third of the Levenberg-Marquardt iterations suffice.
         """
         X = self.shape(weights).expand(image_points.shape[0], -1, -1)
-        iters = self.pose_iterations if init is None else max(2, self.pose_iterations // 3)
+        iters = self.pose_iterations if init is None else max(2, self.pose_iterations // 2)
         return solve_pose(X, image_points, self.camera, weights=self.rigidity, init=init,
                           iterations=iters)
 
