@@ -52,14 +52,7 @@ def full_rms(rig, weights, sketch):
 
     weights (B, G, N), sketch (B, V, 3) -> (B, G).
     """
-    s = system(rig)
-    G = s.gram
-    dev = s.deviation(sketch.double())  # (B, 3V)
-    b = dev @ s.basis.double().T  # (B, N)
-    c = dev.square().sum(-1)  # (B,)
-    w = weights.double()
-    sq = torch.einsum("bgn,nm,bgm->bg", w, G, w) - 2 * (w * b[:, None]).sum(-1) + c[:, None]
-    return (sq.clamp_min(0) / rig.num_vertices).sqrt()
+    return system(rig).fit_rms(weights, sketch)
 
 
 def main(argv=None):

@@ -248,22 +248,6 @@ def _fit_lbfgs(rig, sketch, lam, gamma, lower, upper, vertices, init, max_iter):
     return w
 
 
-def _fit_rms(s, weights: Tensor, sketch: Tensor) -> Tensor:
-    """e_rms (eq 10) of ``S0 + D W`` against ``sketch`` on the system's vertices, without
-    building the meshes: ``||D w - dev||^2 = w'Gw - 2 w'D'dev + dev'dev`` (float64).
-
-    ``weights`` ``(B, G, N)``, ``sketch`` ``(B, n, 3)`` -> ``(B, G)`` in the sketch's dtype.
-    """
-    if s._basis64 is None:
-        s._basis64 = s.basis.double()
-    dev = s.deviation(sketch.double())
-    b = dev @ s._basis64.T
-    c = dev.square().sum(-1)
-    w = weights.double()
-    sq = ((w @ s.gram) * w).sum(-1) - 2.0 * (w * b[:, None]).sum(-1) + c[:, None]
-    return (sq.clamp_min(0.0) / s.num_vertices).sqrt().to(sketch.dtype)
-
-
 @dataclass
 class SweepResult:
     """Algorithm 1's gamma loop on the fitted vertices.
@@ -335,6 +319,8 @@ def sweep_gamma(
     flat = sk.reshape(-1, *sk.shape[-2:])
     B = flat.shape[0]
     r = rig if dtype == rig.dtype else _rig_as(rig, dtype)
+    s = system(r, vertices)
+    proj = s.projections(flat)  # shared by the QP and the e_rms below
     if solver == "exact":
         split = lam > 0 and (lower is None or float(lower) < 0)
         if split:
@@ -354,8 +340,7 @@ def sweep_gamma(
                 1,
             )
         else:
-            s = system(r, vertices)
-            Q, q = s.quadratic(flat, lam, 0.0)  # the gammas only shift Q's diagonal
+            Q, q = s.quadratic(flat, lam, 0.0, projections=proj)  # gammas shift Q's diagonal
             shift = (2.0 * lam * g.double()).repeat(B)
             qb = q.repeat_interleave(G, 0)
             w = solve_box_qp(Q, qb, lower, upper, shift=shift).reshape(B, G, N).to(dtype)
@@ -377,7 +362,7 @@ def sweep_gamma(
         w = torch.stack(cols, 1)
     else:
         raise ValueError(f"solver must be 'exact' or 'lbfgs', got {solver!r}")
-    rms = _fit_rms(system(r, vertices), w, flat)
+    rms = s.fit_rms(w, flat, projections=proj)
     best = rms.argmin(-1)
     best_w = w[torch.arange(B), best]
     return SweepResult(

@@ -89,18 +89,34 @@ class RegressionSystem:
         """``D~ = S~ - S0`` flattened: ``(..., n, 3)`` -> ``(..., 3n)``."""
         return (sketch - self.neutral.to(sketch.dtype)).flatten(-2)
 
-    def quadratic(self, sketch: Tensor, lam: float, gamma) -> tuple[Tensor, Tensor]:
+    @property
+    def basis64(self) -> Tensor:
+        """``basis`` in float64 (made once, on first use)."""
+        if self._basis64 is None:
+            self._basis64 = self.basis.double()
+        return self._basis64
+
+    def projections(self, sketch: Tensor) -> tuple[Tensor, Tensor]:
+        """``D^T D~`` ``(..., N)`` and ``||D~||^2`` ``(...)`` of a sketch ``(..., n, 3)``, float64.
+
+        The two sketch-dependent pieces of eq (9) in Gram form; differentiable w.r.t. ``sketch``.
+        """
+        dev = self.deviation(sketch.double())
+        return dev @ self.basis64.T, dev.square().sum(-1)
+
+    def quadratic(
+        self, sketch: Tensor, lam: float, gamma, *, projections: tuple | None = None
+    ) -> tuple[Tensor, Tensor]:
         """``Q`` and ``q`` of the QP form of eq (9) for ``W >= 0``, in float64.
 
         ``gamma`` is a float (``Q`` is ``(N, N)``) or a ``(B,)`` tensor (``Q`` is ``(B, N, N)``).
         ``sketch`` ``(..., n, 3)`` -> ``q`` ``(..., N)``. The QP is kept in float64: its Hessian
         on 68 landmarks has a condition number of about 2.5e5, which would leave a float32
         solve with two or three correct digits. ``q`` stays differentiable w.r.t. ``sketch``.
+        ``projections``: :meth:`projections` of ``sketch`` when already computed.
         """
         ns2 = self.num_vertices * self.s2.double()
-        if self._basis64 is None:
-            self._basis64 = self.basis.double()
-        b = self.deviation(sketch.double()) @ self._basis64.T
+        b = (projections or self.projections(sketch))[0]
         q = -2.0 * b / ns2 + lam
         eye = torch.eye(self.num_shapes, dtype=self.gram.dtype, device=self.gram.device)
         if isinstance(gamma, Tensor) and gamma.ndim > 0:
@@ -110,13 +126,26 @@ class RegressionSystem:
             Q = 2.0 * self.gram / ns2 + 2.0 * lam * float(gamma) * eye
         return Q, q
 
+    def fit_rms(
+        self, weights: Tensor, sketch: Tensor, *, projections: tuple | None = None
+    ) -> Tensor:
+        """e_rms (eq 10) of ``S0 + D W`` against ``sketch`` on these vertices, without building
+        the meshes: ``||D w - D~||^2 = w'Gw - 2 w'D'D~ + D~'D~`` (float64).
+
+        ``weights`` ``(B, G, N)``, ``sketch`` ``(B, n, 3)`` -> ``(B, G)`` in the sketch's dtype.
+        """
+        b, c = projections or self.projections(sketch)
+        w = weights.double()
+        sq = ((w @ self.gram) * w).sum(-1) - 2.0 * (w * b[:, None]).sum(-1) + c[:, None]
+        return (sq.clamp_min(0.0) / self.num_vertices).sqrt().to(sketch.dtype)
+
 
 def system(rig: BlendshapeRig, vertices=None) -> RegressionSystem:
     """The :class:`RegressionSystem` of ``rig`` on ``vertices`` (``None``: all), cached on the rig.
 
     The cache key is the vertex index list, the device and the dtype; ``rig.to(...)`` clears it.
-    ``D^T D`` is formed in float64 and cast to the rig's dtype, since a float32 Gram of a
-    9,409-vertex rig loses digits the QP needs (its condition number is about 1e5).
+    ``D^T D`` is formed and kept in float64, since a float32 Gram of a 9,409-vertex rig loses
+    digits the QP needs (its condition number is about 1e5).
     """
     if vertices is None:
         key = None
