@@ -3,7 +3,7 @@
 Sketches are made like the known-AU benchmark: 1-6 random shapes with weights in [0.2, 1],
 0.05 cm Gaussian noise on every coordinate, 5 % of the vertices twisted by 0.3 cm (a random
 direction). Each sketch is fitted with gamma swept 0..100 (step 1) and the default lambda
-(``torchface.optimize.default_lambda`` of the number of vertices fitted):
+(``torchface.core.fit.default_lambda`` of the number of vertices fitted):
 
 * ``full``: eq (9) on all 9,409 vertices (rebuild = ``rig(W)``);
 * ``68 lm + blendshape``: eq (9) on the 68 iBUG landmarks, full face = ``rig(W)``;
@@ -35,10 +35,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from torchface.algorithm import optimize_expression  # noqa: E402
+from torchface.core.algorithm import optimize_expression  # noqa: E402
+from torchface.core.fit import default_lambda  # noqa: E402
+from torchface.core.regression import rms_error  # noqa: E402
 from torchface.io.rigs import load_rig  # noqa: E402
-from torchface.optimize import default_lambda  # noqa: E402
-from torchface.regression import rms_error  # noqa: E402
 
 ICT_FACE = ROOT.parent / "shared" / "data" / "ict-facekit" / "ict_face.npz"
 PATHS = [

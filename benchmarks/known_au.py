@@ -35,7 +35,7 @@ from torchface import (  # noqa: E402
     load_rig,
     sweep_gamma,
 )
-from torchface.regression import system  # noqa: E402
+from torchface.core.regression import system  # noqa: E402
 
 
 def scores(w, W, thresh=0.05):

@@ -34,7 +34,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from torchface.laplacian import LaplacianDeformer  # noqa: E402
+from torchface.core.laplacian import LaplacianDeformer  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "ict-facekit"
 TARGETS = {"factor": 150.0, "solve": 3.0, "batch100": 100.0}  # ms, ICT face

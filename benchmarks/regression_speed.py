@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from tests._sketches import known_au_sketches  # noqa: E402
 from torchface import default_lambda, fit_weights, load_rig, sweep_gamma  # noqa: E402
-from torchface.regression import system  # noqa: E402
+from torchface.core.regression import system  # noqa: E402
 
 
 def best_of(fn, repeat):

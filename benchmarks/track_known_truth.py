@@ -22,7 +22,8 @@ sys.path.insert(0, str(ROOT))
 
 from tests.test_sequence import ACTIVE, truth_curves  # noqa: E402
 from torchface import load_rig  # noqa: E402
-from torchface.sequence import synthesize_landmarks, track  # noqa: E402
+from torchface.synthetic import synthesize_landmarks  # noqa: E402
+from torchface.video.tracker import track  # noqa: E402
 
 SETTINGS = [
     ("`smooth=0`", dict(smooth=0)),

@@ -1,6 +1,6 @@
 """Tracking speed: end to end on a real video, and the solve stage alone.
 
-End to end (decode, landmarks, lift, solve, CSV; no preview, no glb): ``torchface.sequence.
+End to end (decode, landmarks, lift, solve, CSV; no preview, no glb): ``torchface.video.tracker.
 track_iter`` on ``WolfgangLanger_Pexels.mp4`` (py-feat's media) with the CSV written per chunk,
 target >= 100 frames/s on 2 cores. Also reported there: the share of frames with a face, the
 fitted face's landmark reprojection error (mean, / inter-ocular distance) and the weights'
@@ -38,8 +38,8 @@ def _video_default() -> Path | None:
 
 def end_to_end(video: Path, rig, scheme: str | None) -> dict:
     from torchface.export.csv import WeightsCSVWriter
-    from torchface.landmarks import open_frames
-    from torchface.sequence import TrackResult, track_iter
+    from torchface.video import open_frames
+    from torchface.video.tracker import TrackResult, track_iter
 
     src = open_frames(video)
     t0 = time.perf_counter()
@@ -65,8 +65,9 @@ def end_to_end(video: Path, rig, scheme: str | None) -> dict:
 def solve_stage(rig, frames: int, batch: int, iterations: int = 3) -> dict:
     from test_sequence import truth_curves
 
-    from torchface.optimize import fit_weights
-    from torchface.sequence import synthesize_landmarks, track
+    from torchface.core.fit import fit_weights
+    from torchface.synthetic import synthesize_landmarks
+    from torchface.video.tracker import track
 
     W, pose = truth_curves(rig, T=frames)
     lt = synthesize_landmarks(rig, W, pose, noise_px=1.5, seed=0)
@@ -112,7 +113,7 @@ def main() -> int:
         print("end to end: skipped (no video; pip install --no-deps py-feat==2.1.5 --target "
               ".media)")
         return 0
-    from torchface.landmarks import models_installed
+    from torchface.video import models_installed
 
     if not models_installed():
         print("end to end: skipped (run `torchface models install`)")

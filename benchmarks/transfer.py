@@ -40,10 +40,11 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from torchface.intermediate import IntermediateSpace, random_weights, synthetic_target  # noqa: E402
+from torchface.core.fit import fit_weights  # noqa: E402
+from torchface.core.rig import BlendshapeRig  # noqa: E402
 from torchface.io.rigs import load_rig  # noqa: E402
-from torchface.optimize import fit_weights  # noqa: E402
-from torchface.rig import BlendshapeRig  # noqa: E402
+from torchface.retarget.intermediate import IntermediateSpace  # noqa: E402
+from torchface.synthetic import random_weights, synthetic_target  # noqa: E402
 
 ICT = ROOT.parent / "shared" / "data" / "ict-facekit" / "ict_face.npz"
 
@@ -62,7 +63,7 @@ def magnitude_correlation(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 def compare_trimesh(d, target) -> dict:
     import trimesh
 
-    from torchface.registration import register, similarity_transform
+    from torchface.retarget.registration import register, similarity_transform
 
     lm = d["landmarks_ibug68"]
     tgt = trimesh.Trimesh(target.neutral, target.faces, process=False)

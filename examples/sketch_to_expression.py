@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from torchface.algorithm import optimize_expression
+from torchface.core.algorithm import optimize_expression
 from torchface.io.obj import read_obj, write_obj
 from torchface.io.rigs import load_rig
 

@@ -13,8 +13,8 @@ import argparse
 import torch
 
 from torchface.builtin import load_builtin_rig
-from torchface.lift import axis_angle_to_matrix
-from torchface.optimize import fit_weights
+from torchface.core.fit import fit_weights
+from torchface.video.lift import axis_angle_to_matrix
 
 
 def main(argv=None):

@@ -28,13 +28,13 @@ import torchface
 from torchface.export.csv import WeightsCSVWriter
 from torchface.export.gltf import write_animation_glb
 from torchface.export.video import main_shapes, write_curves_png
-from torchface.landmarks import (
+from torchface.video import (
     ModelNotInstalledError,
     detect_landmarks,
     is_landmark_file,
     read_landmarks,
 )
-from torchface.sequence import track_iter
+from torchface.video.tracker import track_iter
 
 
 def first_frames(source, n):

@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torchface.algorithm import ExpressionResult, laplacian_deformer, optimize_expression
-from torchface.laplacian import LaplacianDeformer
-from torchface.optimize import default_lambda, fit_weights, sweep_gamma
-from torchface.regression import rms_error
+from torchface.core.algorithm import ExpressionResult, laplacian_deformer, optimize_expression
+from torchface.core.fit import default_lambda, fit_weights, sweep_gamma
+from torchface.core.laplacian import LaplacianDeformer
+from torchface.core.regression import rms_error
 
 from ._sketches import known_au_sketches
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from torchface.cli import CommandError, main
-from torchface.commands.fit import parse_gammas, read_index_file
+from torchface.cli.fit import parse_gammas, read_index_file
 from torchface.io.obj import read_obj, write_obj
 
 
@@ -99,7 +99,7 @@ def test_fit_mismatched_sketch_is_a_clear_error(ict_rig, ict_face_path, sketch_o
 
 
 def test_fit_neutral_path(ict_rig, ict_face_path, sketch_obj, tmp_path, capsys):
-    """--neutral goes through torchface.intermediate.optimize_sketch (or says it is missing).
+    """--neutral goes through optimize_sketch (or says it is missing).
 
     The target here has the rig's topology, so no --landmarks: registration is skipped (the
     registration engineer's tests cover it); the landmark file is checked against the target.
@@ -111,9 +111,9 @@ def test_fit_neutral_path(ict_rig, ict_face_path, sketch_obj, tmp_path, capsys):
             str(neutral), "--gammas", "0:20:10", "--out", str(out)]
     bad = tmp_path / "lm.json"
     bad.write_text(json.dumps({"landmarks": [0, 1, 10**6]}))
-    if importlib.util.find_spec("torchface.intermediate") is None:
+    if importlib.util.find_spec("torchface.retarget.intermediate") is None:
         assert main(base) == 2
-        assert "torchface.intermediate" in capsys.readouterr().err
+        assert "torchface.retarget.intermediate" in capsys.readouterr().err
         return
     assert main(base + ["--landmarks", str(bad)]) == 2
     assert "outside the target's 9409 vertices" in capsys.readouterr().err

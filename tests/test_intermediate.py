@@ -8,15 +8,13 @@ import pytest
 import torch
 import trimesh
 
-from torchface.intermediate import (
+from torchface.retarget.intermediate import (
     IntermediateSpace,
     SketchResult,
     optimize_sketch,
-    random_weights,
-    remesh,
-    synthetic_target,
 )
-from torchface.registration import check_mesh
+from torchface.retarget.registration import check_mesh
+from torchface.synthetic import random_weights, remesh, synthetic_target
 
 
 @pytest.fixture(scope="module")

@@ -10,16 +10,16 @@ import numpy as np
 import pytest
 import torch
 
-from torchface.landmarks import models as tfm
-from torchface.landmarks.detector import ssd_anchors, weighted_nms
-from torchface.landmarks.files import LandmarkTrack, read_landmarks, write_landmarks
-from torchface.landmarks.schemes import (
+from torchface.video import models as tfm
+from torchface.video.detector import ssd_anchors, weighted_nms
+from torchface.video.landmark_files import LandmarkTrack, read_landmarks, write_landmarks
+from torchface.video.schemes import (
     IBUG68_GROUPS,
     MEDIAPIPE_TO_IBUG68,
     mediapipe_to_ibug68,
     scheme_vertices,
 )
-from torchface.landmarks.sources import open_frames
+from torchface.video.sources import open_frames
 
 # ---------------------------------------------------------------------------- frame sources
 
@@ -214,7 +214,7 @@ def test_scheme_vertices_ibug68(ict_rig):
 
 
 def test_scheme_vertices_needs_ibug68(ict_rig):
-    from torchface.rig import BlendshapeRig
+    from torchface.core.rig import BlendshapeRig
 
     bare = BlendshapeRig(ict_rig.neutral, ict_rig.deltas[:2], names=ict_rig.names[:2])
     with pytest.raises(ValueError, match="no 'ibug68' landmarks"):

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from torchface.landmarks import models as tfm
-from torchface.landmarks.detector import BlazeFace, FaceMeshModel, FaceTracker, Roi
-from torchface.landmarks.haar import HaarFaceDetector
-from torchface.landmarks.schemes import MEDIAPIPE_TO_IBUG68, mediapipe_correspondence
-from torchface.landmarks.sources import open_frames
-from torchface.landmarks.track import detect_landmarks
+from torchface.video import models as tfm
+from torchface.video.detect import detect_landmarks
+from torchface.video.detector import BlazeFace, FaceMeshModel, FaceTracker, Roi
+from torchface.video.haar import HaarFaceDetector
+from torchface.video.schemes import MEDIAPIPE_TO_IBUG68, mediapipe_correspondence
+from torchface.video.sources import open_frames
 
 
 @pytest.fixture(scope="module")
@@ -203,7 +203,7 @@ def test_mediapipe468_correspondence(rig_name, models_dir, request, tmp_path, mo
     # the disk cache is filled, and a second call is served from it
     cached = list((tmp_path / "cache").glob("mediapipe468_*.npz"))
     assert len(cached) == 1
-    from torchface.landmarks import schemes
+    from torchface.video import schemes
 
     schemes._MEMORY_CACHE.clear()
     again = mediapipe_correspondence(rig, models_dir)
@@ -213,7 +213,7 @@ def test_mediapipe468_correspondence(rig_name, models_dir, request, tmp_path, mo
 
 
 def test_detect_landmarks_folder_roundtrip(feat_media, models_dir, tmp_path):
-    from torchface.landmarks.files import read_landmarks, write_landmarks
+    from torchface.video.landmark_files import read_landmarks, write_landmarks
 
     folder = tmp_path / "frames"
     folder.mkdir()

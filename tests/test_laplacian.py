@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchface.laplacian import LaplacianDeformer, laplacian_matrix
+from torchface.core.laplacian import LaplacianDeformer, laplacian_matrix
 
 
 def grid_mesh(n: int = 7, seed: int = 0, dtype=torch.float64):

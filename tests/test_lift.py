@@ -1,4 +1,4 @@
-"""Head pose and lifting (torchface.lift) on the ICT rig's real landmark vertices."""
+"""Head pose and lifting (torchface.video.lift) on the ICT rig's real landmark vertices."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchface.lift import (
+from torchface.video.lift import (
     Lifter,
     axis_angle_to_matrix,
     back_project,

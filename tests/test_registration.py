@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchface.intermediate import synthetic_target
-from torchface.registration import (
+from torchface.retarget.registration import (
     RegistrationResult,
     barycentric_map,
     check_mesh,
@@ -16,6 +15,7 @@ from torchface.registration import (
     register,
     similarity_transform,
 )
+from torchface.synthetic import synthetic_target
 
 
 @pytest.fixture(scope="module")

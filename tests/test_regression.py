@@ -5,8 +5,8 @@ from scipy.optimize import minimize
 
 import torchface
 from torchface import ExpressionRegression, fit_weights, rms_error, sweep_gamma
-from torchface.regression import system
-from torchface.solvers import kkt_residual
+from torchface.core.regression import system
+from torchface.core.solvers import kkt_residual
 
 from ._sketches import known_au_sketches
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchface.render import (
+from torchface.render.raster import (
     OrthographicCamera,
     PinholeCamera,
     draw_points,

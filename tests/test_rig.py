@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 import torch
 
+from torchface.core.rig import BlendshapeRig, blendshape
 from torchface.io.obj import read_obj
 from torchface.io.rigs import ICT_FACE_VERTICES, load_rig
-from torchface.rig import BlendshapeRig, blendshape
 
 
 def test_rig_reproduces_the_kits_own_objs(ict_rig, ict_mini_path):

@@ -7,13 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from torchface.sequence import (
-    jitter,
-    smoothing_margin,
-    synthesize_landmarks,
+from torchface.synthetic import synthesize_landmarks
+from torchface.video.smoothing import jitter, smoothing_margin, whittaker_smooth
+from torchface.video.tracker import (
     track,
     track_iter,
-    whittaker_smooth,
 )
 
 ACTIVE = ["jawOpen", "mouthSmile_L", "mouthSmile_R", "eyeBlink_L", "eyeBlink_R",
@@ -48,7 +46,7 @@ def person(ict_face_path):
 
 @pytest.fixture(scope="module")
 def synthetic(ict_rig, person, tmp_path_factory):
-    from torchface.landmarks import read_landmarks, write_landmarks
+    from torchface.video import read_landmarks, write_landmarks
 
     W, pose = truth_curves(ict_rig)
     lt = synthesize_landmarks(ict_rig, W, pose, noise_px=1.5, neutral=person, seed=2)
@@ -110,7 +108,7 @@ def test_neutral_frame_and_person_neutral(ict_rig, synthetic, person):
 
 
 def test_gaps_flagged_held_and_interpolated(ict_rig, synthetic):
-    from torchface.landmarks import LandmarkTrack
+    from torchface.video import LandmarkTrack
 
     W, _, _, lt = synthetic
     valid = np.ones(T, bool)
@@ -158,7 +156,7 @@ def test_streaming_matches_whole_sequence(ict_rig, synthetic):
 
 def test_lbfgs_solver_option(ict_rig, synthetic):
     W, _, _, lt = synthetic
-    from torchface.landmarks import LandmarkTrack
+    from torchface.video import LandmarkTrack
 
     short = LandmarkTrack(lt.landmarks[:16], "ibug68", lt.fps, lt.image_size, lt.valid[:16])
     a = track(short, ict_rig, solver="exact", neutral_frame=0)
@@ -167,8 +165,8 @@ def test_lbfgs_solver_option(ict_rig, synthetic):
 
 
 def test_bad_inputs(ict_rig, synthetic):
-    from torchface.landmarks import LandmarkTrack
-    from torchface.rig import BlendshapeRig
+    from torchface.core.rig import BlendshapeRig
+    from torchface.video import LandmarkTrack
 
     _, _, _, lt = synthetic
     bare = BlendshapeRig(ict_rig.neutral, ict_rig.deltas, ict_rig.faces, ict_rig.names)
@@ -188,7 +186,7 @@ def test_bad_inputs(ict_rig, synthetic):
 
 
 def test_no_face_at_all_warns(ict_rig, synthetic):
-    from torchface.landmarks import LandmarkTrack
+    from torchface.video import LandmarkTrack
 
     _, _, _, lt = synthetic
     none = LandmarkTrack(lt.landmarks[:20], "ibug68", 30, lt.image_size, np.zeros(20, bool))

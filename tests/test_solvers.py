@@ -3,7 +3,7 @@ import pytest
 import torch
 from scipy.optimize import lsq_linear, minimize
 
-from torchface.solvers import kkt_residual, solve_box_qp
+from torchface.core.solvers import kkt_residual, solve_box_qp
 
 
 def _problem(seed, B=16, N=30, cond=1e5):

@@ -18,8 +18,8 @@ ICT = ["--rig"]
 
 @pytest.fixture(scope="module")
 def landmark_file(ict_rig, tmp_path_factory):
-    from torchface.landmarks import write_landmarks
-    from torchface.sequence import synthesize_landmarks
+    from torchface.synthetic import synthesize_landmarks
+    from torchface.video import write_landmarks
 
     W, pose = truth_curves(ict_rig, T=90)
     lt = synthesize_landmarks(ict_rig, W, pose, noise_px=1.5, seed=3)
@@ -57,8 +57,8 @@ def test_track_landmark_file_outputs(tmp_path, capsys, ict_rig, ict_face_path, l
 
 def test_track_preview(tmp_path, capsys, ict_rig, ict_face_path):
     cv2 = pytest.importorskip("cv2")
-    from torchface.landmarks import write_landmarks
-    from torchface.sequence import synthesize_landmarks
+    from torchface.synthetic import synthesize_landmarks
+    from torchface.video import write_landmarks
 
     W, pose = truth_curves(ict_rig, T=8)
     lt = synthesize_landmarks(ict_rig, W, pose, image_size=(320, 240), focal=320.0, seed=4)
@@ -116,8 +116,8 @@ def test_track_bad_input(tmp_path, capsys, ict_face_path, ict_rig):
         assert err.startswith("torchface track: error:") and err.count("\n") == 1, err
         assert "Traceback" not in err
     # a rig without the landmarks the scheme needs
+    from torchface.core.rig import BlendshapeRig
     from torchface.io.rigs import save_rig
-    from torchface.rig import BlendshapeRig
 
     bare = tmp_path / "bare.npz"
     save_rig(BlendshapeRig(ict_rig.neutral, ict_rig.deltas[:4], ict_rig.faces,
@@ -130,7 +130,7 @@ def test_track_bad_input(tmp_path, capsys, ict_face_path, ict_rig):
 
 
 def _need_models():
-    from torchface.landmarks import models_installed
+    from torchface.video import models_installed
 
     if not models_installed():
         pytest.skip("face models not installed (run `torchface models install`)")

@@ -7,8 +7,12 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from torchface.rig import BlendshapeRig
-from torchface.transfer import deformation_gradients, gradient_operator, transfer_blendshapes
+from torchface.core.rig import BlendshapeRig
+from torchface.retarget.transfer import (
+    deformation_gradients,
+    gradient_operator,
+    transfer_blendshapes,
+)
 
 
 def _identity(rig, ict_face_path, seed):

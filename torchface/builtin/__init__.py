@@ -1,7 +1,7 @@
 """The built-in FACS rig: a procedural face with muscle-model Action-Unit blendshapes.
 
 ``load_builtin_rig()`` (what ``torchface.load_rig("builtin")`` calls) returns a
-:class:`~torchface.rig.BlendshapeRig` of about 4,900 vertices and 42 Action Units, in
+:class:`~torchface.core.rig.BlendshapeRig` of about 4,900 vertices and 42 Action Units, in
 centimetres, with ``landmarks["ibug68"]``. It is made by :mod:`torchface.builtin.generate`
 (the project's own code, no third-party data) and shipped as ``builtin_face.npz`` next to this
 file; where that file is missing (or from an older generator) the rig is generated in about a
@@ -53,7 +53,7 @@ def _data() -> dict:
 
 
 def load_builtin_rig(*, dtype: torch.dtype = torch.float32, device=None):
-    """The built-in rig as a :class:`~torchface.rig.BlendshapeRig`.
+    """The built-in rig as a :class:`~torchface.core.rig.BlendshapeRig`.
 
     Args:
         dtype, device: of the rig's buffers.
@@ -63,7 +63,7 @@ def load_builtin_rig(*, dtype: torch.dtype = torch.float32, device=None):
         cavity; ``N = 42`` shapes named by FACS code, e.g. ``AU12L``; ``units="cm"``;
         ``landmarks["ibug68"]``; and ``landmarks["skin"]``, the skin vertices).
     """
-    from torchface.rig import BlendshapeRig
+    from torchface.core.rig import BlendshapeRig
 
     d = _data()
     rig = BlendshapeRig(

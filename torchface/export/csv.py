@@ -2,7 +2,7 @@
 
 ``weights.csv``: one row per frame, columns ``frame,time_s,face_found,rx,ry,rz,tx,ty,tz`` and
 then one column per rig shape in rig order (pose: axis-angle radians and rig units, the
-convention of :mod:`torchface.lift`). :class:`WeightsCSVWriter` appends rows as frames finish
+convention of :mod:`torchface.video.lift`). :class:`WeightsCSVWriter` appends rows as frames finish
 and flushes after every chunk, so a run stopped part-way keeps every finished frame; opened
 with ``resume=True`` it checks the header, drops a torn last line and reports the next frame
 to compute, so a resumed run neither duplicates nor skips a frame.
@@ -244,7 +244,7 @@ def head_yaw_pitch_roll(pose) -> np.ndarray:
     """
     import torch
 
-    from torchface.lift import axis_angle_to_matrix
+    from torchface.video.lift import axis_angle_to_matrix
 
     R = axis_angle_to_matrix(torch.as_tensor(np.asarray(pose)[:, :3], dtype=torch.float64))
     R = R.numpy()

@@ -13,7 +13,7 @@ What :func:`write_animation_glb` writes:
   field of view, so the animation plays back as the video saw it.
 
 glTF's unit is the metre: a rig in ``cm`` or ``mm`` (``rig.units``) is scaled on the way out;
-other units are written as they are. The pose convention is :mod:`torchface.lift`'s (``y`` up,
+other units are written as they are. The pose convention is :mod:`torchface.video.lift`'s (``y`` up,
 the camera looking down ``-z``), which is glTF's own.
 """
 
@@ -56,7 +56,7 @@ def write_animation_glb(
 
     Args:
         path: output ``.glb`` file.
-        rig: a :class:`~torchface.rig.BlendshapeRig` (its ``faces`` become the triangles).
+        rig: a :class:`~torchface.core.rig.BlendshapeRig` (its ``faces`` become the triangles).
         weights: ``(T, N)`` per-frame weights (array or tensor).
         fps: frames per second (key times are ``frame / fps`` unless ``times`` is given).
         pose: ``(T, 6)`` head poses ``(rx, ry, rz, tx, ty, tz)`` (axis-angle radians, rig
@@ -74,7 +74,7 @@ def write_animation_glb(
     import pygltflib as g
     import torch
 
-    from torchface.lift import quaternion_from_axis_angle
+    from torchface.video.lift import quaternion_from_axis_angle
 
     W = np.asarray(weights.detach().cpu() if hasattr(weights, "detach") else weights,
                    dtype=np.float32)

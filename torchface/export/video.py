@@ -4,7 +4,7 @@
 video frame with the fitted face rendered over it through the tracking camera (head pose and
 expression), the observed landmarks (green) and the fitted face's landmarks (red); on the right
 the rig itself, animated by the weights and the head rotation, from the front. Rendering uses
-:func:`torchface.render.render_mesh`; where it is not available (or fails) the preview still
+:func:`torchface.render.raster.render_mesh`; where it is not available (or fails) the preview still
 shows the frames and both sets of landmarks, and says so once.
 
 :func:`write_curves_png` plots the main weights (largest peaks) over time, face-less frames
@@ -82,7 +82,7 @@ def write_curves_png(path, weights, names, times, face_found=None, *, top: int =
 
 def _renderer():
     try:
-        from torchface.render import PinholeCamera, fit_camera, render_mesh
+        from torchface.render.raster import PinholeCamera, fit_camera, render_mesh
 
         return render_mesh, PinholeCamera, fit_camera
     except ImportError:
@@ -110,11 +110,11 @@ def write_preview(
     Args:
         path: output ``.mp4``.
         rig: the rig tracked.
-        weights: ``(T, N)``; pose: ``(T, 6)`` (:mod:`torchface.lift` convention).
+        weights: ``(T, N)``; pose: ``(T, 6)`` (:mod:`torchface.video.lift` convention).
         camera: ``(3, 3)`` tracking intrinsics; image_size: ``(W, H)`` of the frames.
         fps: frame rate of the video written.
         frames: iterable of ``(index, time_s, image_bgr)`` (e.g. a
-            :class:`~torchface.landmarks.FrameSource`); ``None`` draws on grey.
+            :class:`~torchface.video.FrameSource`); ``None`` draws on grey.
         face_found: ``(T,)`` bool; landmarks: ``(T, P, D)`` observed (pixels);
             fitted: ``(T, K, 2)`` fitted landmarks (pixels).
         max_height: frames taller than this are scaled down (the preview is for looking).
@@ -130,7 +130,7 @@ def write_preview(
     import torch
     from tqdm.auto import tqdm
 
-    from torchface.lift import axis_angle_to_matrix
+    from torchface.video.lift import axis_angle_to_matrix
 
     W = torch.as_tensor(_np(weights), dtype=rig.dtype)
     P = torch.as_tensor(_np(pose), dtype=torch.float64)
@@ -157,7 +157,7 @@ def write_preview(
         side_cam = rend[2](rig.neutral, (panel, panel), margin=0.08)
     warned = rend is None or not faces.numel()
     if warned:
-        warnings.warn("preview without the rendered face (torchface.render is not available "
+        warnings.warn("preview without the rendered face (torchface.render.raster is not available "
                       "or the rig has no triangles): landmarks only", stacklevel=2)
     it = iter(frames) if frames is not None else None
     bar = tqdm(total=T, desc="preview", unit="frame",

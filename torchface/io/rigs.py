@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchface.core.rig import BlendshapeRig
 from torchface.io.obj import read_obj
-from torchface.rig import BlendshapeRig
 
 __all__ = ["load_rig", "save_rig", "ICT_FACE_VERTICES"]
 
@@ -50,7 +50,7 @@ def load_rig(
         dtype, device: of the returned rig's buffers.
 
     Returns:
-        :class:`~torchface.rig.BlendshapeRig`.
+        :class:`~torchface.core.rig.BlendshapeRig`.
 
     Raises:
         FileNotFoundError: the path or a listed expression OBJ is missing (named).

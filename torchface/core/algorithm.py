@@ -7,8 +7,8 @@ feature points ``S0 + D W`` at the subset as anchors, eq 12); e_rms (eq 10) agai
 sketch picks the gamma to suggest. On the fitted vertices e_rms can only grow with gamma, so
 the full sketch is what makes the choice meaningful (DESIGN.md section 4).
 
-All gammas are solved as one batch (:func:`torchface.optimize.sweep_gamma`), and the Laplacian
-rebuild of the whole sweep is one call of a :class:`~torchface.laplacian.LaplacianDeformer`
+All gammas are solved as one batch (:func:`torchface.core.fit.sweep_gamma`), and the Laplacian
+rebuild of the whole sweep is one call of a :class:`~torchface.core.laplacian.LaplacianDeformer`
 factored once and cached on the rig for that vertex subset.
 """
 
@@ -21,10 +21,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchface.laplacian import LaplacianDeformer
-from torchface.optimize import DEFAULT_LAMBDA, sweep_gamma
-from torchface.regression import rms_error
-from torchface.rig import BlendshapeRig, blendshape
+from torchface.core.fit import DEFAULT_LAMBDA, sweep_gamma
+from torchface.core.laplacian import LaplacianDeformer
+from torchface.core.regression import rms_error
+from torchface.core.rig import BlendshapeRig, blendshape
 
 __all__ = ["ExpressionResult", "laplacian_deformer", "optimize_expression", "resolve_vertices"]
 
@@ -171,7 +171,7 @@ def optimize_expression(
         vertices: the simplified mesh: ``None`` or ``"all"`` (full mesh), a landmark-set name
             of the rig (``"ibug68"``), ``(K,)`` vertex indices or a ``(V,)`` bool mask.
         gammas: gamma values (default 0, 1, ..., 100 as the paper).
-        lam: ``lambda`` of eq (9); ``None`` (default): ``torchface.optimize.default_lambda`` of
+        lam: ``lambda`` of eq (9); ``None`` (default): ``torchface.core.fit.default_lambda`` of
             the number of vertices fitted (0.02 on 68 landmarks, about 0.0017 on the ICT face).
         alpha: anchor weight of eq (12) (``rebuild="laplacian"``).
         rebuild: how the full face comes back from the weights fitted on ``vertices``:
@@ -203,7 +203,7 @@ def optimize_expression(
         raise ValueError(
             f"sketch must be the full mesh ({rig.num_vertices}, 3) in the rig's vertex order "
             f"(e_rms is measured on all of it), got {tuple(sketch.shape)}; a mesh of another "
-            "topology needs registration (torchface.intermediate.optimize_sketch)"
+            "topology needs registration (torchface.retarget.intermediate.optimize_sketch)"
         )
     if not torch.isfinite(sketch).all():
         raise ValueError("sketch has NaN or Inf vertex positions")

@@ -2,7 +2,7 @@ r"""Deformation transfer of blendshapes onto a new face (Sumner & Popovic, SIGGR
 
 The second half of the paper's intermediate model space: once a template with the source
 rig's topology has been registered onto the target's neutral face
-(:func:`torchface.registration.register`), each source blendshape is re-created on it so the
+(:func:`~.registration.register`), each source blendshape is re-created on it so the
 target has its own AU shapes, which keep the source's motion but follow the target's shape.
 
 For every triangle ``f`` and shape ``i`` the source deformation gradient is
@@ -38,8 +38,8 @@ import torch
 from scipy import sparse
 from torch import Tensor
 
-from torchface.registration import _factor, _np, _solve, similarity_transform
-from torchface.rig import BlendshapeRig
+from torchface.core.rig import BlendshapeRig
+from torchface.retarget.registration import _factor, _np, _solve, similarity_transform
 
 __all__ = ["deformation_gradients", "gradient_operator", "transfer_blendshapes"]
 
@@ -130,7 +130,7 @@ def transfer_blendshapes(
             source's size, within a factor 1.4, ``"unknown"`` otherwise).
 
     Returns:
-        A :class:`~torchface.rig.BlendshapeRig` with the target neutral, the transferred
+        A :class:`~torchface.core.rig.BlendshapeRig` with the target neutral, the transferred
         ``(N, V, 3)`` deltas (target frame and units), the source's faces, names and landmark
         sets; the dtype and device of ``target_neutral_vertices`` if it is a tensor, else of
         the source rig.

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from torchface.rig import BlendshapeRig
+from torchface.core.rig import BlendshapeRig
 
 __all__ = [
     "RegressionSystem",
@@ -214,7 +214,7 @@ class ExpressionRegression(nn.Module):
     r"""Eq (9) as a module: ``forward(weights, sketch)`` is the objective ``F(W)``.
 
     Args:
-        rig: the :class:`~torchface.rig.BlendshapeRig`.
+        rig: the :class:`~torchface.core.rig.BlendshapeRig`.
         lam: ``lambda``; gamma: ``gamma`` (eq 8).
         lower, upper: the box of eq (9) (``None``: unbounded); kept for :meth:`project`.
         vertices: ``(K,)`` vertex indices of the simplified mesh, or ``None`` (all vertices).

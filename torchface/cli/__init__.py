@@ -1,6 +1,6 @@
 """The ``torchface`` command.
 
-Each sub-command lives in ``torchface/commands/<name>.py`` and defines ``HELP`` (one line),
+Each sub-command lives in ``torchface/cli/<name>.py`` and defines ``HELP`` (one line),
 ``add_arguments(parser)`` and ``run(args) -> int``. Those modules import only ``argparse`` at
 module level, so ``torchface --help`` is instant; the heavy imports happen inside ``run``.
 """
@@ -29,9 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         try:
-            mod = importlib.import_module(f"torchface.commands.{name}")
+            mod = importlib.import_module(f"torchface.cli.{name}")
         except ModuleNotFoundError as exc:  # a command not built in this checkout
-            if exc.name == f"torchface.commands.{name}":
+            if exc.name == f"torchface.cli.{name}":
                 continue
             raise
         p = sub.add_parser(name, help=mod.HELP, description=getattr(mod, "DESCRIPTION", mod.HELP))

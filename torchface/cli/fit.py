@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--lam", type=float, default=None,
                         help="lambda of eq (9) (default: chosen by the number of vertices fitted, "
-                             "torchface.optimize.default_lambda)")
+                             "torchface.core.fit.default_lambda)")
     g = parser.add_mutually_exclusive_group()
     g.add_argument("--gamma", type=float, default=None, help="fix gamma (no sweep)")
     g.add_argument("--gammas", default="0:100:1",
@@ -214,10 +214,10 @@ def run(args) -> int:
     import torch
 
     from torchface.cli import CommandError
+    from torchface.core.fit import DEFAULT_LAMBDA
     from torchface.export.gamma_plot import plot_gamma_curve
     from torchface.io.obj import read_obj, write_obj
     from torchface.io.rigs import load_rig
-    from torchface.optimize import DEFAULT_LAMBDA
 
     lam = DEFAULT_LAMBDA if args.lam is None else args.lam
     if lam is not None and lam < 0:
@@ -235,11 +235,11 @@ def run(args) -> int:
 
     if args.neutral is not None:
         try:
-            from torchface.intermediate import optimize_sketch
+            from torchface.retarget.intermediate import optimize_sketch
         except ModuleNotFoundError as exc:
             if exc.name and exc.name.startswith("torchface"):
                 raise CommandError(
-                    "--neutral needs the intermediate model space (torchface.intermediate), "
+                    "--neutral needs the intermediate model space (torchface.retarget), "
                     "which this installation lacks"
                 ) from None
             raise
@@ -280,7 +280,7 @@ def run(args) -> int:
         fit_rms = None
     else:
         _check_topology(rig, sketch_v, sketch_f, args.sketch)
-        from torchface.algorithm import optimize_expression
+        from torchface.core.algorithm import optimize_expression
 
         vertices = _resolve_rig_vertices(rig, args.vertices)
         sketch = torch.as_tensor(sketch_v, dtype=rig.dtype)

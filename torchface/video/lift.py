@@ -4,7 +4,7 @@ Per frame (DESIGN.md section 1, "frame-by-frame reproduction"): 2D (or 2D + z) l
 -> head pose -> the positions of the landmark vertices in the rig's own frame, measured from
 **the person's own neutral face** -> a sketch for eq (9).
 
-Conventions (used by every function here and by :mod:`torchface.sequence`):
+Conventions (used by every function here and by :mod:`torchface.video.tracker`):
 
 * **Camera**: a pinhole camera ``K = [[f, 0, cx], [0, f, cy], [0, 0, 1]]`` in pixels; images
   have ``u`` to the right and ``v`` down (OpenCV). The default focal length is
@@ -402,7 +402,7 @@ class Lifter:
     r"""Head pose and lifting for one rig, one landmark correspondence and one camera.
 
     Args:
-        rig: a :class:`~torchface.rig.BlendshapeRig`.
+        rig: a :class:`~torchface.core.rig.BlendshapeRig`.
         vertex_ids: ``(K,)`` rig vertices of the landmarks used.
         camera: ``(3, 3)`` intrinsics.
         pose_iterations: LM iterations per pose solve.

@@ -6,8 +6,8 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from torchface.landmarks.files import LandmarkTrack
-from torchface.landmarks.sources import open_frames
+from torchface.video.landmark_files import LandmarkTrack
+from torchface.video.sources import open_frames
 
 __all__ = ["detect_landmarks", "iter_landmarks"]
 
@@ -15,20 +15,20 @@ __all__ = ["detect_landmarks", "iter_landmarks"]
 def iter_landmarks(source, *, tracker=None, models_dir=None, start: int = 0,
                    stop: int | None = None) -> Iterator[tuple]:
     """Stream the face of every frame: ``(index, time_s, face)`` with ``face`` a
-    :class:`~torchface.landmarks.detector.FaceMesh` or ``None`` (no face). Memory stays
+    :class:`~torchface.video.detector.FaceMesh` or ``None`` (no face). Memory stays
     bounded whatever the length of the source.
 
     Args:
-        source: anything :func:`~torchface.landmarks.open_frames` opens.
-        tracker: a :class:`~torchface.landmarks.FaceTracker` (default: a new one).
+        source: anything :func:`~torchface.video.open_frames` opens.
+        tracker: a :class:`~torchface.video.FaceTracker` (default: a new one).
         models_dir: model cache folder for a new tracker.
         start, stop: frame range.
 
     Raises:
-        ValueError: a bad source (see :func:`~torchface.landmarks.open_frames`).
+        ValueError: a bad source (see :func:`~torchface.video.open_frames`).
         ModelNotInstalledError: the models are missing (run ``torchface models install``).
     """
-    from torchface.landmarks.detector import FaceTracker
+    from torchface.video.detector import FaceTracker
 
     frames = open_frames(source)
     tracker = tracker if tracker is not None else FaceTracker(models_dir)
@@ -41,15 +41,15 @@ def detect_landmarks(source, *, tracker=None, models_dir=None, progress: bool | 
     """468 face-mesh landmarks of every frame of a video, image or folder of images.
 
     Args:
-        source: a path or array (see :func:`~torchface.landmarks.open_frames`).
-        tracker: a :class:`~torchface.landmarks.FaceTracker` to use (e.g. ``static=True`` for
+        source: a path or array (see :func:`~torchface.video.open_frames`).
+        tracker: a :class:`~torchface.video.FaceTracker` to use (e.g. ``static=True`` for
             unrelated photos).
         models_dir: model cache folder for a new tracker.
         progress: tqdm bar on stderr; ``None`` shows it only on a terminal.
         start, stop: frame range.
 
     Returns:
-        :class:`~torchface.landmarks.LandmarkTrack` with scheme ``"mediapipe468"``:
+        :class:`~torchface.video.LandmarkTrack` with scheme ``"mediapipe468"``:
         ``landmarks (T, 468, 3)`` float32 pixels (zeros where no face), ``valid (T,)``,
         ``scores (T,)``, ``times (T,)``, the source's ``fps`` and ``image_size``.
 

@@ -3,14 +3,14 @@ drawn on a face that is not the rig's.
 
 The artist's target face is another person, meshed differently (other topology, vertex count,
 units and pose) from the source AU rig. The rig's neutral, used as a template, is registered
-onto the target's neutral (:func:`torchface.registration.register`, landmark-guided non-rigid
+onto the target's neutral (:func:`~.registration.register`, landmark-guided non-rigid
 ICP); the source AUs are transferred onto that fitted template
-(:func:`torchface.transfer.transfer_blendshapes`), so the target has its own AU shapes with the
+(:func:`~.transfer.transfer_blendshapes`), so the target has its own AU shapes with the
 rig's topology; the target's sketch is carried into the template (it shares the target's
 topology, so each template vertex takes the sketch at its correspondence on the target's
-neutral); Algorithm 1 runs there (:func:`torchface.algorithm.optimize_expression`); and the
+neutral); Algorithm 1 runs there (:func:`torchface.core.algorithm.optimize_expression`); and the
 optimised expression is mapped back onto the target's own mesh through barycentric
-coordinates (:func:`torchface.registration.barycentric_map`).
+coordinates (:func:`torchface.retarget.registration.barycentric_map`).
 
 :class:`IntermediateSpace` keeps the one-off part (registration, transfer, maps) so that
 many sketches of the same target cost only the per-sketch part; :func:`optimize_sketch` is
@@ -31,10 +31,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy import sparse
 from torch import Tensor
 
-from torchface.registration import (
+from torchface.core.rig import BlendshapeRig
+from torchface.retarget.registration import (
     BarycentricMap,
     RegistrationResult,
     _np,
@@ -44,17 +44,13 @@ from torchface.registration import (
     register,
     similarity_transform,
 )
-from torchface.rig import BlendshapeRig
-from torchface.transfer import transfer_blendshapes
+from torchface.retarget.transfer import transfer_blendshapes
 
 __all__ = [
     "INTERMEDIATE_LAMBDA",
     "IntermediateSpace",
     "SketchResult",
     "optimize_sketch",
-    "random_weights",
-    "remesh",
-    "synthetic_target",
 ]
 
 
@@ -127,9 +123,9 @@ class IntermediateSpace:
         landmarks: ``(K,)`` target vertex indices matching ``rig.landmarks[landmark_set]``
             one for one (in that order), or ``None`` when the target has the rig's topology.
         landmark_set: the rig's landmark set that ``landmarks`` follow (``"ibug68"``).
-        epsilon: the transfer's mass-term weight (:func:`~torchface.transfer.transfer_blendshapes`).
+        epsilon: the transfer's mass-term weight (:func:`~.transfer.transfer_blendshapes`).
         progress: progress bars (``None``: only on a terminal).
-        **register_kwargs: passed to :func:`~torchface.registration.register`.
+        **register_kwargs: passed to :func:`~torchface.retarget.registration.register`.
 
     Attributes:
         rig: the source rig; target_rig: the transferred rig (template topology, the rig's
@@ -277,8 +273,8 @@ class IntermediateSpace:
         Returns:
             :class:`SketchResult`.
         """
-        from torchface.algorithm import optimize_expression
-        from torchface.optimize import fit_weights
+        from torchface.core.algorithm import optimize_expression
+        from torchface.core.fit import fit_weights
 
         t0 = time.perf_counter()
         if hasattr(target_sketch, "vertices") or isinstance(target_sketch, (str, Path)) or (
@@ -377,7 +373,7 @@ def optimize_sketch(
         trim: fraction of template vertices left out of the fit (see
             :meth:`IntermediateSpace.fit`).
         progress: progress bars (``None``: only on a terminal).
-        **register_kwargs: passed on to :func:`~torchface.registration.register`.
+        **register_kwargs: passed on to :func:`~torchface.retarget.registration.register`.
 
     Returns:
         :class:`SketchResult` with ``weights (N,)``, ``best_gamma``, ``gammas (G,)``,
@@ -399,286 +395,3 @@ def optimize_sketch(
                               **register_kwargs)
     return space.fit(target_sketch, gammas=gammas, lam=lam, gamma=gamma, lower=lower,
                      upper=upper, trim=trim)
-
-
-# ---------------------------------------------------------------------------------------------
-# synthetic targets (tests and benchmarks)
-# ---------------------------------------------------------------------------------------------
-def _subdivide_midpoint(faces: np.ndarray, nv: int):
-    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    uniq, inv = np.unique(e, axis=0, return_inverse=True)
-    m = nv + inv.reshape(-1, 3)
-    a, b, c = faces.T
-    m01, m12, m20 = m.T
-    f = np.concatenate([
-        np.stack([a, m01, m20], 1), np.stack([b, m12, m01], 1),
-        np.stack([c, m20, m12], 1), np.stack([m01, m12, m20], 1),
-    ])
-    ne = len(uniq)
-    rows = np.r_[np.arange(nv), nv + np.arange(ne), nv + np.arange(ne)]
-    cols = np.r_[np.arange(nv), uniq[:, 0], uniq[:, 1]]
-    vals = np.r_[np.ones(nv), np.full(ne, 0.5), np.full(ne, 0.5)]
-    return f, sparse.csr_matrix((vals, (rows, cols)), shape=(nv + ne, nv))
-
-
-def _largest_cos(p0, p1, p2):
-    def cos(a, b, c):
-        u, v = b - a, c - a
-        den = np.maximum(np.linalg.norm(u, axis=-1) * np.linalg.norm(v, axis=-1), 1e-300)
-        return (u * v).sum(-1) / den
-
-    return np.maximum(np.maximum(cos(p0, p1, p2), cos(p1, p2, p0)), cos(p2, p0, p1))
-
-
-def _decimate(vertices, faces, n_target, rng, min_angle=12.0, min_cos=0.6):
-    """Random half-edge collapses of interior vertices (each removed vertex's one-ring is
-    re-triangulated as a fan from one neighbour), keeping the mesh edge-manifold, the
-    triangles' orientation and a minimum angle. Returns faces and the kept vertex ids."""
-    nv = len(vertices)
-    F = [list(t) for t in faces.tolist()]
-    alive = [True] * len(F)
-    vf = [set() for _ in range(nv)]
-    ecount: dict = {}
-    for fi, t in enumerate(F):
-        for x in t:
-            vf[x].add(fi)
-        a, b, c = t
-        for x, y in ((a, b), (b, c), (c, a)):
-            k = (x, y) if x < y else (y, x)
-            ecount[k] = ecount.get(k, 0) + 1
-    boundary = np.zeros(nv, bool)
-    for (x, y), n in ecount.items():
-        if n == 1:
-            boundary[x] = boundary[y] = True
-    edges = set(ecount)
-    removed = np.zeros(nv, bool)
-    n_alive = nv
-    cos_lim = np.cos(np.radians(min_angle))
-    P = vertices
-    for _ in range(8):
-        if n_alive <= n_target:
-            break
-        for u in rng.permutation(nv).tolist():
-            if n_alive <= n_target:
-                break
-            if boundary[u] or removed[u]:
-                continue
-            fs = list(vf[u])
-            nx = {}
-            for fi in fs:
-                t = F[fi]
-                i = t.index(u)
-                nx[t[(i + 1) % 3]] = t[(i + 2) % 3]
-            if len(nx) != len(fs) or len(fs) < 3:
-                continue
-            ring = [next(iter(nx))]
-            while len(ring) <= len(fs):
-                n = nx.get(ring[-1])
-                if n is None or n == ring[0]:
-                    break
-                ring.append(n)
-            if len(ring) != len(fs) or nx.get(ring[-1]) != ring[0]:
-                continue
-            ref = np.cross(P[ring] - P[u], P[ring[1:] + ring[:1]] - P[u]).sum(0)
-            ref /= max(float(np.linalg.norm(ref)), 1e-300)
-            dist = np.linalg.norm(P[ring] - P[u], axis=1)
-            chosen = None
-            for j in np.argsort(dist).tolist():
-                v = ring[j]
-                rr = ring[j:] + ring[:j]
-                new_edges = [(v, w) if v < w else (w, v) for w in rr[2:-1]]
-                if any(e in edges for e in new_edges):
-                    continue
-                a, b = np.array(rr[1:-1]), np.array(rr[2:])
-                tn = np.cross(P[a] - P[v], P[b] - P[v])
-                nn = tn / np.maximum(np.linalg.norm(tn, axis=1, keepdims=True), 1e-300)
-                if (nn @ ref).min() < min_cos:
-                    continue
-                if _largest_cos(P[v][None], P[a], P[b]).max() > cos_lim:
-                    continue
-                chosen = (v, rr, new_edges)
-                break
-            if chosen is None:
-                continue
-            v, rr, new_edges = chosen
-            for fi in fs:
-                alive[fi] = False
-                for x in F[fi]:
-                    vf[x].discard(fi)
-            for w in rr:
-                edges.discard((u, w) if u < w else (w, u))
-            edges.update(new_edges)
-            for i in range(1, len(rr) - 1):
-                F.append([v, rr[i], rr[i + 1]])
-                alive.append(True)
-                for x in F[-1]:
-                    vf[x].add(len(F) - 1)
-            removed[u] = True
-            n_alive -= 1
-    out = np.asarray([t for t, a in zip(F, alive, strict=True) if a], np.int64)
-    keep = np.flatnonzero(~removed)
-    remap = -np.ones(nv, np.int64)
-    remap[keep] = np.arange(len(keep))
-    return remap[out], keep
-
-
-def remesh(
-    vertices, faces, *, num_vertices: int, subdivisions: int = 0, seed: int = 0
-) -> tuple[np.ndarray, sparse.csr_matrix]:
-    """A linear re-meshing: midpoint subdivision then random decimation by half-edge
-    collapses (topology and vertex count change; edge-manifoldness and orientation kept).
-
-    Every new vertex is a fixed linear combination of the old ones (a subdivision midpoint or
-    a surviving vertex), so ``S @ other_vertices`` re-meshes any other pose of the same mesh
-    (a sketch) exactly the same way.
-
-    Args:
-        vertices: ``(V, 3)``; faces: ``(F, 3)``.
-        num_vertices: vertex count to decimate to (fewer if the collapses run out).
-        subdivisions: midpoint subdivisions first (each about quadruples the triangles).
-        seed: random seed of the collapse order.
-
-    Returns:
-        ``faces`` ``(F', 3)`` int64 and ``S`` ``(V', V)`` sparse: new vertices ``= S @ vertices``.
-    """
-    v = _np(vertices)
-    f = _np(faces, np.int64)
-    rng = np.random.default_rng(seed)
-    S = sparse.identity(len(v), format="csr")
-    for _ in range(subdivisions):
-        f, S1 = _subdivide_midpoint(f, S.shape[0])
-        S = (S1 @ S).tocsr()
-    f, keep = _decimate(S @ v, f, num_vertices, rng)
-    return f, S[keep].tocsr()
-
-
-@dataclass
-class SyntheticTarget:
-    """A synthetic target face made by :func:`synthetic_target` (see there)."""
-
-    neutral: np.ndarray  # (V_t, 3) the target's neutral (target topology, frame, mm)
-    faces: np.ndarray  # (F_t, 3)
-    landmarks: np.ndarray  # (68,) target vertex ids of the rig's ibug68 landmarks
-    identity: np.ndarray  # (V, 3) the new identity on the rig's topology (rig frame, cm)
-    truth: np.ndarray  # (V, 3) the identity in the target frame: where each template
-    #                    vertex should land
-    remesh: sparse.csr_matrix  # (V_t, V): target vertices = remesh @ rig-topology vertices
-    scale: float
-    rotation: np.ndarray
-    translation: np.ndarray
-    coefficients: np.ndarray  # (K,) identity coefficients
-
-    def to_target(self, rig_topology_vertices) -> np.ndarray:
-        """``(..., V, 3)`` rig-topology vertices (rig frame) -> target vertices (re-meshed,
-        target frame and units)."""
-        x = _np(rig_topology_vertices)
-        x = self.scale * x @ self.rotation.T + self.translation
-        flat = np.moveaxis(x, -2, 0)
-        out = self.remesh @ flat.reshape(flat.shape[0], -1)
-        return np.moveaxis(out.reshape(-1, *flat.shape[1:]), 0, -2)
-
-    def sketch(
-        self,
-        deltas,
-        weights,
-        *,
-        seed: int = 0,
-        noise: float = 0.05,
-        twist: float = 0.3,
-        twist_fraction: float = 0.05,
-    ) -> np.ndarray:
-        """The same person with known blendshape weights, as the known-AU benchmark makes a
-        sketch (Gaussian ``noise`` per coordinate on every vertex, ``twist_fraction`` of the
-        vertices offset by ``twist`` in random directions; both in the rig's units), then
-        re-meshed and moved exactly like the neutral.
-
-        Args:
-            deltas: ``(N, V, 3)`` the rig's blendshape deltas (rig frame and units).
-            weights: ``(N,)``.
-
-        Returns:
-            ``(V_target, 3)`` the target's sketch (target topology, frame and units).
-        """
-        rng = np.random.default_rng(seed)
-        D, w = _np(deltas), _np(weights).reshape(-1)
-        V = len(self.identity)
-        x = self.identity + np.einsum("n,nvd->vd", w, D)
-        x = x + noise * rng.standard_normal((V, 3))
-        idx = rng.permutation(V)[: int(round(twist_fraction * V))]
-        d = rng.standard_normal((len(idx), 3))
-        x[idx] += twist * d / np.linalg.norm(d, axis=1, keepdims=True)
-        return self.to_target(x)
-
-    def trimesh(self, vertices=None):
-        import trimesh
-
-        return trimesh.Trimesh(self.neutral if vertices is None else vertices, self.faces,
-                               process=False)
-
-
-def random_weights(num_shapes: int, *, seed: int = 0, max_active: int = 6) -> np.ndarray:
-    """Known-AU weights: 1..``max_active`` random shapes with weights in ``[0.2, 1]``."""
-    rng = np.random.default_rng(seed)
-    k = int(rng.integers(1, max_active + 1))
-    w = np.zeros(num_shapes)
-    w[rng.permutation(num_shapes)[:k]] = rng.uniform(0.2, 1.0, k)
-    return w
-
-
-def synthetic_target(
-    neutral,
-    faces,
-    identity_modes,
-    landmarks,
-    *,
-    seed: int = 0,
-    num_vertices: int | None = None,
-    subdivisions: int | None = None,
-    units_scale: float = 10.0,
-    rotation_deg: float = 20.0,
-    translation: float = 50.0,
-) -> SyntheticTarget:
-    r"""A target face that is a genuinely different face and mesh from the rig.
-
-    A new identity ``neutral + sum_k c_k identity_modes[k]`` with ``c ~ N(0, 1)``, re-meshed
-    (:func:`remesh`; by default one of: no subdivision and decimation to 5-8k vertices, or one
-    subdivision and decimation to 11-14k), scaled by ``units_scale`` (cm -> mm) and moved by a
-    random rotation (about ``rotation_deg`` degrees) and translation. The landmarks are the
-    nearest target vertices to the rig's landmark vertices (an annotator's error of up to
-    half an edge).
-
-    Args:
-        neutral: ``(V, 3)`` rig neutral; faces: ``(F, 3)``; identity_modes: ``(K, V, 3)``;
-        landmarks: ``(L,)`` rig landmark vertex ids.
-        seed: the random seed (identity, mesh, motion).
-
-    Returns:
-        :class:`SyntheticTarget`.
-    """
-    from scipy.spatial import cKDTree
-    from scipy.spatial.transform import Rotation
-
-    rng = np.random.default_rng(seed)
-    x = _np(neutral)
-    modes = _np(identity_modes)
-    c = rng.standard_normal(modes.shape[0])
-    ident = x + np.einsum("k,kvd->vd", c, modes)
-    if subdivisions is None:
-        subdivisions = int(rng.integers(0, 2))
-    if num_vertices is None:
-        lo, hi = ((5000, 8000), (11000, 14000))[min(subdivisions, 1)]
-        num_vertices = int(rng.integers(lo, hi))
-    f, S = remesh(ident, faces, num_vertices=num_vertices, subdivisions=subdivisions,
-                  seed=seed)
-    axis = rng.standard_normal(3)
-    axis /= np.linalg.norm(axis)
-    R = Rotation.from_rotvec(np.radians(rotation_deg) * axis).as_matrix()
-    t = rng.standard_normal(3) * translation
-    truth = units_scale * ident @ R.T + t
-    tv = S @ truth
-    lm = _np(landmarks, np.int64)
-    ids = cKDTree(tv).query(truth[lm])[1]
-    return SyntheticTarget(
-        neutral=tv, faces=f, landmarks=np.asarray(ids, np.int64), identity=ident, truth=truth,
-        remesh=S, scale=units_scale, rotation=R, translation=t, coefficients=c,
-    )

@@ -170,7 +170,7 @@ def render_neutral(rig, *, image_size: int = 512, supersample: int = 2):
         ``(image_bgr (S, S, 3) uint8, project (callable (P, 3) rig points -> (P, 3) pixels u, v
         and camera depth), visible (V,) bool, face_height_px float)``.
     """
-    from torchface.render import PinholeCamera, project, rasterize, render_mesh
+    from torchface.render.raster import PinholeCamera, project, rasterize, render_mesh
 
     neutral = rig.neutral.detach().cpu().double().numpy()
     faces = rig.faces.detach().cpu().long()
@@ -213,7 +213,7 @@ def mediapipe_correspondence(rig, models_dir=None, *, cache: bool = True) -> dic
     See the module docstring (``method="render"``) for the procedure.
 
     Args:
-        rig: a :class:`~torchface.rig.BlendshapeRig` with triangles (``rig.faces``).
+        rig: a :class:`~torchface.core.rig.BlendshapeRig` with triangles (``rig.faces``).
         models_dir: model cache folder.
         cache: use and fill the memory and disk caches.
 
@@ -228,8 +228,8 @@ def mediapipe_correspondence(rig, models_dir=None, *, cache: bool = True) -> dic
         ModelNotInstalledError: the models are missing.
         RuntimeError: the model does not see a face in the render.
     """
-    from torchface.landmarks.detector import EYE_CORNERS, FaceMeshModel, Roi
-    from torchface.landmarks.models import model_sha256
+    from torchface.video.detector import EYE_CORNERS, FaceMeshModel, Roi
+    from torchface.video.models import model_sha256
 
     if rig.faces.numel() == 0:
         raise ValueError("the rig has no triangles: cannot render it to place the 468 "
@@ -298,7 +298,7 @@ def scheme_vertices(rig, scheme: str, *, method: str = "auto", models_dir=None) 
     """Which points of a landmark scheme drive which rig vertices.
 
     Args:
-        rig: a :class:`~torchface.rig.BlendshapeRig`.
+        rig: a :class:`~torchface.core.rig.BlendshapeRig`.
         scheme: ``"ibug68"`` or ``"mediapipe468"``.
         method: for ``mediapipe468`` without the rig's own ``mediapipe468`` landmarks:
             ``"render"`` (run the face mesh on a render of the rig, cached), ``"ibug68"`` (the
@@ -333,7 +333,7 @@ def scheme_vertices(rig, scheme: str, *, method: str = "auto", models_dir=None) 
                              "expected 468")
         return torch.arange(468, device=device), own.to(device).long()
     if method == "auto":
-        from torchface.landmarks.models import models_installed
+        from torchface.video.models import models_installed
 
         method = "render" if rig.faces.numel() and models_installed(models_dir) else "ibug68"
         if method == "ibug68":

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from torchface.landmarks.schemes import SCHEMES, mediapipe_to_ibug68
+from torchface.video.schemes import SCHEMES, mediapipe_to_ibug68
 
 __all__ = ["LandmarkTrack", "is_landmark_file", "read_landmarks", "write_landmarks"]
 

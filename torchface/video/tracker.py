@@ -1,16 +1,16 @@
 r"""Frame-by-frame expression reproduction: a face video (or landmark track) -> weights per frame.
 
 Per frame (DESIGN.md section 1): landmarks -> head pose -> a sketch of the rig's landmark
-vertices measured from the person's own neutral (:mod:`torchface.lift`) -> eq (9) with the
-core's batched exact solver (:func:`torchface.optimize.fit_weights`). Then, over time:
+vertices measured from the person's own neutral (:mod:`torchface.video.lift`) -> eq (9) with the
+core's batched exact solver (:func:`torchface.core.fit.fit_weights`). Then, over time:
 
 * **Pose and expression together.** The pose is solved on the person's face *with its current
   expression* and the expression on the sketch lifted with that pose, alternating
   ``iterations`` times per frame (all frames of a chunk as one batch). Landmarks the rig's
-  shapes move a lot weigh less in the pose (:func:`torchface.lift.rigidity_weights`).
+  shapes move a lot weigh less in the pose (:func:`torchface.video.lift.rigidity_weights`).
 * **The person's neutral** is estimated once from the first ``calibration_frames`` frames: the
   frames that look least expressive against the rig's neutral, their lifted landmarks'
-  median (:func:`torchface.lift.estimate_neutral`), refined once; or frame ``neutral_frame``
+  median (:func:`torchface.video.lift.estimate_neutral`), refined once; or frame ``neutral_frame``
   as given. The rig's identity modes are not used: the solver only sees the landmark
   vertices, and the estimate captures the person's shape there directly (with a detector's
   static bias, which should be cancelled too).
@@ -33,7 +33,6 @@ core's batched exact solver (:func:`torchface.optimize.fit_weights`). Then, over
 
 from __future__ import annotations
 
-import math
 import os
 import warnings
 from collections.abc import Iterator
@@ -44,7 +43,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchface.lift import Lifter, camera_matrix, estimate_neutral, project
+from torchface.video.lift import Lifter, camera_matrix, estimate_neutral, project
+from torchface.video.smoothing import _fill, jitter, smoothing_margin
 
 __all__ = [
     "track",
@@ -52,12 +52,8 @@ __all__ = [
     "TrackResult",
     "TrackChunk",
     "SequenceSolver",
-    "whittaker_smooth",
-    "smoothing_margin",
-    "jitter",
     "SCHEME_POINTS",
     "EYE_CORNERS",
-    "synthesize_landmarks",
 ]
 
 #: landmark count of each scheme
@@ -65,106 +61,6 @@ SCHEME_POINTS = {"ibug68": 68, "mediapipe468": 468}
 #: outer eye corners of each scheme (for the inter-ocular distance)
 EYE_CORNERS = {"ibug68": (36, 45), "mediapipe468": (33, 263)}
 LANDMARK_SUFFIXES = (".npz", ".csv")
-
-
-# --------------------------------------------------------------------------------------------
-# temporal smoothing
-# --------------------------------------------------------------------------------------------
-def whittaker_smooth(y: np.ndarray, smooth: float, valid: np.ndarray | None = None) -> np.ndarray:
-    r"""Zero-lag smoothing of a sequence: the Whittaker smoother with a 2nd-difference penalty.
-
-    ``z = argmin sum_t v_t ||z_t - y_t||^2 + smooth^4 sum_t ||z_{t+1} - 2 z_t + z_{t-1}||^2``,
-    i.e. ``(V + smooth^4 D^T D) z = V y`` (pentadiagonal, solved banded in ``O(T)``). Frames
-    with ``v_t = 0`` are filled in smoothly from their neighbours (linear extrapolation past
-    the last valid frame: callers hold values there instead).
-
-    Args:
-        y: ``(T, C)`` (or ``(T,)``) sequence; rows with ``valid`` false may hold anything
-            finite.
-        smooth: time scale in frames (``>= 0``); the response halves at a period of about
-            ``2 pi smooth`` frames. 0 returns ``y`` unchanged.
-        valid: ``(T,)`` bool, frames to fit (default all).
-
-    Returns:
-        ``(T, C)`` smoothed sequence, float64.
-
-    Raises:
-        ValueError: ``smooth < 0`` or mismatched lengths.
-    """
-    from scipy.linalg import solveh_banded
-
-    y = np.asarray(y, dtype=np.float64)
-    squeeze = y.ndim == 1
-    Y = y[:, None] if squeeze else y
-    T = Y.shape[0]
-    if smooth < 0:
-        raise ValueError(f"smooth must be >= 0, got {smooth}")
-    v = np.ones(T) if valid is None else np.asarray(valid, dtype=np.float64).reshape(-1)
-    if v.shape[0] != T:
-        raise ValueError(f"valid has {v.shape[0]} frames, y has {T}")
-    if smooth == 0 or T < 3:
-        return Y.copy() if not squeeze else Y[:, 0].copy()
-    lam = float(smooth) ** 4
-    diag = np.zeros(T)
-    off1 = np.zeros(T - 1)
-    off2 = np.zeros(T - 2)
-    i = np.arange(T - 2)
-    np.add.at(diag, i, 1.0)
-    np.add.at(diag, i + 1, 4.0)
-    np.add.at(diag, i + 2, 1.0)
-    np.add.at(off1, i, -2.0)
-    np.add.at(off1, i + 1, -2.0)
-    off2 += 1.0
-    ab = np.zeros((3, T))
-    ab[2] = v + lam * diag + 1e-10
-    ab[1, 1:] = lam * off1
-    ab[0, 2:] = lam * off2
-    Z = solveh_banded(ab, v[:, None] * np.nan_to_num(Y), lower=False, check_finite=False)
-    return Z[:, 0] if squeeze else Z
-
-
-def smoothing_margin(smooth: float) -> int:
-    """Look-ahead (and look-behind) in frames after which the smoother's influence is < 1e-4.
-
-    The impulse response of :func:`whittaker_smooth` decays like ``exp(-n / (sqrt(2) smooth))``.
-    """
-    return int(math.ceil(13.0 * max(float(smooth), 0.0))) + 8
-
-
-def _fill(y: np.ndarray, valid: np.ndarray, smooth: float, hold_before, hold_value):
-    """Smooth the valid rows of ``y (T, C)`` and fill the others (see the module docstring)."""
-    T = y.shape[0]
-    out = np.empty_like(y, dtype=np.float64)
-    idx = np.flatnonzero(valid)
-    if idx.size == 0:
-        out[:] = hold_value[None]
-        return out
-    if smooth > 0:
-        out[:] = whittaker_smooth(y, smooth, valid)
-    else:
-        t = np.arange(T)
-        for c in range(y.shape[1]):
-            out[:, c] = np.interp(t, idx, y[idx, c])
-    # hold, never extrapolate: after the last face frame and before the first one
-    out[idx[-1] + 1:] = out[idx[-1]]
-    out[: idx[0]] = hold_before[None]
-    return out
-
-
-def jitter(weights, face_found=None) -> float:
-    """Mean absolute second difference of ``weights (T, N)`` over runs of face frames."""
-    W = np.asarray(weights.detach().cpu() if hasattr(weights, "detach") else weights,
-                   dtype=np.float64)
-    if W.shape[0] < 3:
-        return 0.0
-    d2 = W[2:] - 2 * W[1:-1] + W[:-2]
-    if face_found is not None:
-        f = np.asarray(face_found.cpu() if hasattr(face_found, "cpu") else face_found, bool)
-        ok = f[2:] & f[1:-1] & f[:-2]
-        if not ok.any():
-            return 0.0
-        d2 = d2[ok]
-    return float(np.abs(d2).mean())
 
 
 # --------------------------------------------------------------------------------------------
@@ -177,7 +73,7 @@ class TrackChunk:
     Attributes:
         frames: ``(B,)`` int64 frame indices; times: ``(B,)`` seconds.
         weights: ``(B, N)``; pose: ``(B, 6)`` (``rx, ry, rz`` axis-angle rad, ``tx, ty, tz``
-            rig units, :mod:`torchface.lift` convention); face_found: ``(B,)`` bool.
+            rig units, :mod:`torchface.video.lift` convention); face_found: ``(B,)`` bool.
         landmarks: ``(B, P, D)`` observed landmarks of the scheme (pixels, ``D`` 2 or 3;
             NaN without a face).
         fitted: ``(B, K, 2)`` the fitted face's landmark vertices projected (pixels), for the
@@ -264,7 +160,7 @@ def _correspondence(rig, scheme: str):
         raise ValueError(f"unknown landmark scheme {scheme!r}; expected one of "
                          f"{sorted(SCHEME_POINTS)}")
     try:
-        from torchface.landmarks import scheme_vertices
+        from torchface.video import scheme_vertices
     except ImportError:
         scheme_vertices = None
     if scheme_vertices is not None:
@@ -277,18 +173,18 @@ def _correspondence(rig, scheme: str):
                              "with rig.add_landmarks('ibug68', ids)")
         return torch.arange(68), rig.landmarks["ibug68"].cpu()
     raise ValueError(f"no correspondence of {scheme!r} landmarks to this rig's vertices "
-                     "(needs torchface.landmarks.scheme_vertices)")
+                     "(needs torchface.video.scheme_vertices)")
 
 
 class SequenceSolver:
     r"""Pose, lifting and eq (9) for batches of frames of one sequence.
 
     Args:
-        rig: the :class:`~torchface.rig.BlendshapeRig`.
+        rig: the :class:`~torchface.core.rig.BlendshapeRig`.
         scheme: ``"ibug68"`` or ``"mediapipe468"``.
         image_size: ``(W, H)``.
         focal: focal length in pixels (default ``max(W, H)``).
-        lam, gamma, lower, upper, solver: passed to :func:`~torchface.optimize.fit_weights`.
+        lam, gamma, lower, upper, solver: passed to :func:`~torchface.core.fit.fit_weights`.
         iterations: pose/expression alternations per frame.
 
     Raises:
@@ -297,7 +193,7 @@ class SequenceSolver:
 
     def __init__(self, rig, scheme: str, image_size, *, focal=None, lam=None, gamma=0.0,
                  lower=0.0, upper=1.0, solver="exact", iterations: int = 3) -> None:
-        from torchface.optimize import DEFAULT_LAMBDA
+        from torchface.core.fit import DEFAULT_LAMBDA
 
         self.rig = rig
         self.scheme = scheme
@@ -327,7 +223,7 @@ class SequenceSolver:
         return uv, z
 
     def fit(self, weights_sketch: Tensor, init=None) -> Tensor:
-        from torchface.optimize import fit_weights
+        from torchface.core.fit import fit_weights
 
         # LBFGS needs autograd even where the caller runs under no_grad
         with torch.enable_grad() if self.solver == "lbfgs" else torch.no_grad():
@@ -364,7 +260,7 @@ class SequenceSolver:
             points: ``(T, P, D)`` landmarks of the calibration frames.
             valid: ``(T,)`` bool.
             neutral_frame: absolute frame index of a neutral frame, or ``None`` (robust
-                estimate, :func:`torchface.lift.estimate_neutral`).
+                estimate, :func:`torchface.video.lift.estimate_neutral`).
             first_index: absolute index of ``points[0]``.
 
         Returns:
@@ -413,13 +309,13 @@ class _Stream:
             track = source
         elif isinstance(source, (str, os.PathLike)) and Path(source).suffix.lower() in \
                 LANDMARK_SUFFIXES and Path(source).is_file():
-            from torchface.landmarks import read_landmarks
+            from torchface.video import read_landmarks
 
             track = read_landmarks(source)
         if track is not None:
             self._init_track(track, scheme, fps)
         else:
-            from torchface.landmarks import open_frames
+            from torchface.video import open_frames
 
             self.frame_source = open_frames(source, fps=fps) if fps else open_frames(source)
             self.fps = float(self.frame_source.fps)
@@ -443,7 +339,7 @@ class _Stream:
         valid = valid & np.isfinite(lm).all((1, 2))
         if scheme is not None and scheme != sch:
             if scheme == "ibug68" and sch == "mediapipe468":
-                from torchface.landmarks import mediapipe_to_ibug68
+                from torchface.video import mediapipe_to_ibug68
 
                 lm = np.asarray(mediapipe_to_ibug68(lm), dtype=np.float32)
                 sch = "ibug68"
@@ -480,12 +376,12 @@ class _Stream:
             return
         tracker = self.tracker
         if tracker is None:
-            from torchface.landmarks import FaceTracker
+            from torchface.video import FaceTracker
 
             tracker = self.tracker = FaceTracker()
         convert = None
         if self.scheme == "ibug68":
-            from torchface.landmarks import mediapipe_to_ibug68
+            from torchface.video import mediapipe_to_ibug68
 
             convert = mediapipe_to_ibug68
         for i, t, image in self.frame_source.frames(start):
@@ -530,7 +426,7 @@ def track_iter(
             the smoother's look-behind (and the calibration when ``neutral`` is not given).
         neutral: ``(K, 3)`` a neutral estimated before (skips the calibration).
         tracker: a landmark tracker with ``process(image) -> face | None`` (default
-            :class:`torchface.landmarks.FaceTracker`).
+            :class:`torchface.video.FaceTracker`).
         info: a dict filled, before the first chunk, with ``solver`` (the
             :class:`SequenceSolver`), ``fps``, ``image_size``, ``length``, ``scheme``,
             ``margin``, ``frame_source``.
@@ -753,15 +649,15 @@ def track(
 
     Args:
         source: a video file, an image, a folder of images, a landmark file (``.npz`` /
-            OpenFace ``.csv``, see :func:`torchface.landmarks.read_landmarks`) or an in-memory
+            OpenFace ``.csv``, see :func:`torchface.video.read_landmarks`) or an in-memory
             landmark track (anything with ``landmarks (T, P, 2|3)``, ``scheme``, ``fps``,
             ``image_size`` and optional ``valid (T,)``, e.g. a
-            :class:`torchface.landmarks.LandmarkTrack`).
-        rig: the :class:`~torchface.rig.BlendshapeRig` to drive.
+            :class:`torchface.video.LandmarkTrack`).
+        rig: the :class:`~torchface.core.rig.BlendshapeRig` to drive.
         smooth: temporal smoothing time scale in frames (0: off; see :func:`whittaker_smooth`).
         neutral_frame: a frame showing the person's neutral face (default: estimated).
-        solver: ``"exact"`` or ``"lbfgs"`` (:func:`~torchface.optimize.fit_weights`).
-        lam, gamma: eq (9)'s ``lambda`` (default :data:`~torchface.optimize.DEFAULT_LAMBDA`)
+        solver: ``"exact"`` or ``"lbfgs"`` (:func:`~torchface.core.fit.fit_weights`).
+        lam, gamma: eq (9)'s ``lambda`` (default :data:`~torchface.core.fit.DEFAULT_LAMBDA`)
             and ``gamma``.
         focal: focal length in pixels (default ``max(W, H)``).
         scheme: landmark scheme to fit (default: the track's; for images the face mesh's 468
@@ -799,51 +695,3 @@ def track(
         scheme=info["scheme"], camera=sol.camera, point_ids=sol.point_ids,
         vertex_ids=sol.vertex_ids, neutral=sol.lifter.neutral,
     )
-
-
-# --------------------------------------------------------------------------------------------
-# known truth
-# --------------------------------------------------------------------------------------------
-def synthesize_landmarks(
-    rig,
-    weights,
-    pose,
-    *,
-    image_size=(1280, 720),
-    focal: float | None = None,
-    noise_px: float = 0.0,
-    neutral=None,
-    fps: float = 30.0,
-    seed: int = 0,
-):
-    r"""The 68 iBUG landmarks a pinhole camera sees of a rig driven by known weights and pose.
-
-    For tests and demos with known truth: ``u = proj(R (S0 + D w)_ibug + t) + noise``.
-
-    Args:
-        rig: a rig with ``ibug68`` landmarks.
-        weights: ``(T, N)``; pose: ``(T, 6)`` (:mod:`torchface.lift` convention).
-        image_size: ``(W, H)``; focal: pixels (default ``max(W, H)``).
-        noise_px: standard deviation of Gaussian pixel noise.
-        neutral: ``(V, 3)`` or ``(68, 3)`` the person's neutral (default the rig's): a
-            different identity, so that tracking has to find the person's own neutral.
-        fps: frame rate recorded in the track; seed: noise seed.
-
-    Returns:
-        :class:`torchface.landmarks.LandmarkTrack` (``ibug68``, all frames valid).
-    """
-    from torchface.landmarks import LandmarkTrack
-
-    ids = _correspondence(rig, "ibug68")[1].to(rig.device)
-    W = torch.as_tensor(weights, dtype=torch.float64)
-    P = torch.as_tensor(pose, dtype=torch.float64)
-    base = rig.neutral.double() if neutral is None else torch.as_tensor(neutral).double()
-    base = base[ids] if base.shape[0] != ids.numel() else base
-    X = base + torch.einsum("tn,nkc->tkc", W, rig.deltas.double()[:, ids])
-    K = camera_matrix(image_size, focal, dtype=torch.float64)
-    uv = project(X, P, K)
-    if noise_px > 0:
-        g = torch.Generator().manual_seed(int(seed))
-        uv = uv + noise_px * torch.randn(uv.shape, generator=g, dtype=torch.float64)
-    return LandmarkTrack(uv.numpy().astype(np.float32), "ibug68", fps, tuple(image_size),
-                         np.ones(uv.shape[0], bool))

@@ -1,6 +1,6 @@
 """MediaPipe's face detector and face mesh, run by OpenCV's DNN module alone.
 
-Two TFLite models (see :mod:`torchface.landmarks.models`), read with
+Two TFLite models (see :mod:`torchface.video.models`), read with
 ``cv2.dnn.readNetFromTFLite`` (OpenCV 4.8+ and 5.x):
 
 * **BlazeFace short range** (:class:`BlazeFace`): a 128 x 128 RGB image in ``[-1, 1]``
@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from torchface.landmarks.models import model_path
+from torchface.video.models import model_path
 
 __all__ = [
     "BlazeFace",
@@ -171,7 +171,7 @@ class BlazeFace:
     """MediaPipe's short-range face detector (faces within about 2 m of the camera).
 
     Args:
-        models_dir: model cache folder (default: see :func:`~torchface.landmarks.model_path`).
+        models_dir: model cache folder (default: see :func:`~torchface.video.model_path`).
         min_score: detections below this confidence are dropped (MediaPipe: 0.5).
         iou_threshold: IoU above which weighted NMS merges boxes (MediaPipe: 0.3).
 
@@ -385,7 +385,7 @@ class FaceTracker:
         self.static = bool(static)
         self._haar = None
         if haar_fallback:
-            from torchface.landmarks.haar import HaarFaceDetector
+            from torchface.video.haar import HaarFaceDetector
 
             self._haar = HaarFaceDetector()
         self._previous: np.ndarray | None = None

@@ -1,10 +1,10 @@
 """Fitting blendshape weights to a sketch: eq (9) solved, and Algorithm 1's gamma sweep.
 
 :func:`fit_weights` solves eq (9) for one sketch or a batch (frames of a video, say) with the
-exact box-QP solver (:func:`torchface.solvers.solve_box_qp`) or with ``torch.optim.LBFGS`` on
-:class:`~torchface.regression.ExpressionRegression` and clamping. :func:`sweep_gamma` is the
+exact box-QP solver (:func:`torchface.core.solvers.solve_box_qp`) or with ``torch.optim.LBFGS`` on
+:class:`~torchface.core.regression.ExpressionRegression` and clamping. :func:`sweep_gamma` is the
 loop of Algorithm 1 on the vertices fitted; the full-mesh e_rms that picks gamma when fitting a
-simplified mesh is :func:`torchface.algorithm.optimize_expression`.
+simplified mesh is :func:`torchface.core.algorithm.optimize_expression`.
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torchface.regression import ExpressionRegression, select_sketch, system
-from torchface.rig import BlendshapeRig
-from torchface.solvers import solve_box_qp
+from torchface.core.regression import ExpressionRegression, select_sketch, system
+from torchface.core.rig import BlendshapeRig
+from torchface.core.solvers import solve_box_qp
 
 __all__ = ["DEFAULT_LAMBDA", "default_lambda", "fit_weights", "sweep_gamma", "SweepResult"]
 
@@ -111,7 +111,7 @@ def fit_weights(
         vertices: ``(K,)`` vertex indices of a simplified mesh (e.g. ``rig.landmarks["ibug68"]``).
         solver: ``"exact"`` (batched projected Newton on the Gram matrix: exact to round-off,
             differentiable w.r.t. ``sketch``) or ``"lbfgs"`` (``torch.optim.LBFGS`` on
-            :class:`~torchface.regression.ExpressionRegression`, weights clamped to the box
+            :class:`~torchface.core.regression.ExpressionRegression`, weights clamped to the box
             after each step).
         init: ``(..., N)`` starting weights (default zeros, as Algorithm 1).
         max_iter: solver iterations (default 200 pivoting steps / 10000 LBFGS iterations;
@@ -292,7 +292,7 @@ def sweep_gamma(
 
     Note that e_rms on the fitted vertices can only grow with gamma (a larger penalty): to
     *choose* gamma meaningfully on a simplified mesh, measure against the full sketch with
-    :func:`torchface.algorithm.optimize_expression`.
+    :func:`torchface.core.algorithm.optimize_expression`.
 
     Args:
         rig, sketch, lam, vertices, lower, upper: as :func:`fit_weights`; ``sketch`` is

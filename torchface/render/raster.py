@@ -18,7 +18,7 @@ Two cameras:
 
 Example:
     >>> import torch
-    >>> from torchface.render import render_mesh
+    >>> from torchface.render.raster import render_mesh
     >>> v = torch.tensor([[-1., -1, 0], [1, -1, 0], [0, 1, 0]])
     >>> img = render_mesh(v, torch.tensor([[0, 1, 2]]), image_size=(64, 64))
     >>> img.shape, img.dtype

@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from torchface.cli import CommandError
-    from torchface.landmarks import models
+    from torchface.video import models
 
     if args.action is None:
         args.action = "path"

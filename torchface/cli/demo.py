@@ -70,8 +70,8 @@ def synthetic_track(rig, frames: int, *, fps: float = 30.0, image_size=(640, 480
     import numpy as np
     import torch
 
-    from torchface.landmarks import LandmarkTrack
-    from torchface.lift import camera_matrix, project
+    from torchface.video import LandmarkTrack
+    from torchface.video.lift import camera_matrix, project
 
     t = torch.arange(frames, dtype=torch.float64) / fps
     dur = frames / fps
@@ -118,11 +118,11 @@ def run(args) -> int:
     import torch
     from tqdm.auto import tqdm
 
-    from torchface.algorithm import optimize_expression
     from torchface.builtin import builtin_vertex_colors, load_builtin_rig
+    from torchface.core.algorithm import optimize_expression
     from torchface.export.figures import expression_figure, png_bytes, rms_figure, track_figure
     from torchface.export.report import GammaSlider, write_report
-    from torchface.render import fit_camera, render_mesh
+    from torchface.render.raster import fit_camera, render_mesh
 
     t0 = time.perf_counter()
     out = Path(args.out)
@@ -207,7 +207,7 @@ def run(args) -> int:
                         "gamma; the suggested gamma is the one of least e_rms.", []),
             ("Frame by frame", f"A synthetic iBUG-68 landmark track ({args.frames} frames, "
                                f"known weights and head motion) tracked with "
-                               f"torchface.sequence.track; mean absolute weight error {err:.3f}.",
+                               f"torchface.track; mean absolute weight error {err:.3f}.",
              [("recovered weight curves over the truth", track_png)]),
         ],
         sliders=sliders,
@@ -224,8 +224,8 @@ def run(args) -> int:
 
 
 def _track(track, rig):
-    """Weights ``(T, N)`` tracked from a landmark track by :func:`torchface.sequence.track`."""
-    from torchface.sequence import track as track_fn
+    """Weights ``(T, N)`` tracked from a landmark track by :func:`torchface.video.tracker.track`."""
+    from torchface.video.tracker import track as track_fn
 
     res = track_fn(track, rig, progress=False)
     return res.weights.float()

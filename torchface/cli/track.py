@@ -60,7 +60,7 @@ def run(args) -> int:
     from torchface.cli import CommandError
     from torchface.export.csv import WeightsCSVWriter, read_weights_csv, write_live_link_csv
     from torchface.io.rigs import load_rig
-    from torchface.sequence import track_iter
+    from torchface.video.tracker import track_iter
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():

@@ -1,0 +1,1 @@
+"""A small torch software renderer: cameras, rasterisation, shading, overlays."""
