@@ -14,6 +14,13 @@ import numpy as np
 __all__ = ["read_obj", "write_obj"]
 
 
+#: OBJ files larger than this are refused before reading (a face rig's OBJ is a few MB; the
+#: ICT head, 26,719 vertices, is 2 MB). Raise it for a larger scan.
+MAX_OBJ_BYTES = 1 << 30
+#: a longer line is not an OBJ line (the longest real ones, faces of big polygons, are < 1 KB)
+MAX_LINE_BYTES = 1 << 16
+
+
 def read_obj(path, *, return_polygons: bool = False):
     """Read an OBJ file's vertices and faces.
 
@@ -25,55 +32,92 @@ def read_obj(path, *, return_polygons: bool = False):
     Returns:
         ``vertices`` ``(V, 3)`` float64 (the file's units) and ``faces`` ``(F, 3)`` int64,
         0-based, polygons fan-triangulated (and the polygon index, if asked). Texture and
-        normal indices (``f 1/2/3``) are ignored.
+        normal indices (``f 1/2/3``) are ignored; tokens may be separated by spaces or tabs.
 
     Raises:
         FileNotFoundError: no such file.
-        ValueError: no vertices, malformed lines, face indices out of range, NaN/Inf.
+        ValueError: the file is larger than :data:`MAX_OBJ_BYTES` or has a line longer than
+            :data:`MAX_LINE_BYTES` (checked before the data is held in memory); no vertices,
+            malformed lines, face indices out of range, NaN/Inf. The message names the file
+            (and the line).
     """
+    from array import array
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such OBJ file")
-    verts: list[str] = []
-    faces: list[list[int]] = []
-    polys: list[int] = []
+    size = path.stat().st_size
+    if size > MAX_OBJ_BYTES:
+        raise ValueError(
+            f"{path}: {size / 2**20:.0f} MB is larger than the {MAX_OBJ_BYTES / 2**20:.0f} MB "
+            "an OBJ face mesh is read up to (raise torchface.io.obj.MAX_OBJ_BYTES for a bigger "
+            "mesh)"
+        )
+    # flat typed arrays: 8 bytes a number, where lists of Python floats take 4 times that
+    coords = array("d")
+    faces = array("q")
+    polys = array("q")
     npoly = 0
-    with open(path, encoding="utf-8", errors="replace") as fh:
-        for lineno, line in enumerate(fh, 1):
-            if line.startswith("v "):
-                verts.append(line[2:])
-            elif line.startswith("f "):
+    nverts = 0
+    with open(path, "rb") as fh:
+        lineno = 0
+        while True:
+            raw = fh.readline(MAX_LINE_BYTES + 1)
+            if not raw:
+                break
+            lineno += 1
+            if len(raw) > MAX_LINE_BYTES:
+                raise ValueError(
+                    f"{path}:{lineno}: a line longer than {MAX_LINE_BYTES} bytes (not an OBJ "
+                    "file?)"
+                )
+            head = raw[:2]
+            if head not in (b"v ", b"v\t", b"f ", b"f\t"):
+                continue
+            toks = raw.split()
+            if toks[0] == b"v":
+                if len(toks) < 4:
+                    raise ValueError(f"{path}:{lineno}: a 'v' line needs x y z")
                 try:
-                    idx = [int(tok.split("/", 1)[0]) for tok in line[2:].split()]
+                    coords.extend((float(toks[1]), float(toks[2]), float(toks[3])))
                 except ValueError:
                     raise ValueError(
-                        f"{path}:{lineno}: malformed face line {line.strip()!r}"
+                        f"{path}:{lineno}: malformed vertex line {_show(raw)}"
+                    ) from None
+                nverts += 1
+            elif toks[0] == b"f":
+                try:
+                    idx = [int(tok.split(b"/", 1)[0]) for tok in toks[1:]]
+                except ValueError:
+                    raise ValueError(
+                        f"{path}:{lineno}: malformed face line {_show(raw)}"
                     ) from None
                 if len(idx) < 3:
                     raise ValueError(f"{path}:{lineno}: a face needs 3 or more vertices")
-                n = len(verts)
-                # OBJ allows negative (relative) indices
-                idx = [i - 1 if i > 0 else n + i for i in idx]
+                # OBJ allows negative (relative) indices; 0 is never valid
+                if 0 in idx:
+                    raise ValueError(f"{path}:{lineno}: face index 0 (OBJ indices start at 1)")
+                idx = [i - 1 if i > 0 else nverts + i for i in idx]
                 for k in range(1, len(idx) - 1):
-                    faces.append([idx[0], idx[k], idx[k + 1]])
+                    faces.extend((idx[0], idx[k], idx[k + 1]))
                     polys.append(npoly)
                 npoly += 1
-    if not verts:
+    if not nverts:
         raise ValueError(f"{path}: no vertices ('v' lines) in the OBJ file")
-    try:
-        v = np.array([s.split()[:3] for s in verts], dtype=np.float64)
-    except ValueError:
-        raise ValueError(f"{path}: malformed vertex line") from None
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"{path}: every 'v' line needs x y z")
+    v = np.frombuffer(coords, dtype=np.float64).reshape(-1, 3).copy()
     if not np.isfinite(v).all():
         raise ValueError(f"{path}: vertex positions contain NaN or Inf")
-    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    f = np.frombuffer(faces, dtype=np.int64).reshape(-1, 3).copy()
     if f.size and (f.min() < 0 or f.max() >= len(v)):
         raise ValueError(f"{path}: face indices outside 1..{len(v)}")
     if return_polygons:
-        return v, f, np.asarray(polys, dtype=np.int64)
+        return v, f, np.frombuffer(polys, dtype=np.int64).copy()
     return v, f
+
+
+def _show(raw: bytes) -> str:
+    text = raw.decode("utf-8", "replace").strip()
+    return repr(text if len(text) <= 80 else text[:77] + "...")
 
 
 def write_obj(path, vertices, faces=None, *, precision: int = 6) -> Path:
