@@ -266,3 +266,19 @@ def test_magnitudes_the_dtype_cannot_hold(ict_rig, tmp_path):
 
     w = torch.tensor([0.6, 0.3], dtype=torch.float64)
     torch.testing.assert_close(fit_weights(rig, rig(w), lam=0.0), w, atol=1e-6, rtol=0)
+
+
+def test_cli_loads_partial_kits_and_refuses_scrambled_sketches(ict_rig, ict_mini_path, tmp_path,
+                                                               capsys):
+    from torchface.cli import main
+
+    with pytest.warns(UserWarning, match="partial kit"):
+        assert main(["info", str(ict_mini_path)]) == 0
+    assert "shapes:    3" in capsys.readouterr().out
+    p = save_rig(ict_rig.select_shapes(["jawOpen", "eyeBlink_L"]), tmp_path / "r.npz")
+    v = (ict_rig.neutral + 0.7 * ict_rig.deltas[ict_rig.index("jawOpen")]).numpy()
+    perm = np.random.default_rng(1).permutation(len(v))
+    write_obj(tmp_path / "s.obj", v[perm], ict_rig.faces)
+    assert main(["fit", "--rig", str(p), "--sketch", str(tmp_path / "s.obj"), "--gamma", "0",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "s.obj: its vertices are in another order" in capsys.readouterr().err

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -84,3 +85,49 @@ def test_bad_input():
         convert_weights(torch.zeros(2), ["shape0", "shape1"])
     with pytest.raises(ValueError, match="'arkit', 'facs'"):
         convert_weights(torch.zeros(1), ["jawOpen"], "blender")
+
+
+def test_cli_fit_reports_facs_names(ict_rig, tmp_path, capsys):
+    import json
+
+    from torchface.cli import main
+    from torchface.io.obj import write_obj
+    from torchface.io.rigs import save_rig
+
+    sub = ict_rig.select_shapes(["jawOpen", "mouthSmile_L", "eyeBlink_R"])
+    p = save_rig(sub, tmp_path / "r.npz")
+    w = torch.tensor([0.6, 0.8, 0.0])
+    write_obj(tmp_path / "s.obj", sub(w), sub.faces, precision=8)
+    assert main(["fit", "--rig", str(p), "--sketch", str(tmp_path / "s.obj"), "--gamma", "0",
+                 "--names", "facs", "--out", str(tmp_path / "o")]) == 0
+    out = capsys.readouterr().out
+    assert "AU12L" in out and "AU26" in out
+    res = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert res["weights_facs"]["AU12L"] == pytest.approx(0.8, abs=0.02)
+    assert res["weights_facs"]["AU45R"] == pytest.approx(0.0, abs=0.02)
+    assert res["names"] == sub.names  # the rig's own weights stay
+
+
+def test_cli_track_writes_facs_weights(ict_rig, ict_face_path, tmp_path, capsys):
+    import sys
+    from pathlib import Path
+
+    from torchface.cli import main
+    from torchface.export.csv import read_weights_csv
+    from torchface.synthetic import synthesize_landmarks
+    from torchface.video import write_landmarks
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_sequence import truth_curves
+
+    W, pose = truth_curves(ict_rig, T=20)
+    lm = write_landmarks(tmp_path / "face.npz", synthesize_landmarks(ict_rig, W, pose, seed=1))
+    assert main(["track", str(lm), "--rig", str(ict_face_path), "--out", str(tmp_path / "o"),
+                 "--no-preview", "--names", "facs"]) == 0
+    capsys.readouterr()
+    ours = read_weights_csv(tmp_path / "o" / "weights.csv")
+    facs = read_weights_csv(tmp_path / "o" / "weights_facs.csv")
+    assert facs["names"] == list(FACS_UNITS)
+    j = ict_rig.index("jawOpen")
+    np.testing.assert_allclose(facs["weights"][:, facs["names"].index("AU26")],
+                               ours["weights"][:, j], atol=1e-5)

@@ -50,6 +50,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--landmarks", default=None,
                         help="with --neutral: index FILE of the target's landmark vertices")
     parser.add_argument("--top", type=int, default=8, help="shapes shown in the table (default 8)")
+    parser.add_argument("--units", choices=("m", "cm", "mm"), default=None,
+                        help="the rig's length units, where its files do not say")
+    parser.add_argument("--mesh", default=None,
+                        help="glTF rig: the mesh whose morph targets are the shapes")
+    parser.add_argument("--names", choices=("arkit", "facs"), default=None,
+                        help="also give the weights in ARKit or FACS AU names (result.json "
+                             "'weights_arkit' / 'weights_facs'; the table uses them)")
     parser.add_argument("--out", required=True, help="output folder")
 
 
@@ -230,7 +237,7 @@ def run(args) -> int:
         raise CommandError("--landmarks needs --neutral (the target face's landmark vertices)")
     gammas = [args.gamma] if args.gamma is not None else parse_gammas(args.gammas)
     out = Path(args.out)
-    rig = load_rig(args.rig)
+    rig = load_rig(args.rig, units=args.units, mesh=args.mesh)
     sketch_v, sketch_f = read_obj(args.sketch)
 
     if args.neutral is not None:
@@ -280,6 +287,10 @@ def run(args) -> int:
         fit_rms = None
     else:
         _check_topology(rig, sketch_v, sketch_f, args.sketch)
+        from torchface.io.rigs import check_vertex_order
+
+        check_vertex_order(rig.neutral.cpu().numpy(), rig.faces.cpu().numpy(), sketch_v,
+                           name=str(args.sketch))
         from torchface.core.algorithm import optimize_expression
 
         vertices = _resolve_rig_vertices(rig, args.vertices)
@@ -296,6 +307,13 @@ def run(args) -> int:
         mesh_v, mesh_f = res.best_mesh, rig.faces
 
     result.update(rig=str(args.rig), sketch=str(args.sketch))
+    if args.names is not None:
+        from torchface.names import convert_weights
+
+        conv, names = convert_weights(torch.tensor(weights, dtype=torch.float64), names,
+                                      args.names)
+        weights = conv.tolist()
+        result[f"weights_{args.names}"] = dict(zip(names, weights, strict=True))
     out.mkdir(parents=True, exist_ok=True)
     (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
     write_obj(out / "optimized.obj", mesh_v, mesh_f)

@@ -16,12 +16,17 @@ DESCRIPTION = (
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("rig", nargs="?", default="builtin",
                         help="rig file or folder, or 'builtin' (default)")
+    parser.add_argument("--units", choices=("m", "cm", "mm"), default=None,
+                        help="the rig's length units, where the files do not say")
+    parser.add_argument("--mesh", default=None,
+                        help="glTF: the mesh whose morph targets are the shapes (default: the "
+                             "one with the most)")
 
 
 def run(args) -> int:
     from torchface.io.rigs import load_rig
 
-    rig = load_rig(args.rig)
+    rig = load_rig(args.rig, units=args.units, mesh=args.mesh)
     facs = None
     if args.rig == "builtin":
         from torchface.builtin import facs_name
@@ -35,11 +40,16 @@ def run(args) -> int:
     lms = ", ".join(f"{k} ({v.numel()} points)" for k, v in rig.landmarks.items()) or "none"
     print(f"  landmarks: {lms}")
     lo, hi = rig.neutral.amin(0).tolist(), rig.neutral.amax(0).tolist()
-    ext = " x ".join(f"{b - a:.2f}" for a, b in zip(lo, hi, strict=True))
+    import math
+
+    # enough decimals for 3 significant digits of the extent (a metre rig is not all 0.00)
+    width = max(b - a for a, b in zip(lo, hi, strict=True))
+    dec = max(2, 3 - math.floor(math.log10(max(width, 1e-30))))
+    ext = " x ".join(f"{b - a:.{dec}f}" for a, b in zip(lo, hi, strict=True))
     print(f"  extent:    {ext} {rig.units} (x, y, z)")
     print("  shapes (largest vertex displacement):")
     disp = rig.deltas.norm(dim=-1).amax(-1)
     for i, name in enumerate(rig.names):
         label = f"  {facs(name)}" if facs is not None else ""
-        print(f"    {i:3d} {name:<18s} {float(disp[i]):6.2f} {rig.units}{label}")
+        print(f"    {i:3d} {name:<18s} {float(disp[i]):{dec + 4}.{dec}f} {rig.units}{label}")
     return 0

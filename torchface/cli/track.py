@@ -41,6 +41,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="continue an interrupted run in OUT from its last written frame")
     parser.add_argument("--chunk", type=int, default=256, help="frames per batch (default 256)")
+    parser.add_argument("--units", choices=("m", "cm", "mm"), default=None,
+                        help="the rig's length units, where its files do not say")
+    parser.add_argument("--mesh", default=None,
+                        help="glTF rig: the mesh whose morph targets are the shapes")
+    parser.add_argument("--names", choices=("arkit", "facs"), default=None,
+                        help="also write weights_arkit.csv / weights_facs.csv: the weights in "
+                             "ARKit or FACS AU names (torchface.names)")
 
 
 def _settings(args) -> dict:
@@ -71,7 +78,7 @@ def run(args) -> int:
         raise CommandError(f"--chunk must be >= 1, got {args.chunk}")
     if args.iterations < 1:
         raise CommandError(f"--iterations must be >= 1, got {args.iterations}")
-    rig = load_rig(args.rig)
+    rig = load_rig(args.rig, units=args.units, mesh=args.mesh)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, state_path = out / "weights.csv", out / "track_state.npz"
     settings = _settings(args)
@@ -140,6 +147,12 @@ def run(args) -> int:
     write_animation_glb(out / "animation.glb", rig, data["weights"], pose=data["pose"], fps=fps,
                         times=data["time_s"], yfov=yfov)
     write_curves_png(out / "curves.png", data["weights"], rig.names, data["time_s"], found)
+    if args.names is not None:
+        from torchface.names import convert_weights
+
+        conv, conv_names = convert_weights(data["weights"], rig.names, args.names)
+        with WeightsCSVWriter(out / f"weights_{args.names}.csv", conv_names) as w_conv:
+            w_conv.write(data["frame"], data["time_s"], found, data["pose"], conv.numpy())
     wrote_ll = write_live_link_csv(out / "live_link.csv", rig.names, data["time_s"],
                                    data["weights"], data["pose"], fps)
 

@@ -174,10 +174,11 @@ def _warn_zero_shapes(where, rig: BlendshapeRig) -> None:
 def check_vertex_order(neutral, faces, vertices, *, name="shape") -> float:
     """How far ``vertices`` is from sharing the neutral's vertex order: the median, over the
     triangles' edges, of ``|length / neutral length - 1|`` (a blendshape leaves most edges
-    as they are: below 0.1 on every ICT shape; a scrambled order gives about 3).
+    as they are: below 0.1 on every ICT shape; noise of 1 % of the ICT face's size gives
+    about 0.8, of 1.3 % about 3; a scrambled order gives about 30).
 
     Raises:
-        ValueError: (``name`` in the message) when that median is above 1.
+        ValueError: (``name`` in the message) when that median is above 5.
     """
     v0 = np.asarray(neutral, np.float64)
     v1 = np.asarray(vertices, np.float64)
@@ -194,7 +195,7 @@ def check_vertex_order(neutral, faces, vertices, *, name="shape") -> float:
     if not ok.any():
         return 0.0
     change = float(np.median(np.abs(l1[ok] / l0[ok] - 1.0)))
-    if change > 1.0:
+    if change > 5.0:
         raise ValueError(
             f"{name}: its vertices are in another order than the neutral's (the triangles' "
             f"edges change length by {change:.0%} at the median; a blendshape moves few of "
