@@ -51,6 +51,25 @@ def _settings(args) -> dict:
 
 
 def run(args) -> int:
+    track_clip(args)
+    return 0
+
+
+def track_clip(args, *, rig=None, tracker=None) -> dict:
+    """Everything ``torchface track`` does for one clip, from its parsed arguments.
+
+    ``torchface batch`` calls this for each clip so that a batch gives the same weights as
+    single runs. ``rig`` (a loaded :class:`~torchface.core.rig.BlendshapeRig`) and ``tracker``
+    (a :class:`~torchface.video.FaceTracker`, reset by the caller) let a worker reuse what it
+    loaded for earlier clips; by default both are made from ``args``.
+
+    Returns:
+        dict with ``frames`` (rows in ``weights.csv``), ``faces`` (rows with a face) and
+        ``out`` (the output folder).
+
+    Raises:
+        CommandError, ValueError, FileNotFoundError: a user error (one line).
+    """
     import sys
     from pathlib import Path
 
@@ -71,7 +90,7 @@ def run(args) -> int:
         raise CommandError(f"--chunk must be >= 1, got {args.chunk}")
     if args.iterations < 1:
         raise CommandError(f"--iterations must be >= 1, got {args.iterations}")
-    rig = load_rig(args.rig)
+    rig = load_rig(args.rig) if rig is None else rig
     out.mkdir(parents=True, exist_ok=True)
     csv_path, state_path = out / "weights.csv", out / "track_state.npz"
     settings = _settings(args)
@@ -103,6 +122,7 @@ def run(args) -> int:
                                 lam=args.lam, gamma=args.gamma, focal=args.focal,
                                 scheme=args.scheme, chunk_size=args.chunk, start=start,
                                 iterations=args.iterations,
+                                tracker=tracker,
                                 neutral=neutral, progress=None, info=info):
             if n_rows == 0 and not (args.resume and state_path.exists()):
                 sol = info["solver"]
@@ -170,4 +190,4 @@ def run(args) -> int:
     extra = ", live_link.csv" if wrote_ll else ""
     print(f"tracked {T} frames ({n_found} with a face) -> {out}/weights.csv{extra}, "
           f"animation.glb, curves.png" + ("" if args.no_preview else ", preview.mp4"))
-    return 0
+    return {"frames": T, "faces": n_found, "out": out}
