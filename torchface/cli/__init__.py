@@ -13,7 +13,7 @@ import sys
 
 from torchface import __version__
 
-COMMANDS = ["fit", "track", "demo", "models", "info"]
+COMMANDS = ["fit", "track", "demo", "models", "info", "batch"]
 
 
 class CommandError(Exception):

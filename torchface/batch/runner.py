@@ -1,0 +1,384 @@
+"""Run many ``torchface track`` clips: skip what is done, resume what was cut, never stop.
+
+A task is one clip: its ``torchface track`` arguments (a dict of the parsed namespace) and a
+``key`` that identifies its result (the track settings and the size and modification time of
+the source and the rig). Each clip's folder gets ``batch.json`` when the clip ends (done or
+failed) with that key; a re-run skips a clip whose record has the same key, resumes one whose
+folder has a ``weights.csv`` but no record (it was interrupted), and tracks the rest afresh.
+
+Workers (a spawn process pool, or Ray tasks) call :func:`run_clip`, which keeps the loaded rigs
+and the face tracker in the worker process between clips. Ray is imported only by
+:func:`run_ray`.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import redirect_stderr, redirect_stdout
+from pathlib import Path
+
+__all__ = ["RECORD", "SUMMARY_COLUMNS", "file_key", "plan", "run_clip", "run_local",
+           "run_ray", "run_batch", "write_summary", "RAY_MISSING"]
+
+RECORD = "batch.json"
+SUMMARY_COLUMNS = ("id", "status", "reason", "frames", "faces", "seconds", "source")
+RAY_MISSING = 'the ray engine needs Ray: pip install "torchface[ray]"'
+_LANDMARK_SUFFIXES = (".npz", ".csv")
+
+
+def file_key(path) -> list:
+    """What identifies a file or folder's content cheaply: ``[path, size, mtime_ns]`` (a folder:
+    its file count, total size and newest mtime); ``["builtin"]`` for the built-in rig and
+    ``[path, None]`` for a missing path."""
+    if str(path) == "builtin":
+        return ["builtin"]
+    p = Path(path)
+    try:
+        if p.is_dir():
+            files = [f.stat() for f in p.rglob("*") if f.is_file()]
+            return [str(p), len(files), sum(s.st_size for s in files),
+                    max((s.st_mtime_ns for s in files), default=0)]
+        st = p.stat()
+        return [str(p), st.st_size, st.st_mtime_ns]
+    except OSError:
+        return [str(p), None]
+
+
+def _read_record(folder: Path) -> dict | None:
+    try:
+        rec = json.loads((folder / RECORD).read_text())
+        return rec if isinstance(rec, dict) else None
+    except (OSError, ValueError):
+        return None
+
+
+def _result(task, status, reason="", frames=0, faces=0, seconds=0.0) -> dict:
+    return {"id": task["id"], "status": status, "reason": reason, "frames": int(frames),
+            "faces": int(faces), "seconds": round(float(seconds), 3),
+            "source": task["args"]["source"]}
+
+
+def plan(tasks: list[dict], *, retry_failed: bool = False) -> tuple[list[dict], list[dict]]:
+    """Split tasks into those to run and the results of those to skip.
+
+    A clip is skipped when its folder's record has the task's key and says done (or failed,
+    unless ``retry_failed``). A clip to run resumes (``args["resume"]``) when its folder has a
+    ``weights.csv`` and no record: an interrupted run.
+
+    Returns:
+        ``(todo, skipped)``: tasks (with ``resume`` set) and result dicts (status
+        ``"skipped"``, the earlier frames and faces, reason ``"done earlier"`` or ``"failed
+        earlier: ..."``).
+    """
+    todo, skipped = [], []
+    for task in tasks:
+        out = Path(task["args"]["out"])
+        rec = _read_record(out)
+        key = json.loads(json.dumps(task["key"]))
+        if rec is not None and rec.get("key") == key and (
+                rec.get("status") == "done" or (rec.get("status") == "failed"
+                                                and not retry_failed)):
+            why = "done earlier" if rec["status"] == "done" else \
+                f"failed earlier: {rec.get('reason', '')}"
+            skipped.append(_result(task, "skipped", why, rec.get("frames", 0),
+                                   rec.get("faces", 0)))
+            continue
+        task = {**task, "args": {**task["args"],
+                                 "resume": rec is None and (out / "weights.csv").is_file()}}
+        todo.append(task)
+    return todo, skipped
+
+
+# --------------------------------------------------------------------------- in the worker
+_RIGS: dict = {}
+_TRACKER: list = []
+
+
+def init_worker() -> None:
+    """Per worker process: one thread for torch (the workers share the cores)."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _rig(spec):
+    key = tuple(file_key(spec))
+    rig = _RIGS.get(key)
+    if rig is None:
+        from torchface.io.rigs import load_rig
+
+        _RIGS.clear()  # a new version of the rig file replaces the old one
+        rig = _RIGS[key] = load_rig(spec)
+    return rig
+
+
+def _tracker(source: str):
+    p = Path(source)
+    if p.suffix.lower() in _LANDMARK_SUFFIXES and p.is_file():
+        return None
+    if not _TRACKER:
+        from torchface.video.detector import FaceTracker
+
+        _TRACKER.append(FaceTracker())
+    tracker = _TRACKER[0]
+    tracker.reset()  # a new clip starts without the last clip's face
+    return tracker
+
+
+def _one_line(exc: BaseException) -> str:
+    msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+    text = " ".join(str(msg).split()) or type(exc).__name__
+    if not isinstance(exc, (ValueError, FileNotFoundError, KeyError)) and \
+            type(exc).__name__ != "CommandError":
+        text = f"{type(exc).__name__}: {text}"
+    return text[:500]
+
+
+def _write_record(out: Path, key, result: dict) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / (RECORD + ".tmp")
+    tmp.write_text(json.dumps({"key": key, **result}, indent=1))
+    os.replace(tmp, out / RECORD)
+
+
+def run_clip(task: dict) -> dict:
+    """Track one clip in this process, exactly as ``torchface track`` would.
+
+    Args:
+        task: ``{"id", "args": track's arguments as a dict, "key"}``.
+
+    Returns:
+        the result dict (``SUMMARY_COLUMNS``); status ``"done"``, or ``"failed"`` with a
+        one-line reason (an error, or no face in any frame). Never raises for a bad clip.
+    """
+    import argparse
+
+    import torch
+
+    from torchface.cli.track import track_clip
+
+    t0 = time.perf_counter()
+    torch.set_num_threads(1)
+    args = argparse.Namespace(**task["args"])
+    out = Path(args.out)
+    (out / RECORD).unlink(missing_ok=True)
+    log = io.StringIO()
+    try:
+        with redirect_stdout(log), redirect_stderr(log):
+            rig = _rig(args.rig)
+            try:
+                r = track_clip(args, rig=rig, tracker=_tracker(args.source))
+            except Exception:
+                if not args.resume:
+                    raise
+                # a partial folder that cannot be resumed (other settings, a torn state file)
+                # is tracked afresh
+                args.resume = False
+                r = track_clip(args, rig=rig, tracker=_tracker(args.source))
+        if r["faces"] == 0:
+            result = _result(task, "failed", f"no face found in any of the {r['frames']} frames",
+                             r["frames"], 0, time.perf_counter() - t0)
+        else:
+            result = _result(task, "done", "", r["frames"], r["faces"], time.perf_counter() - t0)
+    except Exception as exc:  # noqa: BLE001 - one bad clip must not stop the batch
+        result = _result(task, "failed", _one_line(exc), seconds=time.perf_counter() - t0)
+    try:
+        _write_record(out, json.loads(json.dumps(task["key"])), result)
+    except OSError as exc:
+        result = {**result, "status": "failed", "reason": f"cannot write {out}: {exc}"}
+    return result
+
+
+# --------------------------------------------------------------------------- engines
+def run_local(tasks: list[dict], workers: int) -> Iterator[dict]:
+    """Run tasks on a spawn process pool of ``workers`` processes; results as they finish.
+
+    A worker that dies (a crash in a native library, the out-of-memory killer) breaks the
+    pool: the pool is started again and the clips that had not finished are run again, each at
+    most twice; a clip still unfinished then fails with "the worker process died".
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    ctx = multiprocessing.get_context("spawn")
+    pending, tries = list(tasks), {}
+    while pending:
+        n = max(1, min(int(workers), len(pending)))
+        pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=init_worker)
+        try:
+            futures = {pool.submit(run_clip, t): t for t in pending}
+            pending = []
+            for fut in as_completed(futures):
+                task = futures[fut]
+                try:
+                    yield fut.result()
+                except BrokenProcessPool:
+                    tries[task["id"]] = tries.get(task["id"], 0) + 1
+                    if tries[task["id"]] >= 2:
+                        yield _result(task, "failed", "the worker process died (a crash or out "
+                                      "of memory)")
+                    else:
+                        pending.append(task)
+                except Exception as exc:  # noqa: BLE001 - e.g. a result that cannot be pickled
+                    yield _result(task, "failed", _one_line(exc))
+        except BaseException:
+            # interrupted (Ctrl-C, the consumer stopped): do not wait for the queued clips
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
+
+
+def run_ray(tasks: list[dict], workers: int | None = None, address: str | None = None
+            ) -> Iterator[dict]:
+    """Run tasks as Ray tasks (one CPU each); results as they finish.
+
+    Uses the Ray runtime this process has already started or joined; otherwise starts a local
+    one (``workers`` CPUs, default all) or joins the cluster at ``address`` (``"auto"``, or
+    ``host:port`` of a ``ray start --head``), and shuts it down at the end. At most ``workers``
+    clips run at once (default: the cluster's CPUs). Ray reuses its worker processes, so each
+    keeps its rig and face tracker between clips.
+
+    Raises:
+        ImportError: Ray is not installed (message :data:`RAY_MISSING`).
+    """
+    try:
+        import ray
+    except ImportError:
+        raise ImportError(RAY_MISSING) from None
+    import logging
+
+    started = False
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
+                     logging_level=logging.WARNING)
+        started = True
+    try:
+        limit = int(workers or max(1, int(ray.cluster_resources().get("CPU", 1))))
+        remote = ray.remote(num_cpus=1, max_retries=1)(run_clip)
+        queue = list(tasks)[::-1]
+        running: dict = {}
+        while queue or running:
+            while queue and len(running) < limit:
+                task = queue.pop()
+                running[remote.remote(task)] = task
+            done, _ = ray.wait(list(running), num_returns=1)
+            for ref in done:
+                task = running.pop(ref)
+                try:
+                    yield ray.get(ref)
+                except Exception as exc:  # noqa: BLE001 - a worker that died twice
+                    yield _result(task, "failed", f"the Ray worker failed: {_one_line(exc)}")
+    finally:
+        if started:
+            ray.shutdown()
+
+
+# --------------------------------------------------------------------------- the batch
+def write_summary(path, results: Iterable[dict]) -> None:
+    """Write ``summary.csv``: one row a clip, :data:`SUMMARY_COLUMNS`."""
+    import csv
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, SUMMARY_COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(results)
+    os.replace(tmp, path)
+
+
+def _describe(r: dict) -> str:
+    if r["status"] == "failed":
+        return f"failed: {r['reason']}"
+    if r["status"] == "skipped":
+        return f"skipped ({r['reason']})"
+    return f"done ({r['frames']} frames, {r['faces']} with a face, {r['seconds']:.1f} s)"
+
+
+def run_batch(tasks: list[dict], out, *, engine: str = "local", workers: int | None = None,
+              address: str | None = None, retry_failed: bool = False,
+              progress: bool | None = None,
+              log: Callable[[str], None] | None = None) -> list[dict]:
+    """Run a batch of tasks and write ``out/summary.csv``.
+
+    Args:
+        tasks: ``{"id", "args", "key"}`` dicts (see the module docstring), in the summary's
+            order; each ``args["out"]`` is ``out/<id>``.
+        out: the batch's output folder.
+        engine: ``"local"`` (a process pool) or ``"ray"``.
+        workers: processes (local; default the CPU count, at most the clips to run) or clips at
+            once (Ray; default the cluster's CPUs).
+        address: the Ray cluster to join (Ray only).
+        retry_failed: run clips that failed before again (default: skip them).
+        progress: a tqdm bar over the clips; ``None``: on a terminal only, plain lines
+            otherwise.
+        log: where the plain lines go (default: print to stdout).
+
+    Returns:
+        the result dicts, in task order.
+
+    Raises:
+        ValueError: an unknown engine or ``workers < 1``.
+        ImportError: ``engine="ray"`` without Ray.
+    """
+    if engine not in ("local", "ray"):
+        raise ValueError(f"engine must be 'local' or 'ray', got {engine!r}")
+    if workers is not None and workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    todo, skipped = plan(tasks, retry_failed=retry_failed)
+    results = {r["id"]: r for r in skipped}
+    order = [t["id"] for t in tasks]
+    summary = out / "summary.csv"
+
+    def ordered():
+        return [results[i] for i in order if i in results]
+
+    write_summary(summary, ordered())
+    if progress is None:
+        progress = sys.stderr.isatty()
+    log = log or print
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(tasks), initial=len(skipped), unit="clip", desc="batch")
+    else:
+        log(f"batch: {len(tasks)} clips, {len(skipped)} skipped, {len(todo)} to track "
+            f"({engine})")
+    if todo:
+        if engine == "local":
+            n = workers or os.cpu_count() or 1
+            stream = run_local(todo, n)
+        else:
+            stream = run_ray(todo, workers, address)
+        k = len(skipped)
+        try:
+            for r in stream:
+                results[r["id"]] = r
+                k += 1
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(f"{r['id']}: {r['status']}", refresh=False)
+                else:
+                    log(f"[{k}/{len(tasks)}] {r['id']}: {_describe(r)}")
+                # the summary is rewritten as clips end, so an interrupted batch leaves one
+                if k % max(1, len(tasks) // 100) == 0:
+                    write_summary(summary, ordered())
+        finally:
+            if bar is not None:
+                bar.close()
+            write_summary(summary, ordered())
+    return ordered()
