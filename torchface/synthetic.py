@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from scipy import sparse
 
-from torchface.retarget.registration import _np
+from torchface.geometry.mesh import to_numpy
 
 __all__ = ["random_weights", "remesh", "SyntheticTarget", "synthetic_target",
            "synthesize_landmarks"]
@@ -158,8 +158,8 @@ def remesh(
     Returns:
         ``faces`` ``(F', 3)`` int64 and ``S`` ``(V', V)`` sparse: new vertices ``= S @ vertices``.
     """
-    v = _np(vertices)
-    f = _np(faces, np.int64)
+    v = to_numpy(vertices)
+    f = to_numpy(faces, np.int64)
     rng = np.random.default_rng(seed)
     S = sparse.identity(len(v), format="csr")
     for _ in range(subdivisions):
@@ -188,7 +188,7 @@ class SyntheticTarget:
     def to_target(self, rig_topology_vertices) -> np.ndarray:
         """``(..., V, 3)`` rig-topology vertices (rig frame) -> target vertices (re-meshed,
         target frame and units)."""
-        x = _np(rig_topology_vertices)
+        x = to_numpy(rig_topology_vertices)
         x = self.scale * x @ self.rotation.T + self.translation
         flat = np.moveaxis(x, -2, 0)
         out = self.remesh @ flat.reshape(flat.shape[0], -1)
@@ -217,7 +217,7 @@ class SyntheticTarget:
             ``(V_target, 3)`` the target's sketch (target topology, frame and units).
         """
         rng = np.random.default_rng(seed)
-        D, w = _np(deltas), _np(weights).reshape(-1)
+        D, w = to_numpy(deltas), to_numpy(weights).reshape(-1)
         V = len(self.identity)
         x = self.identity + np.einsum("n,nvd->vd", w, D)
         x = x + noise * rng.standard_normal((V, 3))
@@ -276,8 +276,8 @@ def synthetic_target(
     from scipy.spatial.transform import Rotation
 
     rng = np.random.default_rng(seed)
-    x = _np(neutral)
-    modes = _np(identity_modes)
+    x = to_numpy(neutral)
+    modes = to_numpy(identity_modes)
     c = rng.standard_normal(modes.shape[0])
     ident = x + np.einsum("k,kvd->vd", c, modes)
     if subdivisions is None:
@@ -293,7 +293,7 @@ def synthetic_target(
     t = rng.standard_normal(3) * translation
     truth = units_scale * ident @ R.T + t
     tv = S @ truth
-    lm = _np(landmarks, np.int64)
+    lm = to_numpy(landmarks, np.int64)
     ids = cKDTree(tv).query(truth[lm])[1]
     return SyntheticTarget(
         neutral=tv, faces=f, landmarks=np.asarray(ids, np.int64), identity=ident, truth=truth,

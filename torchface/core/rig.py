@@ -8,12 +8,15 @@ split of ``lbs`` and ``SMPL``).
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Hashable, Mapping, Sequence
+from typing import TypeVar
 
 import torch
 from torch import Tensor, nn
 
 __all__ = ["BlendshapeRig", "blendshape"]
+
+T = TypeVar("T")
 
 
 def blendshape(neutral: Tensor, deltas: Tensor, weights: Tensor) -> Tensor:
@@ -144,6 +147,46 @@ class BlendshapeRig(nn.Module):
             self.add_landmarks(key, idx)
         self._cache: dict = {}
 
+    # -- derived data ----------------------------------------------------------------------
+    def cached(self, kind: str, key: Hashable, build: Callable[[], T]) -> T:
+        """Data derived from the buffers (a Gram matrix, a Laplacian factor, a dtype copy),
+        built once by ``build()`` and kept per ``(kind, key)`` until ``rig.to(...)`` or
+        :meth:`clear_cache` drops it. ``key`` must say everything ``build`` depends on besides
+        the buffers (vertex ids, alpha, ...)."""
+        store = self._cache.setdefault(kind, {})
+        if key not in store:
+            store[key] = build()
+        return store[key]
+
+    def clear_cache(self) -> None:
+        """Drop every :meth:`cached` item (after editing the buffers in place)."""
+        self._cache = {}
+
+    def as_dtype(self, dtype: torch.dtype) -> BlendshapeRig:
+        """This rig in ``dtype`` (``self`` when it already is): a cached copy, the buffers
+        converted once, so fits of float64 sketches on a float32 rig do not copy the deltas
+        every call. Unlike ``.to(dtype)`` it leaves ``self`` as it is.
+
+        Example:
+            >>> rig = BlendshapeRig(torch.zeros(4, 3), torch.ones(2, 4, 3))
+            >>> rig.as_dtype(torch.float64).dtype, rig.dtype
+            (torch.float64, torch.float32)
+        """
+        if dtype == self.dtype:
+            return self
+        return self.cached(
+            "as_dtype",
+            dtype,
+            lambda: BlendshapeRig(
+                self.neutral.to(dtype),
+                self.deltas.to(dtype),
+                self.faces,
+                self.names,
+                self.landmarks,
+                self.units,
+            ),
+        )
+
     # -- landmarks -------------------------------------------------------------------------
     def add_landmarks(self, name: str, vertex_ids) -> None:
         """Register a landmark set ``name`` -> ``(K,)`` vertex indices (checked in range)."""
@@ -237,7 +280,7 @@ class BlendshapeRig(nn.Module):
         )
 
     def _apply(self, fn, recurse=True):
-        self._cache = {}
+        self.clear_cache()
         return super()._apply(fn, recurse)
 
     def extra_repr(self) -> str:

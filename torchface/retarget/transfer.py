@@ -39,7 +39,9 @@ from scipy import sparse
 from torch import Tensor
 
 from torchface.core.rig import BlendshapeRig
-from torchface.retarget.registration import _factor, _np, _solve, similarity_transform
+from torchface.geometry.alignment import similarity_transform
+from torchface.geometry.mesh import to_numpy
+from torchface.retarget.linalg import cholesky_factor, cholesky_solve
 
 __all__ = ["deformation_gradients", "gradient_operator", "transfer_blendshapes"]
 
@@ -65,9 +67,9 @@ def deformation_gradients(rest_vertices, deformed_vertices, faces) -> np.ndarray
     Returns:
         ``(..., F, 3, 3)`` float64 numpy array.
     """
-    rest = _np(rest_vertices)
-    deformed = _np(deformed_vertices)
-    faces = _np(faces, np.int64)
+    rest = to_numpy(rest_vertices)
+    deformed = to_numpy(deformed_vertices)
+    faces = to_numpy(faces, np.int64)
     inv = np.linalg.pinv(_frames(rest, faces))  # pinv: tolerate sliver triangles
     return _frames(deformed, faces) @ inv
 
@@ -84,7 +86,7 @@ def gradient_operator(vertices, faces) -> tuple[sparse.csr_matrix, np.ndarray]:
     Returns:
         ``G`` ``(3 F, V)`` sparse CSR and the triangle areas ``(F,)``.
     """
-    v, f = _np(vertices), _np(faces, np.int64)
+    v, f = to_numpy(vertices), to_numpy(faces, np.int64)
     p = v[f]  # (F, 3, 3)
     c = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     dbl = np.linalg.norm(c, axis=1)
@@ -145,7 +147,7 @@ def transfer_blendshapes(
     """
     if source_rig.faces.numel() == 0:
         raise ValueError("the source rig has no triangles: deformation transfer needs them")
-    y = _np(target_neutral_vertices)
+    y = to_numpy(target_neutral_vertices)
     if y.shape != tuple(source_rig.neutral.shape):
         raise ValueError(
             f"target_neutral_vertices must be (V, 3) with the source's V = "
@@ -171,7 +173,7 @@ def transfer_blendshapes(
     np.add.at(vert_area, faces.reshape(-1), np.repeat(area / 3, 3))
     vert_area = np.maximum(vert_area, 1e-12 * max(vert_area.max(), 1e-300))
     eps = epsilon * float(K.diagonal().mean()) / float(vert_area.mean())
-    solver = _factor(K + sparse.diags(eps * vert_area))
+    solver = cholesky_factor(K + sparse.diags(eps * vert_area))
 
     n_shapes = deltas.shape[0]
     rhs = np.zeros((len(x), 3, n_shapes))
@@ -185,7 +187,7 @@ def transfer_blendshapes(
         h = Q.transpose(1, 3, 0, 2).reshape(3 * len(faces), -1)
         rhs[:, :, i : i + chunk] = (GtA @ h).reshape(len(x), -1, 3).transpose(0, 2, 1)
     rhs += eps * vert_area[:, None, None] * deltas.transpose(1, 2, 0)
-    u = _solve(solver, rhs.reshape(len(x), -1)).reshape(len(x), 3, n_shapes)
+    u = cholesky_solve(solver, rhs.reshape(len(x), -1)).reshape(len(x), 3, n_shapes)
     u = u.transpose(2, 0, 1)  # (N, V, 3) in the source's frame
     new_deltas = (u @ R) / s  # back to the target's frame and units
 
