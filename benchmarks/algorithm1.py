@@ -42,10 +42,10 @@ from torchface.io.rigs import load_rig  # noqa: E402
 
 ICT_FACE = ROOT.parent / "shared" / "data" / "ict-facekit" / "ict_face.npz"
 PATHS = [
-    ("full", dict(vertices=None, rebuild="blendshape")),
-    ("68 lm + blendshape", dict(vertices="ibug68", rebuild="blendshape")),
-    ("68 lm + laplacian (uniform)", dict(vertices="ibug68", rebuild="laplacian")),
-    ("68 lm + laplacian (cotangent)", dict(vertices="ibug68", rebuild="laplacian",
+    ("full", dict(vertex_ids=None, rebuild="blendshape")),
+    ("68 lm + blendshape", dict(vertex_ids="ibug68", rebuild="blendshape")),
+    ("68 lm + laplacian (uniform)", dict(vertex_ids="ibug68", rebuild="laplacian")),
+    ("68 lm + laplacian (cotangent)", dict(vertex_ids="ibug68", rebuild="laplacian",
                                            kind="cotangent")),
 ]
 

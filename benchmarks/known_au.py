@@ -29,13 +29,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tests._sketches import known_au_sketches  # noqa: E402
 from torchface import (  # noqa: E402
-    DEFAULT_LAMBDA,
     default_lambda,
     fit_weights,
     load_rig,
     sweep_gamma,
 )
-from torchface.core.regression import system  # noqa: E402
+from torchface.core.fit import system  # noqa: E402
 
 
 def scores(w, W, thresh=0.05):
@@ -72,11 +71,11 @@ def main(argv=None):
     print(f"{args.count} sketches, seed {args.seed}; active above 0.05\n")
     print("| vertices | lambda | gamma | precision | recall | F1 | MAE | time/sketch |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
-    lams = sorted(float(x) for x in args.lams.split(",")) + [DEFAULT_LAMBDA]
+    lams = sorted(float(x) for x in args.lams.split(",")) + [None]
     for where, verts in (("full mesh", None), ("68 landmarks", lm)):
         for lam in lams:
             t = time.perf_counter()
-            w0 = fit_weights(rig, S if verts is None else S[:, verts], lam=lam, vertices=verts)
+            w0 = fit_weights(rig, S if verts is None else S[:, verts], lam=lam, vertex_ids=verts)
             dt = (time.perf_counter() - t) / args.count
             p, r, f1, mae = scores(w0, W)
             n = rig.num_vertices if verts is None else len(verts)
@@ -86,7 +85,7 @@ def main(argv=None):
                 continue
             # Algorithm 1's suggestion: the gamma of least e_rms against the full sketch
             t = time.perf_counter()
-            res = sweep_gamma(rig, S[:, verts], gammas, lam=lam, vertices=verts)
+            res = sweep_gamma(rig, S[:, verts], gammas, lam=lam, vertex_ids=verts)
             rms = full_rms(rig, res.weights, S)
             best = rms.argmin(-1)
             wb = res.weights[torch.arange(args.count), best].float()

@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from tests._sketches import known_au_sketches  # noqa: E402
 from torchface import default_lambda, fit_weights, load_rig, sweep_gamma  # noqa: E402
-from torchface.core.regression import system  # noqa: E402
+from torchface.core.fit import system  # noqa: E402
 
 
 def best_of(fn, repeat):
@@ -126,15 +126,15 @@ def main(argv=None):
     Wb, _ = known_au_sketches(sub, args.batch, seed=1, twist_fraction=0.0)
     g = torch.Generator().manual_seed(2)
     Sb = sub(Wb) + 0.05 * torch.randn(args.batch, 68, 3, generator=g)
-    fit_weights(rig, Sb[:100], vertices=lm)
-    t_b, _ = best_of(lambda: fit_weights(rig, Sb, vertices=lm), max(2, args.repeat // 2))
+    fit_weights(rig, Sb[:100], vertex_ids=lm)
+    t_b, _ = best_of(lambda: fit_weights(rig, Sb, vertex_ids=lm), max(2, args.repeat // 2))
     print(f"| batched exact, 68 landmarks, B = {args.batch} | {t_b * 1e3:.0f} ms | "
           f"{args.batch / t_b:,.0f} solves/s |")
 
     # --- 3. LBFGS ------------------------------------------------------------------------
     nl = 8
-    t_l, _ = best_of(lambda: fit_weights(rig, Sb[:nl], vertices=lm, solver="lbfgs"), 1)
-    t_e, _ = best_of(lambda: fit_weights(rig, Sb[:nl], vertices=lm), 3)
+    t_l, _ = best_of(lambda: fit_weights(rig, Sb[:nl], vertex_ids=lm, solver="lbfgs"), 1)
+    t_e, _ = best_of(lambda: fit_weights(rig, Sb[:nl], vertex_ids=lm), 3)
     print(f"| lbfgs, 68 landmarks, batch of {nl} | {t_l / nl * 1e3:.0f} ms/solve | "
           f"exact: {t_e / nl * 1e3:.2f} ms/solve ({t_l / t_e:.0f}x faster) |")
 

@@ -79,10 +79,10 @@ def solve_stage(rig, frames: int, batch: int, iterations: int = 3) -> dict:
     sketch = (rig.neutral[ids] + torch.einsum("tn,nkc->tkc", torch.as_tensor(W).float(),
                                               rig.deltas[:, ids]))
     sketch = sketch + 0.02 * torch.randn(sketch.shape, generator=torch.Generator().manual_seed(0))
-    fit_weights(rig, sketch[:batch], vertices=ids)
+    fit_weights(rig, sketch[:batch], vertex_ids=ids)
     t0 = time.perf_counter()
     for s in range(0, frames, batch):
-        fit_weights(rig, sketch[s:s + batch], vertices=ids)
+        fit_weights(rig, sketch[s:s + batch], vertex_ids=ids)
     dt_fit = time.perf_counter() - t0
     act = W.max(0) > 0
     return {"frames": frames, "fps": frames / dt, "fit_weights_fps": frames / dt_fit,

@@ -28,8 +28,8 @@ def test_landmarks_both_rebuilds_give_sensible_full_mesh_rms(ict_rig, sketches):
     for sketch, w_true in sketches:
         noise = float(rms_error(ict_rig(w_true), sketch))  # what a perfect fit leaves
         neutral = float(rms_error(ict_rig.neutral, sketch))  # what doing nothing leaves
-        by_rig = optimize_expression(ict_rig, sketch, vertices=lm, rebuild="blendshape")
-        by_lap = optimize_expression(ict_rig, sketch, vertices="ibug68", rebuild="laplacian")
+        by_rig = optimize_expression(ict_rig, sketch, vertex_ids=lm, rebuild="blendshape")
+        by_lap = optimize_expression(ict_rig, sketch, vertex_ids="ibug68", rebuild="laplacian")
         for res in (by_rig, by_lap):
             assert isinstance(res, ExpressionResult)
             G, N, V = 101, ict_rig.num_shapes, ict_rig.num_vertices
@@ -43,7 +43,7 @@ def test_landmarks_both_rebuilds_give_sensible_full_mesh_rms(ict_rig, sketches):
             # e_rms is measured on the full sketch, against the mesh that was rebuilt
             assert torch.allclose(res.rms, rms_error(res.meshes, sketch), atol=1e-6)
             assert ((res.weights >= 0) & (res.weights <= 1)).all()
-            # on the fitted vertices the error only grows with gamma (DESIGN.md section 4)
+            # on the fitted vertices the error only grows with gamma (docs/method.md)
             assert res.fit_rms[0] <= res.fit_rms[-1] + 1e-6
             assert res.names == ict_rig.names and res.units == "cm"
         assert by_rig.rebuild == "blendshape" and by_rig.anchor_residual is None
@@ -63,12 +63,12 @@ def test_sweep_and_rebuild_are_what_they_say(ict_rig, sketches):
     sketch, _ = sketches[1]
     lm = ict_rig.landmarks["ibug68"]
     gammas = [0.0, 5.0, 30.0]
-    res = optimize_expression(ict_rig, sketch, vertices=lm, rebuild="laplacian", gammas=gammas,
+    res = optimize_expression(ict_rig, sketch, vertex_ids=lm, rebuild="laplacian", gammas=gammas,
                               lam=0.02)
-    sweep = sweep_gamma(ict_rig, sketch[lm], gammas, lam=0.02, vertices=lm)
+    sweep = sweep_gamma(ict_rig, sketch[lm], gammas, lam=0.02, vertex_ids=lm)
     assert torch.allclose(res.weights, sweep.weights)
     assert torch.allclose(res.fit_rms, sweep.rms)
-    w5 = fit_weights(ict_rig, sketch, gamma=5.0, lam=0.02, vertices=lm)
+    w5 = fit_weights(ict_rig, sketch, gamma=5.0, lam=0.02, vertex_ids=lm)
     assert (res.weights[1] - w5).abs().max() < 1e-4
     # the Laplacian rebuild: anchors = feature points S0 + D W on the landmarks
     deformer = LaplacianDeformer(ict_rig.neutral, ict_rig.faces, lm, alpha=0.5)
@@ -89,7 +89,7 @@ def test_full_mesh_path(ict_rig64):
     sketch = rig(w)
     res = optimize_expression(rig, sketch, gammas=range(0, 101, 25), rebuild="laplacian",
                               lam=1e-3)
-    assert res.vertices is None and res.rebuild == "blendshape"  # nothing to rebuild
+    assert res.vertex_ids is None and res.rebuild == "blendshape"  # nothing to rebuild
     assert torch.allclose(res.rms, res.fit_rms)
     assert res.weights.dtype == torch.float64 and res.meshes.dtype == torch.float64
     assert res.best_gamma == 0.0  # a clean sketch: the least penalty fits best
@@ -105,9 +105,9 @@ def test_vertex_mask_and_cotangent(ict_rig, sketches):
     sketch, _ = sketches[0]
     mask = torch.zeros(ict_rig.num_vertices, dtype=torch.bool)
     mask[ict_rig.landmarks["ibug68"]] = True
-    res = optimize_expression(ict_rig, sketch, vertices=mask, rebuild="laplacian",
+    res = optimize_expression(ict_rig, sketch, vertex_ids=mask, rebuild="laplacian",
                               gammas=[0, 10], kind="cotangent")
-    assert res.vertices.numel() == 68
+    assert res.vertex_ids.numel() == 68
     assert res.lam == pytest.approx(default_lambda(68))  # lam=None: chosen by the vertex count
     assert res.rms.shape == (2,) and torch.isfinite(res.meshes).all()
 
@@ -115,13 +115,13 @@ def test_vertex_mask_and_cotangent(ict_rig, sketches):
 def test_errors(ict_rig, sketches):
     sketch, _ = sketches[0]
     with pytest.raises(ValueError, match="full mesh"):
-        optimize_expression(ict_rig, sketch[:68], vertices="ibug68")
+        optimize_expression(ict_rig, sketch[:68], vertex_ids="ibug68")
     with pytest.raises(ValueError, match="rebuild"):
-        optimize_expression(ict_rig, sketch, vertices="ibug68", rebuild="rbf")
+        optimize_expression(ict_rig, sketch, vertex_ids="ibug68", rebuild="rbf")
     with pytest.raises(ValueError, match="landmark set"):
-        optimize_expression(ict_rig, sketch, vertices="mediapipe478")
+        optimize_expression(ict_rig, sketch, vertex_ids="mediapipe478")
     with pytest.raises(ValueError, match="outside"):
-        optimize_expression(ict_rig, sketch, vertices=[0, 10**6])
+        optimize_expression(ict_rig, sketch, vertex_ids=[0, 10**6])
     bad = sketch.clone()
     bad[5, 0] = float("nan")
     with pytest.raises(ValueError, match="NaN"):

@@ -5,7 +5,7 @@ from scipy.optimize import minimize
 
 import torchface
 from torchface import ExpressionRegression, fit_weights, rms_error, sweep_gamma
-from torchface.core.regression import system
+from torchface.core.fit import system
 from torchface.core.solvers import kkt_residual
 
 from ._sketches import known_au_sketches
@@ -54,7 +54,7 @@ def test_exact_matches_scipy_in_objective(ict_rig, sketches, gamma, where):
     vertices = None if where == "full" else ict_rig.landmarks["ibug68"]
     lam = torchface.default_lambda(ict_rig.num_vertices if vertices is None else len(vertices))
     for b in range(3):
-        w = fit_weights(ict_rig, sketches[1][b], lam=lam, gamma=gamma, vertices=vertices)
+        w = fit_weights(ict_rig, sketches[1][b], lam=lam, gamma=gamma, vertex_ids=vertices)
         _, ref, f = _scipy_reference(ict_rig, sketches[1][b], lam, gamma, vertices)
         ours = f(w.double().numpy())[0]
         assert ours <= ref * (1 + 1e-7), (ours, ref)
@@ -94,8 +94,8 @@ def test_upper_none_and_plain_least_squares(ict_rig64, sketches):
     w_up = fit_weights(rig, S * 1.5 - rig.neutral * 0.5, upper=None)
     assert (w_up >= 0).all() and w_up.max() > 1.0  # an exaggerated sketch goes past the peak
     # negative weights allowed: l1 splitting gives KKT-optimal answer of the |w| objective
-    wneg = fit_weights(rig, S[lm], vertices=lm, lower=-1.0, upper=1.0)
-    reg = ExpressionRegression(rig, torchface.default_lambda(68), 0.0, -1.0, 1.0, vertices=lm)
+    wneg = fit_weights(rig, S[lm], vertex_ids=lm, lower=-1.0, upper=1.0)
+    reg = ExpressionRegression(rig, torchface.default_lambda(68), 0.0, -1.0, 1.0, vertex_ids=lm)
     base = reg(wneg, S[lm])
     g = torch.Generator().manual_seed(3)
     for _ in range(5):
@@ -105,10 +105,10 @@ def test_upper_none_and_plain_least_squares(ict_rig64, sketches):
 
 def test_batched_equals_per_item(ict_rig, sketches):
     lm = ict_rig.landmarks["ibug68"]
-    W = fit_weights(ict_rig, sketches[1].reshape(2, 4, -1, 3), vertices=lm)
+    W = fit_weights(ict_rig, sketches[1].reshape(2, 4, -1, 3), vertex_ids=lm)
     assert W.shape == (2, 4, ict_rig.num_shapes)
     for b in range(8):
-        one = fit_weights(ict_rig, sketches[1][b][lm], vertices=lm)
+        one = fit_weights(ict_rig, sketches[1][b][lm], vertex_ids=lm)
         torch.testing.assert_close(W.reshape(8, -1)[b], one, atol=1e-6, rtol=0)
     W = fit_weights(ict_rig, sketches[1])
     for b in range(0, 8, 3):
@@ -121,7 +121,7 @@ def test_gradcheck_wrt_sketch(ict_rig64, sketches):
     S = sketches[1][:1, lm].double().clone().requires_grad_(True)
 
     def f(s):
-        return fit_weights(rig, s, vertices=lm, lam=0.01, gamma=3.0)
+        return fit_weights(rig, s, vertex_ids=lm, lam=0.01, gamma=3.0)
 
     assert torch.autograd.gradcheck(f, (S,), eps=1e-6, atol=1e-6)
 
@@ -131,8 +131,8 @@ def test_lbfgs_matches_exact(ict_rig64, sketches, where, gamma):
     rig = ict_rig64
     vertices = rig.landmarks["ibug68"] if where == "landmarks" else None
     S = sketches[1][:3].double() if where == "landmarks" else sketches[1][:1].double()
-    we = fit_weights(rig, S, gamma=gamma, vertices=vertices)
-    wl = fit_weights(rig, S, gamma=gamma, vertices=vertices, solver="lbfgs")
+    we = fit_weights(rig, S, gamma=gamma, vertex_ids=vertices)
+    wl = fit_weights(rig, S, gamma=gamma, vertex_ids=vertices, solver="lbfgs")
     assert (wl >= 0).all() and (wl <= 1).all()
     assert (we - wl).abs().max() < 1e-4
 
@@ -162,8 +162,8 @@ def test_sweep_gamma(ict_rig, sketches):
     # ridge spreads weight: more active shapes, smaller largest weight
     assert (res.weights[-1] > 0.01).sum() >= (res.weights[0] > 0.01).sum()
     lm = ict_rig.landmarks["ibug68"]
-    ex = sweep_gamma(ict_rig, S, [0.0, 14.0], vertices=lm)
-    lb = sweep_gamma(ict_rig, S, [0.0, 14.0], vertices=lm, solver="lbfgs")
+    ex = sweep_gamma(ict_rig, S, [0.0, 14.0], vertex_ids=lm)
+    lb = sweep_gamma(ict_rig, S, [0.0, 14.0], vertex_ids=lm, solver="lbfgs")
     assert (lb.weights - ex.weights).abs().max() < 1e-3
 
 
@@ -171,7 +171,7 @@ def test_errors(ict_rig):
     with pytest.raises(ValueError, match="sketch has 10 vertices"):
         fit_weights(ict_rig, torch.zeros(10, 3))
     with pytest.raises(ValueError, match="expected 68"):
-        fit_weights(ict_rig, torch.zeros(10, 3), vertices=ict_rig.landmarks["ibug68"])
+        fit_weights(ict_rig, torch.zeros(10, 3), vertex_ids=ict_rig.landmarks["ibug68"])
     with pytest.raises(ValueError, match="solver"):
         fit_weights(ict_rig, ict_rig.neutral, solver="nope")
     with pytest.raises(ValueError, match="exceeds"):

@@ -214,12 +214,11 @@ def run(args) -> int:
     import torch
 
     from torchface.cli import CommandError
-    from torchface.core.fit import DEFAULT_LAMBDA
     from torchface.export.gamma_plot import plot_gamma_curve
     from torchface.io.obj import read_obj, write_obj
     from torchface.io.rigs import load_rig
 
-    lam = DEFAULT_LAMBDA if args.lam is None else args.lam
+    lam = args.lam
     if lam is not None and lam < 0:
         raise CommandError(f"--lam must be >= 0, got {lam}")
     if args.gamma is not None and args.gamma < 0:
@@ -285,7 +284,7 @@ def run(args) -> int:
         vertices = _resolve_rig_vertices(rig, args.vertices)
         sketch = torch.as_tensor(sketch_v, dtype=rig.dtype)
         res = optimize_expression(
-            rig, sketch, vertices=vertices, gammas=gammas, lam=lam, alpha=args.alpha,
+            rig, sketch, vertex_ids=vertices, gammas=gammas, lam=lam, alpha=args.alpha,
             rebuild=args.rebuild, lower=args.lower, upper=args.upper, kind=args.laplacian,
         )
         result = res.to_dict()

@@ -5,7 +5,7 @@ as the 68 landmarks); the full face is rebuilt from the weights (``rig(W)``, eq 
 paper does for a simplified mesh, by Laplacian deformation of the neutral with the optimised
 feature points ``S0 + D W`` at the subset as anchors, eq 12); e_rms (eq 10) against the *full*
 sketch picks the gamma to suggest. On the fitted vertices e_rms can only grow with gamma, so
-the full sketch is what makes the choice meaningful (DESIGN.md section 4).
+the full sketch is what makes the choice meaningful (``docs/method.md``, "Choosing gamma").
 
 All gammas are solved as one batch (:func:`torchface.core.fit.sweep_gamma`), and the Laplacian
 rebuild of the whole sweep is one call of a :class:`~torchface.core.laplacian.LaplacianDeformer`
@@ -21,18 +21,25 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchface.core.fit import DEFAULT_LAMBDA, sweep_gamma
+from torchface.core.fit import sweep_gamma
 from torchface.core.laplacian import LaplacianDeformer
 from torchface.core.regression import rms_error
+from torchface.core.results import ResultMixin, jsonable
 from torchface.core.rig import BlendshapeRig, blendshape
+from torchface.geometry.mesh import as_vertex_ids, top_k
 
-__all__ = ["ExpressionResult", "laplacian_deformer", "optimize_expression", "resolve_vertices"]
+__all__ = [
+    "ExpressionResult",
+    "laplacian_deformer",
+    "optimize_expression",
+    "resolve_vertex_ids",
+]
 
 _REBUILDS = ("blendshape", "laplacian")
 
 
 @dataclass
-class ExpressionResult:
+class ExpressionResult(ResultMixin):
     """What Algorithm 1 found for one sketch.
 
     Attributes:
@@ -46,7 +53,7 @@ class ExpressionResult:
         fit_rms: ``(G,)`` e_rms on the fitted vertices only (equal to ``rms`` on the full mesh).
         anchor_residual: ``(G,)`` RMS distance of the deformed anchors from the feature points
             (``rebuild="laplacian"``; ``None`` otherwise): alpha = 0.5 meets anchors softly.
-        vertices: ``(K,)`` the simplified mesh's vertex indices, ``None`` for the full mesh.
+        vertex_ids: ``(K,)`` the simplified mesh's vertex indices, ``None`` for the full mesh.
         lam, alpha, rebuild, units: the settings used (``lam`` resolved from ``None``) and the
             rig's length unit.
     """
@@ -62,7 +69,7 @@ class ExpressionResult:
     names: list[str]
     fit_rms: Tensor
     anchor_residual: Tensor | None = None
-    vertices: Tensor | None = None
+    vertex_ids: Tensor | None = None
     lam: float | None = None
     alpha: float = 0.5
     rebuild: str = "blendshape"
@@ -70,90 +77,82 @@ class ExpressionResult:
 
     def dominant(self, k: int = 8, threshold: float = 1e-3) -> list[tuple[str, float]]:
         """The ``k`` largest weights of the chosen gamma above ``threshold``, as (name, weight)."""
-        w = self.best_weights.detach().cpu().double().numpy()
-        order = np.argsort(-w, kind="stable")
-        return [(self.names[i], float(w[i])) for i in order[:k] if w[i] > threshold]
+        w = self.best_weights
+        return [(self.names[i], float(w[i])) for i in top_k(w, k, threshold)]
 
     def to_dict(self) -> dict:
-        """JSON-ready summary (weights of the chosen gamma, the curve, settings)."""
+        """JSON-safe summary, what ``torchface fit`` writes to ``result.json``: ``weights``
+        are the chosen gamma's ``(N,)`` (the per-gamma ``(G, N)`` and the meshes are left out),
+        with the curve (``gammas``, ``rms``, ``fit_rms``, ``anchor_residual``) and settings."""
         out = {
             "names": list(self.names),
-            "weights": [float(x) for x in self.best_weights.detach().cpu().double()],
-            "best_gamma": float(self.best_gamma),
-            "best_index": int(self.best_index),
-            "best_rms": float(self.rms[self.best_index]),
-            "gammas": [float(x) for x in self.gammas.detach().cpu().double()],
-            "rms": [float(x) for x in self.rms.detach().cpu().double()],
-            "fit_rms": [float(x) for x in self.fit_rms.detach().cpu().double()],
+            "weights": self.best_weights,
+            "best_gamma": self.best_gamma,
+            "best_index": self.best_index,
+            "best_rms": self.rms[self.best_index],
+            "gammas": self.gammas,
+            "rms": self.rms,
+            "fit_rms": self.fit_rms,
             "units": self.units,
-            "lam": None if self.lam is None else float(self.lam),
+            "lam": self.lam,
             "rebuild": self.rebuild,
-            "alpha": float(self.alpha),
-            "num_fitted_vertices": None if self.vertices is None else int(self.vertices.numel()),
+            "alpha": self.alpha,
+            "num_fitted_vertices": None if self.vertex_ids is None else self.vertex_ids.numel(),
         }
         if self.anchor_residual is not None:
-            res = self.anchor_residual.detach().cpu().double()
-            out["anchor_residual"] = [float(x) for x in res]
-        return out
+            out["anchor_residual"] = self.anchor_residual
+        return jsonable(out)
 
 
-def resolve_vertices(rig: BlendshapeRig, vertices) -> Tensor | None:
-    """Normalise a ``vertices`` argument: ``None``/``"all"`` -> ``None``, a landmark-set name
-    (e.g. ``"ibug68"``) -> its indices, indices or a ``(V,)`` bool mask -> ``(K,)`` int64."""
-    if vertices is None or (isinstance(vertices, str) and vertices == "all"):
+def resolve_vertex_ids(rig: BlendshapeRig, vertex_ids) -> Tensor | None:
+    """Normalise a ``vertex_ids`` argument: ``None``/``"all"`` -> ``None``, a landmark-set
+    name (e.g. ``"ibug68"``) -> its indices, indices or a ``(V,)`` bool mask -> ``(K,)`` int64.
+
+    Example:
+        >>> rig = BlendshapeRig(torch.zeros(4, 3), torch.ones(1, 4, 3), landmarks={"lm": [1, 3]})
+        >>> resolve_vertex_ids(rig, "lm"), resolve_vertex_ids(rig, "all")
+        (tensor([1, 3]), None)
+    """
+    if vertex_ids is None or (isinstance(vertex_ids, str) and vertex_ids == "all"):
         return None
-    if isinstance(vertices, str):
+    if isinstance(vertex_ids, str):
         sets = rig.landmarks
-        if vertices not in sets:
+        if vertex_ids not in sets:
             raise ValueError(
-                f"the rig has no landmark set {vertices!r}; it has {sorted(sets) or 'none'}"
+                f"the rig has no landmark set {vertex_ids!r}; it has {sorted(sets) or 'none'}"
             )
-        return sets[vertices]
-    ids = torch.as_tensor(np.asarray(vertices) if not isinstance(vertices, Tensor) else vertices)
-    ids = ids.to(rig.device)
-    if ids.dtype == torch.bool:
-        if ids.shape != (rig.num_vertices,):
-            raise ValueError(f"a vertex mask must be ({rig.num_vertices},), got {tuple(ids.shape)}")
-        ids = ids.nonzero().flatten()
-    if ids.is_floating_point():
-        raise ValueError(f"vertices must be integer indices, got dtype {ids.dtype}")
-    ids = ids.long().flatten()
-    if ids.numel() == 0:
-        raise ValueError("vertices is empty")
-    if ids.min() < 0 or ids.max() >= rig.num_vertices:
-        raise ValueError(f"vertices outside 0..{rig.num_vertices - 1}")
-    return ids
+        return sets[vertex_ids]
+    return as_vertex_ids(vertex_ids, rig.num_vertices, device=rig.device)
 
 
 def laplacian_deformer(
-    rig: BlendshapeRig, vertices, alpha: float = 0.5, kind: str = "uniform"
+    rig: BlendshapeRig, vertex_ids, alpha: float = 0.5, kind: str = "uniform"
 ) -> LaplacianDeformer:
-    """The :class:`LaplacianDeformer` of the rig's neutral anchored at ``vertices``.
+    """The :class:`LaplacianDeformer` of the rig's neutral anchored at ``vertex_ids``.
 
     Cached on the rig (``rig.to(...)`` clears it), so a gamma sweep, a second sketch or a video
     pays the factorisation once per rig + vertex subset + alpha + kind.
     """
     if rig.faces.numel() == 0:
         raise ValueError("the rig has no triangles: a Laplacian rebuild needs its faces")
-    ids = resolve_vertices(rig, vertices)
+    ids = resolve_vertex_ids(rig, vertex_ids)
     if ids is None:
         ids = torch.arange(rig.num_vertices, device=rig.device)
     key = (ids.cpu().numpy().tobytes(), float(alpha), kind, rig.dtype)
-    cache = rig._cache.setdefault("laplacian_deformer", {})
-    deformer = cache.get(key)
-    if deformer is None:
-        deformer = LaplacianDeformer(rig.neutral, rig.faces, ids, alpha=alpha, kind=kind)
-        cache[key] = deformer
-    return deformer
+    return rig.cached(
+        "laplacian_deformer",
+        key,
+        lambda: LaplacianDeformer(rig.neutral, rig.faces, ids, alpha=alpha, kind=kind),
+    )
 
 
 def optimize_expression(
     rig: BlendshapeRig,
     sketch: Tensor,
     *,
-    vertices=None,
+    vertex_ids=None,
     gammas: Iterable[float] | Tensor = range(0, 101),
-    lam: float | None = DEFAULT_LAMBDA,
+    lam: float | None = None,
     alpha: float = 0.5,
     rebuild: str = "blendshape",
     lower: float | None = 0.0,
@@ -162,22 +161,22 @@ def optimize_expression(
 ) -> ExpressionResult:
     r"""Algorithm 1: the blendshape weights and full face that best explain a sketch.
 
-    For each gamma: solve eq (9) on ``vertices`` (all if ``None``), rebuild the full mesh,
+    For each gamma: solve eq (9) on ``vertex_ids`` (all if ``None``), rebuild the full mesh,
     measure e_rms (eq 10) against the full sketch; suggest the gamma of least e_rms.
 
     Args:
         rig: the rig (``V`` vertices, ``N`` shapes, faces needed for ``rebuild="laplacian"``).
         sketch: ``(V, 3)`` the full sketched mesh, in the rig's vertex order and units.
-        vertices: the simplified mesh: ``None`` or ``"all"`` (full mesh), a landmark-set name
+        vertex_ids: the simplified mesh: ``None`` or ``"all"`` (full mesh), a landmark-set name
             of the rig (``"ibug68"``), ``(K,)`` vertex indices or a ``(V,)`` bool mask.
         gammas: gamma values (default 0, 1, ..., 100 as the paper).
         lam: ``lambda`` of eq (9); ``None`` (default): ``torchface.core.fit.default_lambda`` of
             the number of vertices fitted (0.02 on 68 landmarks, about 0.0017 on the ICT face).
         alpha: anchor weight of eq (12) (``rebuild="laplacian"``).
-        rebuild: how the full face comes back from the weights fitted on ``vertices``:
+        rebuild: how the full face comes back from the weights fitted on ``vertex_ids``:
             ``"blendshape"`` (``rig(W)``, eq 1) or ``"laplacian"`` (deform the neutral with the
-            feature points ``S0 + D W`` at ``vertices`` as anchors, eq 12, the paper's way).
-            On the full mesh (``vertices=None``) both are ``rig(W)``.
+            feature points ``S0 + D W`` at ``vertex_ids`` as anchors, eq 12, the paper's way).
+            On the full mesh (``vertex_ids=None``) both are ``rig(W)``.
         lower, upper: the box of eq (9) (``None``: unbounded).
         kind: Laplacian for ``rebuild="laplacian"``: ``"uniform"`` (paper) or ``"cotangent"``.
 
@@ -187,13 +186,21 @@ def optimize_expression(
 
     Raises:
         ValueError: a sketch that is not ``(V, 3)`` for the rig, an unknown ``rebuild``, bad
-            vertices, empty gammas.
+            vertex ids, empty, NaN or Inf gammas, NaN/Inf ``lam`` or bounds.
 
     Example:
-        >>> rig = load_rig("../shared/data/ict-facekit/ict_face.npz")  # doctest: +SKIP
-        >>> res = optimize_expression(  # doctest: +SKIP
-        ...     rig, sketch, vertices="ibug68", rebuild="laplacian")
-        >>> res.best_gamma, res.dominant(3)  # doctest: +SKIP
+        >>> g = torch.Generator().manual_seed(0)
+        >>> v = torch.rand(30, 3, generator=g)
+        >>> faces = torch.tensor([[i, i + 1, i + 2] for i in range(28)])
+        >>> rig = BlendshapeRig(v, 0.1 * torch.randn(3, 30, 3, generator=g), faces,
+        ...                     names=["a", "b", "c"], landmarks={"lm": list(range(0, 30, 3))})
+        >>> sketch = rig(torch.tensor([0.7, 0.0, 0.2]))
+        >>> res = optimize_expression(rig, sketch, vertex_ids="lm", rebuild="laplacian",
+        ...                           gammas=range(0, 101, 10))
+        >>> res.meshes.shape, res.best_index == int(res.rms.argmin())
+        (torch.Size([11, 30, 3]), True)
+        >>> [name for name, _ in res.dominant(2)]
+        ['a', 'c']
     """
     if rebuild not in _REBUILDS:
         raise ValueError(f"rebuild must be one of {_REBUILDS}, got {rebuild!r}")
@@ -208,8 +215,8 @@ def optimize_expression(
     if not torch.isfinite(sketch).all():
         raise ValueError("sketch has NaN or Inf vertex positions")
     sketch = sketch.to(device=rig.device)
-    ids = resolve_vertices(rig, vertices)
-    sweep = sweep_gamma(rig, sketch, gammas, lam=lam, vertices=ids, lower=lower, upper=upper)
+    ids = resolve_vertex_ids(rig, vertex_ids)
+    sweep = sweep_gamma(rig, sketch, gammas, lam=lam, vertex_ids=ids, lower=lower, upper=upper)
     weights = sweep.weights  # (G, N)
     dtype = weights.dtype
     residual = None
@@ -235,7 +242,7 @@ def optimize_expression(
         names=list(rig.names),
         fit_rms=sweep.rms,
         anchor_residual=residual,
-        vertices=ids,
+        vertex_ids=ids,
         lam=float(sweep.lam),
         alpha=float(alpha),
         rebuild=rebuild,

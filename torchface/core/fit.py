@@ -1,29 +1,46 @@
-"""Fitting blendshape weights to a sketch: eq (9) solved, and Algorithm 1's gamma sweep.
+"""Fitting blendshape weights to a sketch: the system of eq (9), its exact solve, and
+Algorithm 1's gamma sweep.
 
-:func:`fit_weights` solves eq (9) for one sketch or a batch (frames of a video, say) with the
-exact box-QP solver (:func:`torchface.core.solvers.solve_box_qp`) or with ``torch.optim.LBFGS`` on
-:class:`~torchface.core.regression.ExpressionRegression` and clamping. :func:`sweep_gamma` is the
-loop of Algorithm 1 on the vertices fitted; the full-mesh e_rms that picks gamma when fitting a
-simplified mesh is :func:`torchface.core.algorithm.optimize_expression`.
+:class:`RegressionSystem` is the rig on the vertices fitted with its Gram matrix ``D^T D``
+(built once per rig and vertex set, :func:`system`) and the box QP of eq (9) it defines;
+:func:`fit_weights` solves it for one sketch or a batch (frames of a video, say) with the
+exact box-QP solver (block principal pivoting, :func:`torchface.core.solvers.solve_box_qp`) or
+with ``torch.optim.LBFGS`` on :class:`~torchface.core.regression.ExpressionRegression` and
+clamping. :func:`sweep_gamma` is the loop of Algorithm 1 on the vertices fitted; the
+full-mesh e_rms that picks gamma when fitting a simplified mesh is
+:func:`torchface.core.algorithm.optimize_expression`.
+
+Every number is checked at the door: NaN or Inf ``lam``, ``gamma``, ``gammas`` or bounds are
+one ``ValueError``; a batch of no sketches gives an empty ``(0, N)`` answer.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
 
-from torchface.core.regression import ExpressionRegression, select_sketch, system
+from torchface.core.regression import (
+    ExpressionRegression,
+    mean_square_displacement,
+    select_sketch,
+)
+from torchface.core.results import ResultMixin
 from torchface.core.rig import BlendshapeRig
-from torchface.core.solvers import solve_box_qp
+from torchface.core.solvers import minimize_box_lbfgs, solve_box_qp
+from torchface.geometry.mesh import as_vertex_ids
 
-__all__ = ["DEFAULT_LAMBDA", "default_lambda", "fit_weights", "sweep_gamma", "SweepResult"]
-
-#: ``lam=None`` (the default everywhere) means :func:`default_lambda` of the vertex count.
-DEFAULT_LAMBDA = None
+__all__ = [
+    "RegressionSystem",
+    "SweepResult",
+    "default_lambda",
+    "fit_weights",
+    "sweep_gamma",
+    "system",
+]
 
 #: ``lambda`` that recovers the active shapes best on 68 landmarks (``benchmarks/known_au.py``)
 LAMBDA_AT_68 = 0.02
@@ -38,58 +55,209 @@ def default_lambda(num_vertices: int) -> float:
     0.93 at 0.02), on 68 landmarks at ~0.02 (0.81, falling to 0.44 at 1e-3). The data term of
     eq (9) is a mean over ``n`` vertices, so the noise it carries falls like ``1/sqrt(n)``, and
     so does the penalty needed to keep noise out of the support.
+
+    Example:
+        >>> default_lambda(68)
+        0.02
     """
     if num_vertices <= 0:
         raise ValueError("num_vertices must be positive")
     return LAMBDA_AT_68 * math.sqrt(68.0 / num_vertices)
 
 
-def _resolve_lambda(lam, rig, vertices) -> float:
-    if lam is not None:
-        return float(lam)
-    n = rig.num_vertices if vertices is None else torch.as_tensor(vertices).numel()
-    return default_lambda(n)
+@dataclass
+class RegressionSystem:
+    """The rig on the ``n`` vertices a regression uses, with its Gram matrix.
+
+    Attributes:
+        vertex_ids: ``(n,)`` vertex indices, or ``None`` for every vertex.
+        neutral: ``(n, 3)`` neutral positions ``S0`` on those vertices.
+        basis: ``(N, 3n)`` deltas, one flattened row per shape (``D^T``).
+        gram: ``(N, N)`` ``D^T D``, float64 whatever the rig's dtype (see :meth:`quadratic`).
+        s2: ``s^2 = ||D||_F^2 / (n N)`` (rig units squared).
+    """
+
+    vertex_ids: Tensor | None
+    neutral: Tensor
+    basis: Tensor
+    gram: Tensor
+    s2: Tensor
+    _basis64: Tensor | None = field(default=None, repr=False)
+
+    @property
+    def num_vertices(self) -> int:
+        """``n``, the vertices used."""
+        return self.neutral.shape[0]
+
+    @property
+    def num_shapes(self) -> int:
+        """``N``, the blendshapes."""
+        return self.basis.shape[0]
+
+    def deviation(self, sketch: Tensor) -> Tensor:
+        """``D~ = S~ - S0`` flattened: ``(..., n, 3)`` -> ``(..., 3n)``."""
+        return (sketch - self.neutral.to(sketch.dtype)).flatten(-2)
+
+    @property
+    def basis64(self) -> Tensor:
+        """``basis`` in float64 (made once, on first use)."""
+        if self._basis64 is None:
+            self._basis64 = self.basis.double()
+        return self._basis64
+
+    def projections(self, sketch: Tensor) -> tuple[Tensor, Tensor]:
+        """``D^T D~`` ``(..., N)`` and ``||D~||^2`` ``(...)`` of a sketch ``(..., n, 3)``, float64.
+
+        The two sketch-dependent pieces of eq (9) in Gram form; differentiable w.r.t. ``sketch``.
+        """
+        dev = self.deviation(sketch.double())
+        return dev @ self.basis64.T, dev.square().sum(-1)
+
+    def quadratic(
+        self, sketch: Tensor, lam: float, gamma, *, projections: tuple | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """``Q`` and ``q`` of the QP form of eq (9) for ``W >= 0``, in float64.
+
+        ``gamma`` is a float (``Q`` is ``(N, N)``) or a ``(B,)`` tensor (``Q`` is ``(B, N, N)``).
+        ``sketch`` ``(..., n, 3)`` -> ``q`` ``(..., N)``. The QP is kept in float64: its Hessian
+        on 68 landmarks has a condition number of about 2.5e5, which would leave a float32
+        solve with two or three correct digits. ``q`` stays differentiable w.r.t. ``sketch``.
+        ``projections``: :meth:`projections` of ``sketch`` when already computed.
+        """
+        ns2 = self.num_vertices * self.s2.double()
+        b = (projections or self.projections(sketch))[0]
+        q = -2.0 * b / ns2 + lam
+        eye = torch.eye(self.num_shapes, dtype=self.gram.dtype, device=self.gram.device)
+        if isinstance(gamma, Tensor) and gamma.ndim > 0:
+            g = gamma.to(self.gram)
+            Q = 2.0 * self.gram / ns2 + 2.0 * lam * g[:, None, None] * eye
+        else:
+            Q = 2.0 * self.gram / ns2 + 2.0 * lam * float(gamma) * eye
+        return Q, q
+
+    def fit_rms(
+        self, weights: Tensor, sketch: Tensor, *, projections: tuple | None = None
+    ) -> Tensor:
+        """e_rms (eq 10) of ``S0 + D W`` against ``sketch`` on these vertices, without building
+        the meshes: ``||D w - D~||^2 = w'Gw - 2 w'D'D~ + D~'D~`` (float64).
+
+        ``weights`` ``(B, G, N)``, ``sketch`` ``(B, n, 3)`` -> ``(B, G)`` in the sketch's dtype.
+        """
+        b, c = projections or self.projections(sketch)
+        w = weights.double()
+        sq = ((w @ self.gram) * w).sum(-1) - 2.0 * (w * b[:, None]).sum(-1) + c[:, None]
+        return (sq.clamp_min(0.0) / self.num_vertices).sqrt().to(sketch.dtype)
 
 
-def _check_bounds(lower, upper):
+    def box_qp(self, sketch: Tensor, lam: float, gamma, lower, upper):
+        """The box QP of eq (9) on a flat batch ``(B, n, 3)``: ``Q, q, lo, hi, split``.
+
+        With ``lower >= 0`` it is :meth:`quadratic` on the box. When weights may be negative
+        (``lower < 0`` or ``None``) and ``lam > 0``, ``||W||_1`` is not smooth at 0:
+        ``W = p - m`` with ``p, m >= 0`` makes it linear (``lam * (p + m)``), at the optimum
+        ``min(p_i, m_i) = 0``, and the QP is ``2N``-dimensional (``split=True``).
+        """
+        Q, q = self.quadratic(sketch, lam, gamma)
+        if not (lam > 0 and (lower is None or float(lower) < 0)):
+            return Q, q, lower, upper, False
+        data_q = q - lam
+        Q2 = torch.cat([torch.cat([Q, -Q], -1), torch.cat([-Q, Q], -1)], -2)
+        jitter = 1e-10 * torch.diagonal(Q, dim1=-2, dim2=-1).mean()
+        Q2 = Q2 + jitter * torch.eye(Q2.shape[-1], dtype=Q.dtype, device=Q.device)
+        q2 = torch.cat([data_q + lam, -data_q + lam], -1)
+        inf = float("inf")
+        hi_p = inf if upper is None else max(float(upper), 0.0)
+        lo_p = 0.0 if lower is None else max(float(lower), 0.0)
+        hi_m = inf if lower is None else max(-float(lower), 0.0)
+        lo_m = 0.0 if upper is None else max(-float(upper), 0.0)
+        n = Q.shape[-1]
+        lo = torch.tensor([lo_p] * n + [lo_m] * n, dtype=q.dtype, device=q.device)
+        hi = torch.tensor([hi_p] * n + [hi_m] * n, dtype=q.dtype, device=q.device)
+        return Q2, q2, lo, hi, True
+
+
+def system(rig: BlendshapeRig, vertex_ids=None) -> RegressionSystem:
+    """The :class:`RegressionSystem` of ``rig`` on ``vertex_ids`` (``None``: all), cached on
+    the rig (:meth:`~torchface.core.rig.BlendshapeRig.cached`; ``rig.to(...)`` clears it).
+
+    ``D^T D`` is formed and kept in float64, since a float32 Gram of a 9,409-vertex rig loses
+    digits the QP needs (its condition number is about 1e5).
+
+    Example:
+        >>> rig = BlendshapeRig(torch.zeros(4, 3), torch.eye(12).reshape(12, 4, 3)[:2])
+        >>> s = system(rig, [0, 1])
+        >>> s.gram.tolist(), float(s.s2), system(rig, [0, 1]) is s
+        ([[1.0, 0.0], [0.0, 0.0]], 0.25, True)
+    """
+    ids = None if vertex_ids is None else as_vertex_ids(vertex_ids, rig.num_vertices,
+                                                        device=rig.device)
+    key = None if ids is None else tuple(ids.tolist())
+
+    def build() -> RegressionSystem:
+        neutral = rig.neutral if ids is None else rig.neutral[ids]
+        deltas = rig.deltas if ids is None else rig.deltas[:, ids]
+        basis = deltas.reshape(rig.num_shapes, -1)
+        b64 = basis.double()
+        s2 = mean_square_displacement(deltas)
+        if s2 <= 0:
+            raise ValueError("the rig's blendshapes do not move the vertices used (s^2 = 0)")
+        return RegressionSystem(ids, neutral, basis, b64 @ b64.T, s2)
+
+    return rig.cached("system", key, build)
+
+
+
+
+# -- the numbers at the door ---------------------------------------------------------------------
+def _finite(name: str, value, *, none_ok: bool = False, nonnegative: bool = False) -> None:
+    if value is None and none_ok:
+        return
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(v):
+        hint = " (use None for no bound)" if none_ok else ""
+        raise ValueError(f"{name} must be finite, got {v}{hint}")
+    if nonnegative and v < 0:
+        raise ValueError(f"{name} must be >= 0, got {v}")
+
+
+def _check_settings(lam, gamma, lower, upper) -> None:
+    _finite("lam", lam, none_ok=True, nonnegative=True)
+    if gamma is not None:
+        _finite("gamma", gamma, nonnegative=True)
+    _finite("lower", lower, none_ok=True)
+    _finite("upper", upper, none_ok=True)
     if lower is not None and upper is not None and float(lower) > float(upper):
         raise ValueError(f"lower bound {lower} exceeds upper bound {upper}")
 
 
-def _qp(rig, sketch, lam, gamma, lower, upper, vertices):
-    """Q, q, bounds of eq (9) on a flat batch; split w = p - m when weights may be negative."""
-    s = system(rig, vertices)
-    Q, q = s.quadratic(sketch, lam, gamma)
-    split = lam > 0 and (lower is None or float(lower) < 0)
-    if not split:
-        return Q, q, lower, upper, False
-    # ||W||_1 is not smooth at 0 once W may be negative: W = p - m with p, m >= 0 makes it
-    # linear (lam * (p + m)); at the optimum min(p_i, m_i) = 0 since lam > 0.
-    data_q = q - lam
-    Q2 = torch.cat([torch.cat([Q, -Q], -1), torch.cat([-Q, Q], -1)], -2)
-    jitter = 1e-10 * torch.diagonal(Q, dim1=-2, dim2=-1).mean()
-    Q2 = Q2 + jitter * torch.eye(Q2.shape[-1], dtype=Q.dtype, device=Q.device)
-    q2 = torch.cat([data_q + lam, -data_q + lam], -1)
-    inf = float("inf")
-    hi_p = inf if upper is None else max(float(upper), 0.0)
-    lo_p = 0.0 if lower is None else max(float(lower), 0.0)
-    hi_m = inf if lower is None else max(-float(lower), 0.0)
-    lo_m = 0.0 if upper is None else max(-float(upper), 0.0)
-    n = Q.shape[-1]
-    lo = torch.tensor([lo_p] * n + [lo_m] * n, dtype=q.dtype, device=q.device)
-    hi = torch.tensor([hi_p] * n + [hi_m] * n, dtype=q.dtype, device=q.device)
-    return Q2, q2, lo, hi, True
+def _resolve_lambda(lam, rig, vertex_ids) -> float:
+    if lam is not None:
+        return float(lam)
+    n = rig.num_vertices if vertex_ids is None else torch.as_tensor(vertex_ids).numel()
+    return default_lambda(n)
+
+
+def _flat_sketch(rig, sketch, vertex_ids):
+    """The sketch on the vertices fitted as ``(B, n, 3)`` in the promoted dtype, the rig in
+    that dtype, and the batch shape."""
+    sk = select_sketch(rig, sketch, vertex_ids)
+    dtype = torch.promote_types(rig.dtype, sk.dtype)
+    sk = sk.to(dtype)
+    return rig.as_dtype(dtype), sk.reshape(-1, *sk.shape[-2:]), sk.shape[:-2]
 
 
 def fit_weights(
     rig: BlendshapeRig,
     sketch: Tensor,
     *,
-    lam: float | None = DEFAULT_LAMBDA,
+    lam: float | None = None,
     gamma: float = 0.0,
     lower: float | None = 0.0,
     upper: float | None = 1.0,
-    vertices=None,
+    vertex_ids=None,
     solver: str = "exact",
     init: Tensor | None = None,
     max_iter: int | None = None,
@@ -100,16 +268,17 @@ def fit_weights(
 
     Args:
         rig: the rig (``N`` shapes, ``V`` vertices).
-        sketch: the sketched mesh ``(..., V, 3)``, or with ``vertices`` given the positions of
-            those vertices ``(..., K, 3)`` (a full ``(..., V, 3)`` sketch is accepted too).
-            Rig units. Any leading batch shape (frames).
+        sketch: the sketched mesh ``(..., V, 3)``, or with ``vertex_ids`` given the positions
+            of those vertices ``(..., K, 3)`` (a full ``(..., V, 3)`` sketch is accepted too).
+            Rig units. Any leading batch shape (frames), an empty one included.
         lam: ``lambda``; ``None`` (default): :func:`default_lambda` of the number of vertices
             fitted. ``lam=0, lower=None, upper=None`` is the plain least squares of eq (5).
         gamma: ``gamma`` of eq (8), a float.
         lower, upper: the box (``None`` for no bound). Default ``[0, 1]``: no cancelling
             negative combinations, nothing past the AU peak.
-        vertices: ``(K,)`` vertex indices of a simplified mesh (e.g. ``rig.landmarks["ibug68"]``).
-        solver: ``"exact"`` (batched projected Newton on the Gram matrix: exact to round-off,
+        vertex_ids: ``(K,)`` vertex indices of a simplified mesh (e.g.
+            ``rig.landmarks["ibug68"]``).
+        solver: ``"exact"`` (block principal pivoting on the Gram matrix: exact to round-off,
             differentiable w.r.t. ``sketch``) or ``"lbfgs"`` (``torch.optim.LBFGS`` on
             :class:`~torchface.core.regression.ExpressionRegression`, weights clamped to the box
             after each step).
@@ -121,30 +290,36 @@ def fit_weights(
         ``(..., N)`` weights, dtype the promotion of the rig's and the sketch's, on their device.
 
     Raises:
-        ValueError: a sketch whose vertex count matches neither ``vertices`` nor the rig, bad
-            bounds, an unknown solver.
+        ValueError: a sketch whose vertex count matches neither ``vertex_ids`` nor the rig;
+            NaN, Inf or negative ``lam``/``gamma``; NaN/Inf or crossed bounds; an unknown
+            solver.
 
     Example:
-        >>> rig = torchface.load_rig("../shared/data/ict-facekit/ict_face.npz")  # doctest: +SKIP
-        >>> w = fit_weights(rig, sketch)                  # (V, 3) -> (53,)      # doctest: +SKIP
+        >>> g = torch.Generator().manual_seed(0)
+        >>> rig = BlendshapeRig(torch.randn(50, 3, generator=g), torch.randn(4, 50, 3, generator=g))
+        >>> w_true = torch.tensor([0.8, 0.0, 0.3, 0.0])
+        >>> fit_weights(rig, rig(w_true), lam=1e-6).round(decimals=3)
+        tensor([0.8000, 0.0000, 0.3000, 0.0000])
+        >>> fit_weights(rig, rig(w_true)[[0, 5, 9]], vertex_ids=[0, 5, 9]).shape
+        torch.Size([4])
+        >>> fit_weights(rig, torch.zeros(0, 50, 3)).shape   # no frames: no weights
+        torch.Size([0, 4])
     """
-    _check_bounds(lower, upper)
-    lam = _resolve_lambda(lam, rig, vertices)
-    if lam < 0 or gamma < 0:
-        raise ValueError(f"lam and gamma must be >= 0, got lam={lam}, gamma={gamma}")
-    sk = select_sketch(rig, sketch, vertices)
-    dtype = torch.promote_types(rig.dtype, sk.dtype)
-    if dtype != rig.dtype:
-        rig = _rig_as(rig, dtype)
-    sk = sk.to(dtype)
-    batch = sk.shape[:-2]
-    flat = sk.reshape(-1, *sk.shape[-2:])
+    _check_settings(lam, gamma, lower, upper)
+    if solver not in ("exact", "lbfgs"):
+        raise ValueError(f"solver must be 'exact' or 'lbfgs', got {solver!r}")
+    lam = _resolve_lambda(lam, rig, vertex_ids)
+    gamma = float(gamma)
+    rig, flat, batch = _flat_sketch(rig, sketch, vertex_ids)
     N = rig.num_shapes
+    if flat.shape[0] == 0:
+        return flat.new_zeros(*batch, N)
     w0 = None
     if init is not None:
-        w0 = torch.as_tensor(init, dtype=dtype, device=sk.device).expand(*batch, N).reshape(-1, N)
+        w0 = torch.as_tensor(init, dtype=flat.dtype, device=flat.device)
+        w0 = w0.expand(*batch, N).reshape(-1, N)
     if solver == "exact":
-        Q, q, lo, hi, split = _qp(rig, flat, lam, gamma, lower, upper, vertices)
+        Q, q, lo, hi, split = system(rig, vertex_ids).box_qp(flat, lam, gamma, lower, upper)
         if split and w0 is not None:
             w0 = torch.cat([w0.clamp(min=0), (-w0).clamp(min=0)], -1)
         w = solve_box_qp(
@@ -152,104 +327,19 @@ def fit_weights(
         )
         if split:
             w = w[:, :N] - w[:, N:]
-        w = w.to(dtype)
-    elif solver == "lbfgs":
-        w = _fit_lbfgs(rig, flat, lam, gamma, lower, upper, vertices, w0, max_iter or 10000)
+        w = w.to(flat.dtype)
     else:
-        raise ValueError(f"solver must be 'exact' or 'lbfgs', got {solver!r}")
+        reg = ExpressionRegression(rig, lam, gamma, lower, upper, vertex_ids)
+        sk = flat.detach()
+        start = flat.new_zeros(flat.shape[0], N) if w0 is None else w0
+        w = minimize_box_lbfgs(
+            lambda x: reg(x, sk), start, lower, upper, max_iter=max_iter or 10000
+        )
     return w.reshape(*batch, N)
 
 
-def _rig_as(rig: BlendshapeRig, dtype) -> BlendshapeRig:
-    cache = rig._cache.setdefault("as_dtype", {})
-    if dtype not in cache:
-        cache[dtype] = BlendshapeRig(
-            rig.neutral.to(dtype),
-            rig.deltas.to(dtype),
-            rig.faces,
-            rig.names,
-            rig.landmarks,
-            rig.units,
-        )
-    return cache[dtype]
-
-
-def _fit_lbfgs(rig, sketch, lam, gamma, lower, upper, vertices, init, max_iter):
-    """LBFGS on eq (9), weights clamped into the box after every step.
-
-    The batch items are independent, so the sum of their objectives is minimised at once.
-    Each step: the weights that sit at a bound with the gradient pushing them out are held
-    (their gradient is zeroed, so LBFGS's directions leave them alone); LBFGS minimises over
-    the others; the result is clamped into the box, backtracking towards the previous point
-    if clamping made the objective worse. Plain "step, then clamp" stalls on this
-    ill-conditioned problem: the step keeps pushing weights into a bound.
-    """
-    reg = ExpressionRegression(rig, lam, gamma, lower, upper, vertices)
-    sk = sketch.detach()
-    w = (
-        torch.zeros(sk.shape[0], rig.num_shapes, dtype=sk.dtype, device=sk.device)
-        if init is None
-        else init.clone()
-    )
-    w = reg.project(w).detach()
-    lo = -float("inf") if lower is None else float(lower)
-    hi = float("inf") if upper is None else float(upper)
-    N = rig.num_shapes
-    inner = min(max_iter, 4 * N)
-
-    def value_and_grad(x):
-        x = x.detach().requires_grad_(True)
-        f = reg(x, sk)
-        (g,) = torch.autograd.grad(f.sum(), x)
-        return f.detach(), g
-
-    f, g = value_and_grad(w)
-    used = 0
-    while used < max_iter:
-        pg = w - (w - g).clamp(min=lo, max=hi)
-        if pg.abs().max() <= 1e-10 * max(1.0, g.abs().max().item()):
-            break
-        held = ((w <= lo) & (g > 0)) | ((w >= hi) & (g < 0))
-        x = w.clone().requires_grad_(True)
-        opt = torch.optim.LBFGS(
-            [x],
-            lr=1.0,
-            max_iter=inner,
-            history_size=max(10, N),
-            line_search_fn="strong_wolfe",
-            tolerance_grad=1e-14,
-            tolerance_change=1e-18,
-        )
-
-        def closure(opt=opt, x=x, held=held):
-            opt.zero_grad()
-            val = reg(x, sk).sum()
-            val.backward()
-            x.grad[held] = 0.0
-            return val
-
-        opt.step(closure)
-        used += opt.state[opt._params[0]].get("n_iter", inner)
-        step = x.detach() - w
-        t = torch.ones(w.shape[0], 1, dtype=w.dtype, device=w.device)
-        for _ in range(40):  # backtrack rows whose clamped point is worse
-            cand = reg.project(w + t * step)
-            fc = reg(cand, sk).detach()
-            worse = fc > f
-            if not worse.any():
-                break
-            t[worse] *= 0.5
-        better = fc <= f
-        w = torch.where(better.unsqueeze(-1), cand, w)
-        f_new, g = value_and_grad(w)
-        if torch.allclose(f_new, f, rtol=1e-15, atol=0) and not (better & (fc < f)).any():
-            break
-        f = f_new
-    return w
-
-
 @dataclass
-class SweepResult:
+class SweepResult(ResultMixin):
     """Algorithm 1's gamma loop on the fitted vertices.
 
     Attributes:
@@ -257,7 +347,8 @@ class SweepResult:
         weights: ``(..., G, N)`` weights per gamma.
         rms: ``(..., G)`` e_rms (eq 10) of ``rig(W)`` against the sketch on the fitted vertices,
             rig units.
-        best_index: ``(...)`` index of the least e_rms; ``best_gamma``: its gamma;
+        best_index: index of the least e_rms: an ``int`` for one sketch, an ``(...)`` int64
+            tensor for a batch; ``best_gamma``: its gamma (a ``float`` / an ``(...)`` tensor);
             ``best_weights``: ``(..., N)`` its weights.
         lam: the ``lambda`` used (resolved from ``None``); names: the rig's shape names.
     """
@@ -265,11 +356,24 @@ class SweepResult:
     gammas: Tensor
     weights: Tensor
     rms: Tensor
-    best_index: Tensor
-    best_gamma: Tensor
+    best_index: int | Tensor
+    best_gamma: float | Tensor
     best_weights: Tensor
     lam: float
-    names: list[str]
+    names: list[str] = field(default_factory=list)
+
+
+def _gamma_values(gammas, dtype, device) -> Tensor:
+    g = torch.as_tensor(
+        list(gammas) if not isinstance(gammas, Tensor) else gammas, dtype=dtype, device=device
+    ).flatten()
+    if g.numel() == 0:
+        raise ValueError("gammas is empty")
+    if not torch.isfinite(g).all():
+        raise ValueError(f"gammas must be finite, got {g[~torch.isfinite(g)][:3].tolist()}")
+    if (g < 0).any():
+        raise ValueError("gammas must be >= 0")
+    return g
 
 
 def sweep_gamma(
@@ -277,8 +381,8 @@ def sweep_gamma(
     sketch: Tensor,
     gammas: Iterable[float] | Tensor = range(0, 101),
     *,
-    lam: float | None = DEFAULT_LAMBDA,
-    vertices=None,
+    lam: float | None = None,
+    vertex_ids=None,
     lower: float | None = 0.0,
     upper: float | None = 1.0,
     solver: str = "exact",
@@ -286,91 +390,69 @@ def sweep_gamma(
     """Algorithm 1's loop: solve eq (9) for every gamma and measure e_rms (eq 10).
 
     With ``solver="exact"`` all gammas are solved as one batch (their QPs differ only by
-    ``2 lam gamma I``; one batched solve beats a Python loop, DESIGN.md section 4). With
-    ``"lbfgs"`` gamma is walked in order, each solve warm-started from the previous gamma's
-    weights.
+    ``2 lam gamma I``, a shift of ``Q``'s diagonal; one batched solve beats a Python loop).
+    With ``"lbfgs"`` gamma is walked in order, each solve warm-started from the previous
+    gamma's weights.
 
     Note that e_rms on the fitted vertices can only grow with gamma (a larger penalty): to
     *choose* gamma meaningfully on a simplified mesh, measure against the full sketch with
     :func:`torchface.core.algorithm.optimize_expression`.
 
     Args:
-        rig, sketch, lam, vertices, lower, upper: as :func:`fit_weights`; ``sketch`` is
+        rig, sketch, lam, vertex_ids, lower, upper: as :func:`fit_weights`; ``sketch`` is
             ``(..., V, 3)`` or ``(..., K, 3)``.
         gammas: the gamma values (default 0, 1, ..., 100 as the paper).
 
     Returns:
         :class:`SweepResult`.
+
+    Raises:
+        ValueError: as :func:`fit_weights`, and empty, negative, NaN or Inf ``gammas``.
+
+    Example:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> rig = BlendshapeRig(torch.randn(50, 3, generator=g), torch.randn(4, 50, 3, generator=g))
+        >>> res = sweep_gamma(rig, rig(torch.tensor([0.8, 0.0, 0.3, 0.0])), [0.0, 10.0, 100.0])
+        >>> res.weights.shape, res.best_index, res.best_gamma
+        (torch.Size([3, 4]), 0, 0.0)
     """
-    _check_bounds(lower, upper)
-    lam = _resolve_lambda(lam, rig, vertices)
-    sk = select_sketch(rig, sketch, vertices)
-    dtype = torch.promote_types(rig.dtype, sk.dtype)
-    sk = sk.to(dtype)
-    g = torch.as_tensor(
-        list(gammas) if not isinstance(gammas, Tensor) else gammas, dtype=dtype, device=sk.device
-    ).flatten()
-    if g.numel() == 0:
-        raise ValueError("gammas is empty")
-    if (g < 0).any():
-        raise ValueError("gammas must be >= 0")
-    G, N = g.numel(), rig.num_shapes
-    batch = sk.shape[:-2]
-    flat = sk.reshape(-1, *sk.shape[-2:])
-    B = flat.shape[0]
-    r = rig if dtype == rig.dtype else _rig_as(rig, dtype)
-    s = system(r, vertices)
+    _check_settings(lam, None, lower, upper)
+    if solver not in ("exact", "lbfgs"):
+        raise ValueError(f"solver must be 'exact' or 'lbfgs', got {solver!r}")
+    lam = _resolve_lambda(lam, rig, vertex_ids)
+    r, flat, batch = _flat_sketch(rig, sketch, vertex_ids)
+    g = _gamma_values(gammas, flat.dtype, flat.device)
+    G, N, B = g.numel(), rig.num_shapes, flat.shape[0]
+    s = system(r, vertex_ids)
     proj = s.projections(flat)  # shared by the QP and the e_rms below
-    if solver == "exact":
-        split = lam > 0 and (lower is None or float(lower) < 0)
-        if split:
-            w = torch.stack(
-                [
-                    fit_weights(
-                        r,
-                        flat,
-                        lam=lam,
-                        gamma=float(x),
-                        lower=lower,
-                        upper=upper,
-                        vertices=vertices,
-                    )
-                    for x in g
-                ],
-                1,
-            )
-        else:
-            Q, q = s.quadratic(flat, lam, 0.0, projections=proj)  # gammas shift Q's diagonal
-            shift = (2.0 * lam * g.double()).repeat(B)
-            qb = q.repeat_interleave(G, 0)
-            w = solve_box_qp(Q, qb, lower, upper, shift=shift).reshape(B, G, N).to(dtype)
-    elif solver == "lbfgs":
+    split = lam > 0 and (lower is None or float(lower) < 0)
+    if B == 0:
+        w = flat.new_zeros(0, G, N)
+    elif solver == "exact" and not split:
+        Q, q = s.quadratic(flat, lam, 0.0, projections=proj)  # gammas shift Q's diagonal
+        shift = (2.0 * lam * g.double()).repeat(B)
+        qb = q.repeat_interleave(G, 0)
+        w = solve_box_qp(Q, qb, lower, upper, shift=shift).reshape(B, G, N).to(flat.dtype)
+    else:
         cols, prev = [], None
         for x in g:
-            prev = fit_weights(
-                r,
-                flat,
-                lam=lam,
-                gamma=float(x),
-                lower=lower,
-                upper=upper,
-                vertices=vertices,
-                solver="lbfgs",
-                init=prev,
-            )
+            prev = fit_weights(r, flat, lam=lam, gamma=float(x), lower=lower, upper=upper,
+                               vertex_ids=vertex_ids, solver=solver,
+                               init=prev if solver == "lbfgs" else None)
             cols.append(prev)
         w = torch.stack(cols, 1)
-    else:
-        raise ValueError(f"solver must be 'exact' or 'lbfgs', got {solver!r}")
     rms = s.fit_rms(w, flat, projections=proj)
-    best = rms.argmin(-1)
-    best_w = w[torch.arange(B), best]
+    best = rms.argmin(-1) if B else torch.zeros(0, dtype=torch.long, device=flat.device)
+    best_w = w[torch.arange(B, device=w.device), best]
+    best_index, best_gamma = best.reshape(batch), g[best].reshape(batch)
+    if not batch:
+        best_index, best_gamma = int(best_index), float(best_gamma)
     return SweepResult(
         gammas=g,
         weights=w.reshape(*batch, G, N),
         rms=rms.reshape(*batch, G),
-        best_index=best.reshape(batch),
-        best_gamma=g[best].reshape(batch),
+        best_index=best_index,
+        best_gamma=best_gamma,
         best_weights=best_w.reshape(*batch, N),
         lam=float(lam),
         names=list(rig.names),

@@ -26,21 +26,11 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from torchface.geometry.mesh import as_faces, as_vertex_ids
+
 __all__ = ["LaplacianDeformer", "laplacian_matrix"]
 
 _KINDS = ("uniform", "cotangent")
-
-
-def _as_faces(faces, num_vertices: int, device) -> Tensor:
-    faces = faces if isinstance(faces, Tensor) else torch.as_tensor(np.asarray(faces))
-    if faces.is_floating_point() or faces.is_complex():
-        raise ValueError(f"faces must be integer triangles, got dtype {faces.dtype}")
-    faces = faces.to(device=device, dtype=torch.long)
-    if faces.ndim != 2 or faces.shape[1] != 3:
-        raise ValueError(f"faces must be (F, 3) triangles, got {tuple(faces.shape)}")
-    if faces.numel() and (faces.min() < 0 or faces.max() >= num_vertices):
-        raise ValueError(f"faces index vertices outside 0..{num_vertices - 1}")
-    return faces
 
 
 def _check_vertices(vertices) -> Tensor:
@@ -121,7 +111,7 @@ def laplacian_matrix(
     vertices = _check_vertices(vertices)
     num_v = vertices.shape[0]
     device, dtype = vertices.device, vertices.dtype
-    faces = _as_faces(faces, num_v, device)
+    faces = as_faces(faces, num_v, device)
     if kind == "uniform":
         i = faces[:, [0, 1, 2]].reshape(-1)  # the three edges of each triangle
         j = faces[:, [1, 2, 0]].reshape(-1)
@@ -282,15 +272,9 @@ class LaplacianDeformer(nn.Module):
         if not torch.isfinite(rest).all():
             raise ValueError("rest_vertices has NaN or Inf")
         num_v = rest.shape[0]
-        faces = _as_faces(faces, num_v, rest.device)
-        anchors = anchors if isinstance(anchors, Tensor) else torch.as_tensor(np.asarray(anchors))
-        if anchors.numel() == 0:
-            raise ValueError("anchors is empty: eq (12) needs at least one anchor")
-        if anchors.is_floating_point():
-            raise ValueError(f"anchors must be integer vertex indices, got dtype {anchors.dtype}")
-        anchors = anchors.to(device=rest.device, dtype=torch.long).flatten()
-        if anchors.min() < 0 or anchors.max() >= num_v:
-            raise ValueError(f"anchors index vertices outside 0..{num_v - 1}")
+        faces = as_faces(faces, num_v, rest.device)
+        anchors = as_vertex_ids(anchors, num_v, name="anchors", device=rest.device,
+                                allow_mask=False)
         alpha = float(alpha)
         if not alpha > 0:
             raise ValueError(f"alpha must be > 0, got {alpha}")

@@ -18,22 +18,21 @@ With ``W >= 0`` the ``l1`` term is linear and (9) is the box-constrained QP
            Q = \frac{2 D^T D}{n s^2} + 2\lambda\gamma I,\quad
            q = -\frac{2 D^T \tilde D}{n s^2} + \lambda \mathbf 1
 
-so after one ``D^T D`` (``N x N``, cached per rig and vertex subset in :class:`RegressionSystem`)
-every solve is tiny.
+so after one ``D^T D`` (``N x N``, cached per rig and vertex subset in
+:class:`torchface.core.fit.RegressionSystem`, next to :func:`~torchface.core.fit.fit_weights`
+that solves it) every solve is tiny.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
 from torchface.core.rig import BlendshapeRig
+from torchface.geometry.mesh import as_vertex_ids
 
 __all__ = [
-    "RegressionSystem",
-    "system",
+    "mean_square_displacement",
     "regression_objective",
     "ExpressionRegression",
     "rms_error",
@@ -56,122 +55,16 @@ def rms_error(a: Tensor, b: Tensor) -> Tensor:
     return (a - b).square().sum(-1).mean(-1).sqrt()
 
 
-@dataclass
-class RegressionSystem:
-    """The rig on the ``n`` vertices a regression uses, with its Gram matrix.
+def mean_square_displacement(deltas: Tensor) -> Tensor:
+    r"""``s^2 = ||D||_F^2 / (n N)`` of eq (9): the mean squared blendshape displacement per
+    vertex, of ``deltas`` ``(N, n, 3)``; summed in float64, returned in ``deltas``' dtype.
 
-    Attributes:
-        vertex_ids: ``(n,)`` vertex indices, or ``None`` for every vertex.
-        neutral: ``(n, 3)`` neutral positions ``S0`` on those vertices.
-        basis: ``(N, 3n)`` deltas, one flattened row per shape (``D^T``).
-        gram: ``(N, N)`` ``D^T D``, float64 whatever the rig's dtype (see :meth:`quadratic`).
-        s2: ``s^2 = ||D||_F^2 / (n N)`` (rig units squared).
+    Example:
+        >>> mean_square_displacement(torch.ones(2, 4, 3))
+        tensor(3.)
     """
-
-    vertex_ids: Tensor | None
-    neutral: Tensor
-    basis: Tensor
-    gram: Tensor
-    s2: Tensor
-    _basis64: Tensor | None = None
-
-    @property
-    def num_vertices(self) -> int:
-        """``n``, the vertices used."""
-        return self.neutral.shape[0]
-
-    @property
-    def num_shapes(self) -> int:
-        """``N``, the blendshapes."""
-        return self.basis.shape[0]
-
-    def deviation(self, sketch: Tensor) -> Tensor:
-        """``D~ = S~ - S0`` flattened: ``(..., n, 3)`` -> ``(..., 3n)``."""
-        return (sketch - self.neutral.to(sketch.dtype)).flatten(-2)
-
-    @property
-    def basis64(self) -> Tensor:
-        """``basis`` in float64 (made once, on first use)."""
-        if self._basis64 is None:
-            self._basis64 = self.basis.double()
-        return self._basis64
-
-    def projections(self, sketch: Tensor) -> tuple[Tensor, Tensor]:
-        """``D^T D~`` ``(..., N)`` and ``||D~||^2`` ``(...)`` of a sketch ``(..., n, 3)``, float64.
-
-        The two sketch-dependent pieces of eq (9) in Gram form; differentiable w.r.t. ``sketch``.
-        """
-        dev = self.deviation(sketch.double())
-        return dev @ self.basis64.T, dev.square().sum(-1)
-
-    def quadratic(
-        self, sketch: Tensor, lam: float, gamma, *, projections: tuple | None = None
-    ) -> tuple[Tensor, Tensor]:
-        """``Q`` and ``q`` of the QP form of eq (9) for ``W >= 0``, in float64.
-
-        ``gamma`` is a float (``Q`` is ``(N, N)``) or a ``(B,)`` tensor (``Q`` is ``(B, N, N)``).
-        ``sketch`` ``(..., n, 3)`` -> ``q`` ``(..., N)``. The QP is kept in float64: its Hessian
-        on 68 landmarks has a condition number of about 2.5e5, which would leave a float32
-        solve with two or three correct digits. ``q`` stays differentiable w.r.t. ``sketch``.
-        ``projections``: :meth:`projections` of ``sketch`` when already computed.
-        """
-        ns2 = self.num_vertices * self.s2.double()
-        b = (projections or self.projections(sketch))[0]
-        q = -2.0 * b / ns2 + lam
-        eye = torch.eye(self.num_shapes, dtype=self.gram.dtype, device=self.gram.device)
-        if isinstance(gamma, Tensor) and gamma.ndim > 0:
-            g = gamma.to(self.gram)
-            Q = 2.0 * self.gram / ns2 + 2.0 * lam * g[:, None, None] * eye
-        else:
-            Q = 2.0 * self.gram / ns2 + 2.0 * lam * float(gamma) * eye
-        return Q, q
-
-    def fit_rms(
-        self, weights: Tensor, sketch: Tensor, *, projections: tuple | None = None
-    ) -> Tensor:
-        """e_rms (eq 10) of ``S0 + D W`` against ``sketch`` on these vertices, without building
-        the meshes: ``||D w - D~||^2 = w'Gw - 2 w'D'D~ + D~'D~`` (float64).
-
-        ``weights`` ``(B, G, N)``, ``sketch`` ``(B, n, 3)`` -> ``(B, G)`` in the sketch's dtype.
-        """
-        b, c = projections or self.projections(sketch)
-        w = weights.double()
-        sq = ((w @ self.gram) * w).sum(-1) - 2.0 * (w * b[:, None]).sum(-1) + c[:, None]
-        return (sq.clamp_min(0.0) / self.num_vertices).sqrt().to(sketch.dtype)
-
-
-def system(rig: BlendshapeRig, vertices=None) -> RegressionSystem:
-    """The :class:`RegressionSystem` of ``rig`` on ``vertices`` (``None``: all), cached on the rig.
-
-    The cache key is the vertex index list, the device and the dtype; ``rig.to(...)`` clears it.
-    ``D^T D`` is formed and kept in float64, since a float32 Gram of a 9,409-vertex rig loses
-    digits the QP needs (its condition number is about 1e5).
-    """
-    if vertices is None:
-        key = None
-        ids = None
-    else:
-        ids = torch.as_tensor(vertices, device=rig.device).long().flatten()
-        if ids.numel() == 0:
-            raise ValueError("vertices is empty")
-        if ids.min() < 0 or ids.max() >= rig.num_vertices:
-            raise ValueError(f"vertices outside 0..{rig.num_vertices - 1}")
-        key = tuple(ids.tolist())
-    cache = rig._cache.setdefault("system", {})
-    hit = cache.get(key)
-    if hit is not None:
-        return hit
-    neutral = rig.neutral if ids is None else rig.neutral[ids]
-    deltas = rig.deltas if ids is None else rig.deltas[:, ids]
-    basis = deltas.reshape(rig.num_shapes, -1)
-    b64 = basis.double()
-    gram = b64 @ b64.T
-    s2 = (b64.square().sum() / (neutral.shape[0] * rig.num_shapes)).to(rig.dtype)
-    if s2 <= 0:
-        raise ValueError("the rig's blendshapes do not move the vertices used (s^2 = 0)")
-    sys_ = RegressionSystem(ids, neutral, basis, gram, s2)
-    cache[key] = sys_
-    return sys_
+    N, n = deltas.shape[0], deltas.shape[1]
+    return (deltas.double().square().sum() / (n * N)).to(deltas.dtype)
 
 
 def regression_objective(
@@ -217,17 +110,22 @@ class ExpressionRegression(nn.Module):
         rig: the :class:`~torchface.core.rig.BlendshapeRig`.
         lam: ``lambda``; gamma: ``gamma`` (eq 8).
         lower, upper: the box of eq (9) (``None``: unbounded); kept for :meth:`project`.
-        vertices: ``(K,)`` vertex indices of the simplified mesh, or ``None`` (all vertices).
+        vertex_ids: ``(K,)`` vertex indices of the simplified mesh, or ``None`` (all vertices).
 
     ``forward``: ``weights`` ``(B, N)`` or ``(N,)``, ``sketch`` ``(B, V, 3)`` / ``(V, 3)`` (the
-    full sketch) or, with ``vertices``, ``(B, K, 3)`` -> ``(B,)`` (or a scalar). It is an
+    full sketch) or, with ``vertex_ids``, ``(B, K, 3)`` -> ``(B,)`` (or a scalar). It is an
     ordinary differentiable torch expression: put it in any optimiser or pipeline. With
     ``lower >= 0`` the ``l1`` term is taken as ``sum_i w_i``, its value on the feasible set.
 
     Example:
-        >>> loss = ExpressionRegression(rig, lam=0.01, gamma=10.0)       # doctest: +SKIP
-        >>> w = torch.zeros(rig.num_shapes, requires_grad=True)          # doctest: +SKIP
-        >>> loss(w, sketch).backward()                                    # doctest: +SKIP
+        >>> from torchface.core.rig import BlendshapeRig
+        >>> g = torch.Generator().manual_seed(0)
+        >>> rig = BlendshapeRig(torch.randn(10, 3, generator=g), torch.randn(4, 10, 3, generator=g))
+        >>> loss = ExpressionRegression(rig, lam=0.01, gamma=10.0)
+        >>> w = torch.zeros(rig.num_shapes, requires_grad=True)
+        >>> loss(w, rig(torch.tensor([0.5, 0.0, 0.0, 0.2]))).backward()
+        >>> w.grad.shape
+        torch.Size([4])
     """
 
     def __init__(
@@ -237,7 +135,7 @@ class ExpressionRegression(nn.Module):
         gamma: float = 0.0,
         lower: float | None = 0.0,
         upper: float | None = 1.0,
-        vertices=None,
+        vertex_ids=None,
     ) -> None:
         super().__init__()
         self.rig = rig
@@ -245,28 +143,41 @@ class ExpressionRegression(nn.Module):
         self.gamma = float(gamma)
         self.lower = lower
         self.upper = upper
-        self.vertices = None if vertices is None else torch.as_tensor(vertices).long().flatten()
+        self.vertex_ids = (
+            None
+            if vertex_ids is None
+            else as_vertex_ids(vertex_ids, rig.num_vertices, name="vertex_ids").cpu()
+        )
 
-    def system(self) -> RegressionSystem:
-        """The rig on the vertices used, with its cached Gram matrix."""
-        return system(self.rig, self.vertices)
+    def terms(self) -> tuple[Tensor, Tensor, Tensor]:
+        """``S0`` ``(n, 3)``, ``D`` ``(N, n, 3)`` and ``s^2`` on the vertices used (cached on
+        the rig)."""
+        ids = self.vertex_ids
+        key = None if ids is None else tuple(ids.tolist())
+
+        def build():
+            rig = self.rig
+            neutral = rig.neutral if ids is None else rig.neutral[ids.to(rig.device)]
+            deltas = rig.deltas if ids is None else rig.deltas[:, ids.to(rig.device)]
+            return neutral, deltas, mean_square_displacement(deltas)
+
+        return self.rig.cached("objective_terms", key, build)
 
     def select(self, sketch: Tensor) -> Tensor:
         """The sketch on the vertices used: ``(..., V|K, 3)`` -> ``(..., K, 3)``."""
-        return select_sketch(self.rig, sketch, self.vertices)
+        return select_sketch(self.rig, sketch, self.vertex_ids)
 
     def forward(self, weights: Tensor, sketch: Tensor) -> Tensor:
         """Eq (9)'s objective: ``weights (B, N)``, ``sketch (B, V|K, 3)`` -> ``(B,)``."""
-        s = self.system()
-        deltas = s.basis.reshape(s.num_shapes, s.num_vertices, 3)
+        neutral, deltas, s2 = self.terms()
         return regression_objective(
             weights,
             self.select(sketch),
-            s.neutral,
+            neutral,
             deltas,
             self.lam,
             self.gamma,
-            s.s2,
+            s2,
             nonnegative=self.lower is not None and self.lower >= 0,
         )
 
@@ -275,34 +186,36 @@ class ExpressionRegression(nn.Module):
         return weights.clamp(min=self.lower, max=self.upper)
 
     def extra_repr(self) -> str:
-        k = "all" if self.vertices is None else self.vertices.numel()
+        k = "all" if self.vertex_ids is None else self.vertex_ids.numel()
         return (
             f"lam={self.lam}, gamma={self.gamma}, lower={self.lower}, upper={self.upper}, "
-            f"vertices={k}"
+            f"vertex_ids={k}"
         )
 
 
-def select_sketch(rig: BlendshapeRig, sketch: Tensor, vertices) -> Tensor:
-    """Sketch positions on ``vertices``: takes ``(..., K, 3)`` or a full ``(..., V, 3)`` sketch."""
+def select_sketch(rig: BlendshapeRig, sketch: Tensor, vertex_ids) -> Tensor:
+    """Sketch positions on ``vertex_ids``: takes ``(..., K, 3)`` or a full ``(..., V, 3)``
+    sketch."""
     if not isinstance(sketch, Tensor):
         sketch = torch.as_tensor(sketch, dtype=rig.dtype, device=rig.device)
     if sketch.ndim < 2 or sketch.shape[-1] != 3:
         raise ValueError(f"sketch must be (..., V, 3), got {tuple(sketch.shape)}")
     V = rig.num_vertices
-    if vertices is None:
+    if vertex_ids is None:
         if sketch.shape[-2] != V:
             raise ValueError(
-                f"sketch has {sketch.shape[-2]} vertices but the rig has {V} (pass vertices=... "
-                "for a sketch of a vertex subset; a mesh of another topology needs registration)"
+                f"sketch has {sketch.shape[-2]} vertices but the rig has {V} (pass "
+                "vertex_ids=... for a sketch of a vertex subset; a mesh of another topology "
+                "needs registration)"
             )
         return sketch
-    ids = torch.as_tensor(vertices, device=sketch.device).long().flatten()
+    ids = torch.as_tensor(vertex_ids, device=sketch.device).long().flatten()
     K = ids.numel()
     if sketch.shape[-2] == K:
         return sketch
     if sketch.shape[-2] == V:
         return sketch[..., ids, :]
     raise ValueError(
-        f"sketch has {sketch.shape[-2]} vertices: expected {K} (one per entry of vertices) "
+        f"sketch has {sketch.shape[-2]} vertices: expected {K} (one per entry of vertex_ids) "
         f"or the rig's {V}"
     )

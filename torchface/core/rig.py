@@ -14,6 +14,8 @@ from typing import TypeVar
 import torch
 from torch import Tensor, nn
 
+from torchface.geometry.mesh import as_vertex_ids
+
 __all__ = ["BlendshapeRig", "blendshape"]
 
 T = TypeVar("T")
@@ -249,16 +251,7 @@ class BlendshapeRig(nn.Module):
         Returns:
             A :class:`BlendshapeRig` with ``K`` vertices, same names, device and dtype.
         """
-        ids = _as_tensor(vertex_ids).to(self.device)
-        if ids.dtype == torch.bool:
-            if ids.shape != (self.num_vertices,):
-                raise ValueError(f"a mask must be ({self.num_vertices},), got {tuple(ids.shape)}")
-            ids = ids.nonzero().flatten()
-        ids = ids.long().flatten()
-        if ids.numel() == 0:
-            raise ValueError("vertex_ids is empty")
-        if ids.min() < 0 or ids.max() >= self.num_vertices:
-            raise ValueError(f"vertex_ids outside 0..{self.num_vertices - 1}")
+        ids = as_vertex_ids(vertex_ids, self.num_vertices, device=self.device)
         remap = torch.full((self.num_vertices,), -1, dtype=torch.long, device=self.device)
         remap[ids] = torch.arange(ids.numel(), device=self.device)
         faces = remap[self.faces] if self.faces.numel() else self.faces

@@ -22,10 +22,12 @@ free variables, ``w_F = -Q_FF^{-1} (q_F + Q_FA w_A)``, so ``dL/dq = -v`` with
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 
-__all__ = ["solve_box_qp", "kkt_residual"]
+__all__ = ["kkt_residual", "minimize_box_lbfgs", "solve_box_qp"]
 
 _BUCKETS = (2, 4, 6, 8, 11, 16, 23, 32)
 
@@ -325,3 +327,91 @@ def solve_box_qp(
         init = torch.broadcast_to(init.detach().to(q), q.shape)
     w = _BoxQP.apply(Q, q, shift, lo.contiguous(), hi.contiguous(), init, max_iter, tol, warm_iters)
     return w[0] if squeeze else w
+
+
+def minimize_box_lbfgs(
+    objective: Callable[[Tensor], Tensor],
+    init: Tensor,
+    lower: float | None = 0.0,
+    upper: float | None = 1.0,
+    *,
+    max_iter: int = 10000,
+) -> Tensor:
+    """Minimise a smooth ``objective`` of a batch of points on a box, with
+    ``torch.optim.LBFGS`` and clamping into the box after every step.
+
+    Args:
+        objective: ``(B, N) -> (B,)``, the rows independent (their sum is minimised at once).
+        init: ``(B, N)`` starting points (clamped into the box first).
+        lower, upper: the box (``None``: unbounded).
+        max_iter: LBFGS iterations in all; it stops early once the projected gradient
+            vanishes.
+
+    Returns:
+        ``(B, N)`` detached minimiser, dtype and device of ``init``.
+
+    The batch items are independent, so the sum of their objectives is minimised at once.
+    Each step: the weights that sit at a bound with the gradient pushing them out are held
+    (their gradient is zeroed, so LBFGS's directions leave them alone); LBFGS minimises over
+    the others; the result is clamped into the box, backtracking towards the previous point
+    if clamping made the objective worse. Plain "step, then clamp" stalls on this
+    ill-conditioned problem: the step keeps pushing weights into a bound.
+    """
+    def project(x):
+        return x.clamp(min=lower, max=upper)
+
+    w = project(init.detach().clone())
+    lo = -float("inf") if lower is None else float(lower)
+    hi = float("inf") if upper is None else float(upper)
+    N = w.shape[-1]
+    inner = min(max_iter, 4 * N)
+
+    def value_and_grad(x):
+        x = x.detach().requires_grad_(True)
+        f = objective(x)
+        (g,) = torch.autograd.grad(f.sum(), x)
+        return f.detach(), g
+
+    f, g = value_and_grad(w)
+    used = 0
+    while used < max_iter:
+        pg = w - (w - g).clamp(min=lo, max=hi)
+        if pg.abs().max() <= 1e-10 * max(1.0, g.abs().max().item()):
+            break
+        held = ((w <= lo) & (g > 0)) | ((w >= hi) & (g < 0))
+        x = w.clone().requires_grad_(True)
+        opt = torch.optim.LBFGS(
+            [x],
+            lr=1.0,
+            max_iter=inner,
+            history_size=max(10, N),
+            line_search_fn="strong_wolfe",
+            tolerance_grad=1e-14,
+            tolerance_change=1e-18,
+        )
+
+        def closure(opt=opt, x=x, held=held):
+            opt.zero_grad()
+            val = objective(x).sum()
+            val.backward()
+            x.grad[held] = 0.0
+            return val
+
+        opt.step(closure)
+        used += opt.state[opt._params[0]].get("n_iter", inner)
+        step = x.detach() - w
+        t = torch.ones(w.shape[0], 1, dtype=w.dtype, device=w.device)
+        for _ in range(40):  # backtrack rows whose clamped point is worse
+            cand = project(w + t * step)
+            fc = objective(cand).detach()
+            worse = fc > f
+            if not worse.any():
+                break
+            t[worse] *= 0.5
+        better = fc <= f
+        w = torch.where(better.unsqueeze(-1), cand, w)
+        f_new, g = value_and_grad(w)
+        if torch.allclose(f_new, f, rtol=1e-15, atol=0) and not (better & (fc < f)).any():
+            break
+        f = f_new
+    return w

@@ -73,11 +73,11 @@ def as_vertex_ids(
         if t.shape != (num_vertices,):
             raise ValueError(f"a mask {name} must be ({num_vertices},), got {tuple(t.shape)}")
         t = t.nonzero().flatten()
+    if t.numel() == 0:
+        raise ValueError(f"{name} is empty")
     if t.is_floating_point() or t.is_complex():
         raise ValueError(f"{name} must be integer vertex indices, got dtype {t.dtype}")
     t = t.long().flatten()
-    if t.numel() == 0:
-        raise ValueError(f"{name} is empty")
     if t.min() < 0 or t.max() >= num_vertices:
         raise ValueError(f"{name} index vertices outside 0..{num_vertices - 1}")
     return t

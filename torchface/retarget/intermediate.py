@@ -301,7 +301,7 @@ class IntermediateSpace:
             residual = (self.target_rig(first) - sketch_rig_frame).norm(dim=-1)
             n = residual.numel()
             vertices = torch.argsort(residual)[: n - int(trim * n)].sort().values
-        res = optimize_expression(self.target_rig, sketch_rig_frame, vertices=vertices,
+        res = optimize_expression(self.target_rig, sketch_rig_frame, vertex_ids=vertices,
                                   gammas=gammas, lam=lam, lower=lower, upper=upper)
         expr = self.to_target_frame(res.best_mesh.detach().cpu().numpy())
         mesh_vertices = self.to_target_mesh(expr)

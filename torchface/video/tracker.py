@@ -193,8 +193,6 @@ class SequenceSolver:
 
     def __init__(self, rig, scheme: str, image_size, *, focal=None, lam=None, gamma=0.0,
                  lower=0.0, upper=1.0, solver="exact", iterations: int = 3) -> None:
-        from torchface.core.fit import DEFAULT_LAMBDA
-
         self.rig = rig
         self.scheme = scheme
         self.image_size = (int(image_size[0]), int(image_size[1]))
@@ -204,7 +202,7 @@ class SequenceSolver:
                              "vertex; at least 6 are needed")
         self.camera = camera_matrix(self.image_size, focal, dtype=rig.dtype)
         self.lifter = Lifter(rig, self.vertex_ids.to(rig.device), self.camera)
-        self.lam = DEFAULT_LAMBDA if lam is None else float(lam)
+        self.lam = None if lam is None else float(lam)
         self.gamma = float(gamma)
         self.lower, self.upper = lower, upper
         self.solver = solver
@@ -228,7 +226,7 @@ class SequenceSolver:
         # LBFGS needs autograd even where the caller runs under no_grad
         with torch.enable_grad() if self.solver == "lbfgs" else torch.no_grad():
             w = fit_weights(self.rig, weights_sketch.detach(), lam=self.lam, gamma=self.gamma,
-                            lower=self.lower, upper=self.upper, vertices=self.vertex_ids,
+                            lower=self.lower, upper=self.upper, vertex_ids=self.vertex_ids,
                             solver=self.solver, init=init)
         return w.detach()
 
@@ -657,7 +655,7 @@ def track(
         smooth: temporal smoothing time scale in frames (0: off; see :func:`whittaker_smooth`).
         neutral_frame: a frame showing the person's neutral face (default: estimated).
         solver: ``"exact"`` or ``"lbfgs"`` (:func:`~torchface.core.fit.fit_weights`).
-        lam, gamma: eq (9)'s ``lambda`` (default :data:`~torchface.core.fit.DEFAULT_LAMBDA`)
+        lam, gamma: eq (9)'s ``lambda`` (default :func:`~torchface.core.fit.default_lambda`)
             and ``gamma``.
         focal: focal length in pixels (default ``max(W, H)``).
         scheme: landmark scheme to fit (default: the track's; for images the face mesh's 468
