@@ -6,6 +6,7 @@ from scipy.optimize import minimize
 import torchface
 from torchface import ExpressionRegression, fit_weights, rms_error, sweep_gamma
 from torchface.core.fit import system
+from torchface.core.rig import BlendshapeRig
 from torchface.core.solvers import kkt_residual
 
 from ._sketches import known_au_sketches
@@ -183,3 +184,66 @@ def test_rms_error():
     b = torch.zeros(2, 4, 3)
     b[:, :, 0] = 2.0
     torch.testing.assert_close(rms_error(a, b), torch.tensor([2.0, 2.0]))
+
+
+def _tiny_rig():
+    g = torch.Generator().manual_seed(3)
+    return BlendshapeRig(torch.randn(20, 3, generator=g), torch.randn(5, 20, 3, generator=g),
+                         names=[f"s{i}" for i in range(5)])
+
+
+@pytest.mark.parametrize("kwargs", [
+    dict(lam=float("nan")), dict(lam=float("inf")), dict(lam=-1.0), dict(gamma=float("nan")),
+    dict(gamma=float("inf")), dict(lower=float("nan")), dict(upper=float("inf")),
+    dict(lower=float("-inf")), dict(lower=1.0, upper=0.0),
+])
+def test_numbers_are_checked_at_the_door(kwargs):
+    rig = _tiny_rig()
+    sketch = rig.neutral
+    with pytest.raises(ValueError, match="lam|gamma|lower|upper|bound"):
+        fit_weights(rig, sketch, **kwargs)
+    sweep_kwargs = {k: v for k, v in kwargs.items() if k != "gamma"}
+    if sweep_kwargs:
+        with pytest.raises(ValueError, match="lam|lower|upper|bound"):
+            sweep_gamma(rig, sketch, [0.0, 1.0], **sweep_kwargs)
+
+
+def test_bad_gammas_and_empty_batches():
+    rig = _tiny_rig()
+    for gammas in ([0.0, float("nan")], [float("inf")], [-1.0], []):
+        with pytest.raises(ValueError, match="gammas"):
+            sweep_gamma(rig, rig.neutral, gammas)
+    empty = torch.zeros(0, 20, 3)
+    assert fit_weights(rig, empty).shape == (0, 5)
+    assert fit_weights(rig, empty, solver="lbfgs").shape == (0, 5)
+    assert fit_weights(rig, empty[:, :4], vertex_ids=[0, 1, 2, 3]).shape == (0, 5)
+    res = sweep_gamma(rig, empty, [0.0, 1.0, 2.0])
+    assert res.weights.shape == (0, 3, 5) and res.rms.shape == (0, 3)
+    assert res.best_index.shape == (0,) and res.best_weights.shape == (0, 5)
+
+
+def test_results_are_json_safe_and_share_names():
+    import json
+
+    rig = _tiny_rig()
+    one = sweep_gamma(rig, rig(torch.tensor([0.5, 0, 0, 0.2, 0])), [0.0, 5.0])
+    assert isinstance(one.best_index, int) and isinstance(one.best_gamma, float)
+    d = one.to_dict()
+    assert set(d) >= {"gammas", "weights", "rms", "best_index", "best_gamma", "best_weights"}
+    assert d["best_index"] == one.best_index and len(d["weights"]) == 2
+    json.dumps(d, allow_nan=False)
+    batch = sweep_gamma(rig, rig(torch.rand(3, 5)), [0.0, 5.0])
+    assert batch.best_index.shape == (3,) and batch.best_index.dtype == torch.long
+    json.dumps(batch.to_dict(), allow_nan=False)
+
+
+def test_rig_cache_is_public_and_cleared_by_to():
+    rig = _tiny_rig()
+    s = system(rig, [0, 1, 2])
+    assert system(rig, torch.tensor([0, 1, 2])) is s
+    assert rig.cached("system", (0, 1, 2), lambda: None) is s
+    r64 = rig.as_dtype(torch.float64)
+    assert r64.dtype == torch.float64 and rig.as_dtype(torch.float64) is r64
+    assert rig.as_dtype(rig.dtype) is rig
+    rig.to(torch.float64)
+    assert system(rig, [0, 1, 2]) is not s and system(rig, [0, 1, 2]).neutral.dtype == torch.float64

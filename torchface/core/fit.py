@@ -187,7 +187,7 @@ def system(rig: BlendshapeRig, vertex_ids=None) -> RegressionSystem:
         >>> rig = BlendshapeRig(torch.zeros(4, 3), torch.eye(12).reshape(12, 4, 3)[:2])
         >>> s = system(rig, [0, 1])
         >>> s.gram.tolist(), float(s.s2), system(rig, [0, 1]) is s
-        ([[1.0, 0.0], [0.0, 0.0]], 0.25, True)
+        ([[1.0, 0.0], [0.0, 1.0]], 0.5, True)
     """
     ids = None if vertex_ids is None else as_vertex_ids(vertex_ids, rig.num_vertices,
                                                         device=rig.device)

@@ -47,6 +47,10 @@ def rms_error(a: Tensor, b: Tensor) -> Tensor:
 
     Returns:
         ``(...)`` root-mean-square vertex distance.
+
+    Example:
+        >>> rms_error(torch.zeros(2, 3), torch.tensor([[3.0, 4.0, 0.0], [0.0, 0.0, 0.0]]))
+        tensor(3.5355)
     """
     if a.shape[-1] != 3 or b.shape[-1] != 3:
         raise ValueError(
@@ -93,6 +97,12 @@ def regression_objective(
 
     Returns:
         ``(...)`` objective values.
+
+    Example:
+        >>> neutral, deltas = torch.zeros(2, 3), torch.ones(1, 2, 3)
+        >>> regression_objective(torch.tensor([[0.5], [1.0]]), torch.ones(2, 3), neutral, deltas,
+        ...                      lam=0.1, gamma=0.0)
+        tensor([0.3000, 0.1000])
     """
     n, N = neutral.shape[0], deltas.shape[0]
     if s2 is None:

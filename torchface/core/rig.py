@@ -250,6 +250,12 @@ class BlendshapeRig(nn.Module):
 
         Returns:
             A :class:`BlendshapeRig` with ``K`` vertices, same names, device and dtype.
+
+        Example:
+            >>> rig = BlendshapeRig(torch.zeros(4, 3), torch.ones(2, 4, 3), [[0, 1, 2], [1, 2, 3]])
+            >>> small = rig.subset([1, 2, 3])
+            >>> small.num_vertices, small.faces.tolist()
+            (3, [[0, 1, 2]])
         """
         ids = as_vertex_ids(vertex_ids, self.num_vertices, device=self.device)
         remap = torch.full((self.num_vertices,), -1, dtype=torch.long, device=self.device)
@@ -266,7 +272,13 @@ class BlendshapeRig(nn.Module):
         )
 
     def select_shapes(self, names: Sequence[str]) -> BlendshapeRig:
-        """The rig with only the shapes ``names``, in that order."""
+        """The rig with only the shapes ``names``, in that order.
+
+        Example:
+            >>> rig = BlendshapeRig(torch.zeros(4, 3), torch.ones(3, 4, 3), names=["a", "b", "c"])
+            >>> rig.select_shapes(["c", "a"]).names
+            ['c', 'a']
+        """
         idx = [self.index(n) for n in names]
         return BlendshapeRig(
             self.neutral, self.deltas[idx], self.faces, list(names), self.landmarks, self.units

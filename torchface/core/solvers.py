@@ -108,6 +108,11 @@ def kkt_residual(
 
     Zero exactly at a solution of the box QP (the KKT conditions: ``g_i = 0`` for free
     variables, ``g_i >= 0`` at a lower bound, ``g_i <= 0`` at an upper bound).
+
+    Example:
+        >>> Q, q = torch.eye(2), torch.tensor([[-0.5, 1.0]])
+        >>> kkt_residual(Q, q, torch.tensor([[0.5, 0.0]]), 0.0, 1.0)
+        tensor([0.])
     """
     g = _matvec(Q, w, shift) + q
     lo, hi = _bounds(lower, upper, w)
@@ -350,6 +355,11 @@ def minimize_box_lbfgs(
     Returns:
         ``(B, N)`` detached minimiser, dtype and device of ``init``.
 
+    Example:
+        >>> target = torch.tensor([[0.3, 2.0, -1.0]], dtype=torch.float64)
+        >>> minimize_box_lbfgs(lambda w: (w - target).square().sum(-1), torch.zeros(1, 3))
+        tensor([[0.3000, 1.0000, 0.0000]])
+
     The batch items are independent, so the sum of their objectives is minimised at once.
     Each step: the weights that sit at a bound with the gradient pushing them out are held
     (their gradient is zeroed, so LBFGS's directions leave them alone); LBFGS minimises over
@@ -357,12 +367,13 @@ def minimize_box_lbfgs(
     if clamping made the objective worse. Plain "step, then clamp" stalls on this
     ill-conditioned problem: the step keeps pushing weights into a bound.
     """
-    def project(x):
-        return x.clamp(min=lower, max=upper)
-
-    w = project(init.detach().clone())
     lo = -float("inf") if lower is None else float(lower)
     hi = float("inf") if upper is None else float(upper)
+
+    def project(x):
+        return x.clamp(min=lo, max=hi)
+
+    w = project(init.detach().clone())
     N = w.shape[-1]
     inner = min(max_iter, 4 * N)
 

@@ -95,8 +95,14 @@ def barycentric_map(
         back.
 
     Example:
-        >>> bmap = barycentric_map(target.vertices, res.vertices, res.faces)  # doctest: +SKIP
-        >>> expr_on_target = bmap.apply(template_expression)  # doctest: +SKIP
+        >>> template = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+        >>> faces = np.array([[0, 1, 2], [1, 3, 2]])
+        >>> target = np.array([[0.25, 0.25, 0.0], [0.9, 0.9, 0.1]])  # another mesh's vertices
+        >>> bmap = barycentric_map(target, template, faces)
+        >>> np.allclose(bmap.apply(template), target)
+        True
+        >>> bmap.apply(template + [0.0, 0.0, 1.0]).round(6).tolist()  # the template moves up
+        [[0.25, 0.25, 1.0], [0.9, 0.9, 1.1]]
     """
     if hasattr(target_vertices, "vertices"):
         target_vertices = target_vertices.vertices

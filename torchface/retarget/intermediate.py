@@ -388,7 +388,7 @@ def optimize_sketch(
 
     Example:
         >>> rig = load_rig("../shared/data/ict-facekit/ict_face.npz")    # doctest: +SKIP
-        >>> res = optimize_sketch(rig, neutral_mesh, sketch_mesh, landmarks=ids)
+        >>> res = optimize_sketch(rig, neutral_mesh, sketch_mesh, landmarks=ids)  # doctest: +SKIP
         >>> res.best_gamma, res.dominant(3), res.mesh.export("optimized.obj")  # doctest: +SKIP
     """
     space = IntermediateSpace(rig, target_neutral, landmarks=landmarks, progress=progress,
