@@ -7,7 +7,7 @@ a weight counts as active above 0.05. Reported: support precision / recall / F1 
 
 * at gamma = 0,
 * at the gamma Algorithm 1 suggests per sketch (least e_rms on the *full* sketch; on the full
-  mesh that is always gamma = 0, see DESIGN.md section 4),
+  mesh that is always gamma = 0, see docs/method.md),
 * for a grid of lambda values (how the default lambda was chosen).
 
 Usage::

@@ -259,7 +259,7 @@ def test_anchor_on_every_component_and_errors():
 
 
 def test_float32_input_is_solved_in_float64(ict_rig):
-    """A float32 factor would bring the rest mesh back ~1 mm off (DESIGN.md section 4)."""
+    """A float32 factor would bring the rest mesh back ~1 mm off (docs/method.md)."""
     lm = ict_rig.landmarks["ibug68"]
     deformer = LaplacianDeformer(ict_rig.neutral, ict_rig.faces, lm, method="solve")
     w = torch.zeros(ict_rig.num_shapes)

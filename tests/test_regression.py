@@ -156,7 +156,7 @@ def test_sweep_gamma(ict_rig, sketches):
         torch.testing.assert_close(
             res.weights[i], fit_weights(ict_rig, S, gamma=g), atol=1e-5, rtol=0
         )
-    # on the fitted vertices a larger penalty can only raise e_rms (DESIGN.md section 4)
+    # on the fitted vertices a larger penalty can only raise e_rms (docs/method.md)
     assert (res.rms[1:] >= res.rms[:-1] - 1e-6).all()
     assert res.best_gamma == 0.0
     torch.testing.assert_close(res.rms, rms_error(ict_rig(res.weights), S))

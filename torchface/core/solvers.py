@@ -1,19 +1,20 @@
 """An exact, batched solver of box-constrained quadratic programs.
 
 Eq (9) with ``W >= 0`` is the smooth QP ``min 0.5 w^T Q w + q^T w,  lower <= w <= upper`` on the
-``N x N`` Gram matrix (DESIGN.md section 1). The paper solved it with MATLAB's
+``N x N`` Gram matrix (``docs/method.md``). The paper solved it with MATLAB's
 trust-region-reflective ``lsqlin``; here it is an active-set method, block principal pivoting
 (Judice & Pires 1994; Kim & Park 2011): guess which weights sit at a bound, solve the others
 *exactly*, swap every weight that breaks a KKT condition, repeat. Once the active set is right
 the answer is exact to round-off; sparse expressions need a handful of iterations and no line
 search.
 
-The Hessian of eq (9) on 68 landmarks has a condition number of about 2.5e5 (DESIGN.md
-section 4): first-order methods crawl there, exact solves on the free set do not care. The
-free sets of sparse expressions are small, so the ``Q_FF`` solves are gathered into padded
-batches per size bucket (2, 4, 6, 8, 11, 16, 23, 32, N) and factored together by one
-batched ``cholesky_ex``: a batch of 10,000 frames costs a few batched factorisations of
-blocks of 2 to 32 per iteration instead of 10,000 factorisations of size ``N``.
+The Hessian of eq (9) on 68 landmarks has a condition number of about 2.5e5
+(``docs/method.md``, "What is hard"): first-order methods crawl there, exact solves on the
+free set do not care. The free sets of sparse expressions are small, so the ``Q_FF`` solves
+are gathered into padded batches per size bucket (2, 4, 6, 8, 11, 16, 23, 32, N) and
+factored together by one batched ``cholesky_ex``: a batch of 10,000 frames costs a few
+batched factorisations of blocks of 2 to 32 per iteration instead of 10,000 factorisations
+of size ``N``.
 
 The solve is differentiable by implicit differentiation on the final active set: with ``F`` the
 free variables, ``w_F = -Q_FF^{-1} (q_F + Q_FA w_A)``, so ``dL/dq = -v`` with

@@ -1,6 +1,6 @@
 r"""From image landmarks to a rough 3D sketch of the rig's landmark vertices.
 
-Per frame (DESIGN.md section 1, "frame-by-frame reproduction"): 2D (or 2D + z) landmarks
+Per frame (docs/method.md, "Frame-by-frame reproduction"): 2D (or 2D + z) landmarks
 -> head pose -> the positions of the landmark vertices in the rig's own frame, measured from
 **the person's own neutral face** -> a sketch for eq (9).
 
@@ -346,8 +346,8 @@ def rigidity_weights(deltas: Tensor, floor: float = 0.05) -> Tensor:
     ``w_k = 1 / (1 + (m_k / median(m))^2)`` (then ``max(w_k, floor)``), with ``m_k`` the root
     mean square displacement of point ``k`` over all shapes. Points that expressions move a lot
     (lips, brows, eyelids, jaw) count less in the pose fit, so the pose does not absorb
-    expression (DESIGN.md section 4: brow motion trades against head pitch). Derived from the
-    rig itself, so it works for any rig and landmark scheme.
+    expression (docs/method.md, "What is hard": brow motion trades against head pitch).
+    Derived from the rig itself, so it works for any rig and landmark scheme.
 
     Args:
         deltas: ``(N, K, 3)`` blendshape deltas at the landmark vertices.

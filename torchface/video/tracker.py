@@ -1,6 +1,6 @@
 r"""Frame-by-frame expression reproduction: a face video (or landmark track) -> weights per frame.
 
-Per frame (DESIGN.md section 1): landmarks -> head pose -> a sketch of the rig's landmark
+Per frame (docs/method.md): landmarks -> head pose -> a sketch of the rig's landmark
 vertices measured from the person's own neutral (:mod:`torchface.video.lift`) -> eq (9) with the
 core's batched exact solver (:func:`torchface.core.fit.fit_weights`). Then, over time:
 
