@@ -331,9 +331,9 @@ def synthesize_landmarks(
     """
     from torchface.video.landmark_files import LandmarkTrack
     from torchface.video.lift import camera_matrix, project
-    from torchface.video.tracker import _correspondence
+    from torchface.video.schemes import scheme_vertices
 
-    ids = _correspondence(rig, "ibug68")[1].to(rig.device)
+    ids = scheme_vertices(rig, "ibug68")[1].to(rig.device)
     W = torch.as_tensor(weights, dtype=torch.float64)
     P = torch.as_tensor(pose, dtype=torch.float64)
     base = rig.neutral.double() if neutral is None else torch.as_tensor(neutral).double()

@@ -26,6 +26,7 @@ import torch
 
 __all__ = [
     "BUILTIN_PATH",
+    "builtin_arrays",
     "load_builtin_rig",
     "builtin_vertex_colors",
     "builtin_regions",
@@ -50,6 +51,12 @@ def _data() -> dict:
     from torchface.builtin.generate import generate
 
     return generate()
+
+
+def builtin_arrays() -> dict:
+    """The built-in rig's arrays (``neutral``, ``deltas``, ``faces``, ``names``, ...), as
+    numpy, read once (or generated when the stored file is missing or stale)."""
+    return _data()
 
 
 def load_builtin_rig(*, dtype: torch.dtype = torch.float32, device=None):

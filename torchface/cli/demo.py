@@ -55,9 +55,9 @@ def twist(rig, sketch, *, count: int = 4, amplitude: float = 0.25, radius: float
 
 
 def _builtin_vertices() -> int:
-    from torchface.builtin import _data
+    from torchface.builtin import builtin_arrays
 
-    return len(_data()["neutral"])
+    return len(builtin_arrays()["neutral"])
 
 
 def synthetic_track(rig, frames: int, *, fps: float = 30.0, image_size=(640, 480), seed=0):
