@@ -27,7 +27,6 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests._sketches import known_au_sketches  # noqa: E402
 from torchface import (  # noqa: E402
     default_lambda,
     fit_weights,
@@ -35,6 +34,7 @@ from torchface import (  # noqa: E402
     sweep_gamma,
 )
 from torchface.core.fit import system  # noqa: E402
+from torchface.synthetic import known_au_sketches  # noqa: E402
 
 
 def scores(w, W, thresh=0.05):

@@ -29,9 +29,9 @@ from scipy.optimize import lsq_linear, minimize
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tests._sketches import known_au_sketches  # noqa: E402
 from torchface import default_lambda, fit_weights, load_rig, sweep_gamma  # noqa: E402
 from torchface.core.fit import system  # noqa: E402
+from torchface.synthetic import known_au_sketches  # noqa: E402
 
 
 def best_of(fn, repeat):

@@ -90,8 +90,8 @@ def test_lids_close_and_mouth_opens(rig):
 def test_known_au_recovery_full_mesh(rig):
     """The core benchmark's protocol (``benchmarks/known_au.py``): 1-6 active shapes, weights
     in [0.2, 1], 0.05 cm noise on every vertex, 5 % of the vertices twisted by 0.3 cm."""
-    from tests._sketches import known_au_sketches
     from torchface.core.fit import fit_weights
+    from torchface.synthetic import known_au_sketches
 
     W, sk = known_au_sketches(rig, 300, seed=0)
     est = fit_weights(rig, sk)

@@ -1,6 +1,8 @@
 r"""Known-truth makers for tests, benchmarks and demos.
 
 * :func:`random_weights`: a few random active shapes, as the known-AU benchmark draws them.
+* :func:`known_au_sketches`: a batch of sketches made like the paper's first experiment (known
+  shapes and weights, noise on every vertex, a few vertices twisted).
 * :func:`synthetic_target` / :class:`SyntheticTarget`: a different person on a different mesh
   (identity modes, :func:`remesh`, units and a rigid motion), for the intermediate space.
 * :func:`synthesize_landmarks`: the 68 landmarks a pinhole camera sees of a rig driven by known
@@ -17,8 +19,8 @@ from scipy import sparse
 
 from torchface.geometry.mesh import to_numpy
 
-__all__ = ["random_weights", "remesh", "SyntheticTarget", "synthetic_target",
-           "synthesize_landmarks"]
+__all__ = ["known_au_sketches", "random_weights", "remesh", "SyntheticTarget",
+           "synthetic_target", "synthesize_landmarks"]
 
 
 def _subdivide_midpoint(faces: np.ndarray, nv: int):
@@ -346,3 +348,35 @@ def synthesize_landmarks(
         uv = uv + noise_px * torch.randn(uv.shape, generator=g, dtype=torch.float64)
     return LandmarkTrack(uv.numpy().astype(np.float32), "ibug68", fps, tuple(image_size),
                          np.ones(uv.shape[0], bool))
+
+
+def known_au_sketches(
+    rig,
+    count,
+    *,
+    seed=0,
+    noise=0.05,
+    twist_fraction=0.05,
+    twist=0.3,
+    max_shapes=6,
+    low=0.2,
+    high=1.0,
+):
+    """``count`` random expressions of 1..max_shapes shapes with weights in [low, high],
+    Gaussian noise ``noise`` (rig units) on every vertex, and ``twist_fraction`` of the
+    vertices offset by ``twist`` in random directions. Returns ``(weights (B,N), sketch (B,V,3))``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    N, V = rig.num_shapes, rig.num_vertices
+    W = torch.zeros(count, N, dtype=rig.dtype)
+    for b in range(count):
+        k = int(torch.randint(1, max_shapes + 1, (1,), generator=g))
+        idx = torch.randperm(N, generator=g)[:k]
+        W[b, idx] = (torch.rand(k, generator=g) * (high - low) + low).to(rig.dtype)
+    S = rig(W) + noise * torch.randn(count, V, 3, generator=g, dtype=rig.dtype)
+    n_tw = int(round(twist_fraction * V))
+    for b in range(count):
+        ids = torch.randperm(V, generator=g)[:n_tw]
+        d = torch.randn(n_tw, 3, generator=g, dtype=rig.dtype)
+        S[b, ids] += twist * d / d.norm(dim=-1, keepdim=True)
+    return W, S
