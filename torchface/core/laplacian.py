@@ -48,6 +48,38 @@ def _sparse(indices: Tensor, values: Tensor, n: int) -> Tensor:
     return torch.sparse_coo_tensor(indices, values, (n, n), check_invariants=False).coalesce()
 
 
+def _edge_weights(vertices: Tensor, faces: Tensor, kind: str) -> tuple[Tensor, Tensor]:
+    """``(2, E)`` directed edges ``i -> j`` and their weights: 1 per distinct edge (uniform)
+    or half the cotangent of each opposite angle, summed when coalesced (cotangent)."""
+    num_v = vertices.shape[0]
+    device, dtype = vertices.device, vertices.dtype
+    if kind == "uniform":
+        i = faces[:, [0, 1, 2]].reshape(-1)  # the three edges of each triangle
+        j = faces[:, [1, 2, 0]].reshape(-1)
+        ij = torch.stack([torch.cat([i, j]), torch.cat([j, i])])
+        ij = ij[:, ij[0] != ij[1]]
+        # an edge shared by two triangles counts once: coalesce, then reset the weights to 1
+        ij = _sparse(ij, torch.ones(ij.shape[1], dtype=dtype, device=device), num_v).indices()
+        w = torch.ones(ij.shape[1], dtype=dtype, device=device)
+    else:
+        v = vertices[faces]  # (F, 3 corners, 3)
+        # corner k is opposite the edge (k+1, k+2)
+        a = v[:, [1, 2, 0]] - v[:, [0, 1, 2]]
+        b = v[:, [2, 0, 1]] - v[:, [0, 1, 2]]
+        cross = torch.linalg.cross(a, b).norm(dim=-1)
+        scale = (a * a).sum(-1).amax().clamp_min(torch.finfo(dtype).tiny)
+        cot = (a * b).sum(-1) / cross.clamp_min(torch.finfo(dtype).eps * scale)  # (F, 3)
+        # edge opposite corner 0 is (1, 2), etc.
+        ei = faces[:, [1, 2, 0]].reshape(-1)
+        ej = faces[:, [2, 0, 1]].reshape(-1)
+        half = 0.5 * cot.reshape(-1)
+        ij = torch.stack([torch.cat([ei, ej]), torch.cat([ej, ei])])
+        w = torch.cat([half, half])
+        keep = ij[0] != ij[1]
+        ij, w = ij[:, keep], w[keep]
+    return ij, w
+
+
 def laplacian_matrix(
     vertices: Tensor, faces: Tensor, kind: str = "uniform", normalize: bool = True
 ) -> Tensor:
@@ -112,30 +144,7 @@ def laplacian_matrix(
     num_v = vertices.shape[0]
     device, dtype = vertices.device, vertices.dtype
     faces = as_faces(faces, num_v, device)
-    if kind == "uniform":
-        i = faces[:, [0, 1, 2]].reshape(-1)  # the three edges of each triangle
-        j = faces[:, [1, 2, 0]].reshape(-1)
-        ij = torch.stack([torch.cat([i, j]), torch.cat([j, i])])
-        ij = ij[:, ij[0] != ij[1]]
-        # an edge shared by two triangles counts once: coalesce, then reset the weights to 1
-        ij = _sparse(ij, torch.ones(ij.shape[1], dtype=dtype, device=device), num_v).indices()
-        w = torch.ones(ij.shape[1], dtype=dtype, device=device)
-    else:
-        v = vertices[faces]  # (F, 3 corners, 3)
-        # corner k is opposite the edge (k+1, k+2)
-        a = v[:, [1, 2, 0]] - v[:, [0, 1, 2]]
-        b = v[:, [2, 0, 1]] - v[:, [0, 1, 2]]
-        cross = torch.linalg.cross(a, b).norm(dim=-1)
-        scale = (a * a).sum(-1).amax().clamp_min(torch.finfo(dtype).tiny)
-        cot = (a * b).sum(-1) / cross.clamp_min(torch.finfo(dtype).eps * scale)  # (F, 3)
-        # edge opposite corner 0 is (1, 2), etc.
-        ei = faces[:, [1, 2, 0]].reshape(-1)
-        ej = faces[:, [2, 0, 1]].reshape(-1)
-        half = 0.5 * cot.reshape(-1)
-        ij = torch.stack([torch.cat([ei, ej]), torch.cat([ej, ei])])
-        w = torch.cat([half, half])
-        keep = ij[0] != ij[1]
-        ij, w = ij[:, keep], w[keep]
+    ij, w = _edge_weights(vertices, faces, kind)
     adj = _sparse(ij, w, num_v)
     ij, w = adj.indices(), adj.values()
     total = torch.zeros(num_v, dtype=dtype, device=device).index_add(0, ij[0], w)

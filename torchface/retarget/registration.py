@@ -216,12 +216,36 @@ def register(
         min_threshold,
         None if max_distance is None else max_distance / size,
     )
+    cur, valid, history = _icp(system, matcher, x0n, stiffness, landmark_weight,
+                               iterations_per_step, reuse_factor, progress, size)
+    fid, bary, closest, dist = query.query(cur, k=8)
+    verts = cur * size + center
+    return RegistrationResult(
+        vertices=verts,
+        faces=tf,
+        scale=s,
+        rotation=R,
+        translation=t,
+        face_ids=fid,
+        barycentric=bary,
+        distance=dist * size,
+        valid=valid,
+        landmark_error=np.linalg.norm(verts[t_ids] - target_lm, axis=1),
+        iterations=len(history),
+        seconds=time.perf_counter() - t0,
+        history=history,
+    )
+
+
+def _icp(system, matcher, x0n, stiffness, landmark_weight, iterations_per_step, reuse_factor,
+         progress, size):
+    """The stiffness schedule: per stiffness, a few match-and-solve iterations. Returns the
+    registered template (normalised frame), the last matches kept and the history."""
     X = np.tile(np.vstack([np.eye(3), np.zeros((1, 3))]), (len(x0n), 1))
     cur = x0n.copy()
     alphas = list(stiffness)
     betas = landmark_weight * np.geomspace(1.0, 0.1, len(alphas)) if alphas else []
     history = []
-    it = 0
     bar = tqdm(total=len(alphas) * iterations_per_step, desc="register",
                disable=None if progress is None else not progress, leave=False)
     valid = np.ones(len(x0n), bool)
@@ -240,29 +264,12 @@ def register(
             new = system.D @ X
             step = float(np.sqrt(((new - cur) ** 2).sum(1).mean())) * size
             cur = new
-            it += 1
             history.append({"alpha": alpha, "beta": float(beta), "step": step,
                             "valid": float(valid.mean()),
                             "distance": float(dist[valid].mean()) * size if valid.any() else 0.0})
             bar.update(1)
     bar.close()
-    fid, bary, closest, dist = query.query(cur, k=8)
-    verts = cur * size + center
-    return RegistrationResult(
-        vertices=verts,
-        faces=tf,
-        scale=s,
-        rotation=R,
-        translation=t,
-        face_ids=fid,
-        barycentric=bary,
-        distance=dist * size,
-        valid=valid,
-        landmark_error=np.linalg.norm(verts[t_ids] - target_lm, axis=1),
-        iterations=it,
-        seconds=time.perf_counter() - t0,
-        history=history,
-    )
+    return cur, valid, history
 
 
 def _inputs(template_vertices, template_faces, target_mesh, template_landmarks,

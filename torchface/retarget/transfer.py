@@ -103,6 +103,21 @@ def gradient_operator(vertices, faces) -> tuple[sparse.csr_matrix, np.ndarray]:
     return G, dbl / 2
 
 
+def _gradient_rhs(x, deltas, faces, GtA, chunk: int = 8) -> np.ndarray:
+    """``G^T A (Q - I)`` of every shape, ``(V, 3, N)``: the source deformation gradients
+    ``Q`` per shape and triangle; chunks keep the ``(N, F, 3, 3)`` arrays small."""
+    n_shapes = deltas.shape[0]
+    rhs = np.zeros((len(x), 3, n_shapes))
+    inv_rest = np.linalg.pinv(_frames(x, faces))
+    for i in range(0, n_shapes, chunk):
+        Q = _frames(x + deltas[i : i + chunk], faces) @ inv_rest  # (n, F, 3, 3)
+        Q -= np.eye(3)
+        # h[f, d] for coordinate c is row c of (Q - I): (n, F, c, d) -> (3 F, n * 3)
+        h = Q.transpose(1, 3, 0, 2).reshape(3 * len(faces), -1)
+        rhs[:, :, i : i + chunk] = (GtA @ h).reshape(len(x), -1, 3).transpose(0, 2, 1)
+    return rhs
+
+
 def transfer_blendshapes(
     source_rig: BlendshapeRig,
     target_neutral_vertices,
@@ -176,16 +191,7 @@ def transfer_blendshapes(
     solver = cholesky_factor(K + sparse.diags(eps * vert_area))
 
     n_shapes = deltas.shape[0]
-    rhs = np.zeros((len(x), 3, n_shapes))
-    GtA = (G.T @ Aw).tocsr()
-    inv_rest = np.linalg.pinv(_frames(x, faces))
-    chunk = 8
-    for i in range(0, n_shapes, chunk):
-        Q = _frames(x + deltas[i : i + chunk], faces) @ inv_rest  # (n, F, 3, 3)
-        Q -= np.eye(3)
-        # h[f, d] for coordinate c is row c of (Q - I): (n, F, c, d) -> (3 F, n * 3)
-        h = Q.transpose(1, 3, 0, 2).reshape(3 * len(faces), -1)
-        rhs[:, :, i : i + chunk] = (GtA @ h).reshape(len(x), -1, 3).transpose(0, 2, 1)
+    rhs = _gradient_rhs(x, deltas, faces, (G.T @ Aw).tocsr())
     rhs += eps * vert_area[:, None, None] * deltas.transpose(1, 2, 0)
     u = cholesky_solve(solver, rhs.reshape(len(x), -1)).reshape(len(x), 3, n_shapes)
     u = u.transpose(2, 0, 1)  # (N, V, 3) in the source's frame
