@@ -36,7 +36,7 @@ def main(argv=None):
         write_obj(args.sketch, sk.numpy(), rig.faces.numpy())
     v, _ = read_obj(args.sketch)
     sketch = torch.as_tensor(v, dtype=rig.dtype)
-    kw = {"vertices": "ibug68", "rebuild": "laplacian"} if args.landmarks else {}
+    kw = {"vertex_ids": "ibug68", "rebuild": "laplacian"} if args.landmarks else {}
     res = optimize_expression(rig, sketch, gammas=range(0, 101, 5), **kw)
     print(f"suggested gamma {res.best_gamma:g}, e_rms {float(res.rms[res.best_index]):.4f} "
           f"{rig.units}")

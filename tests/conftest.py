@@ -85,3 +85,32 @@ def feat_media() -> Path:
             "(or set TORCHFACE_MEDIA_DIR to feat/tests/data)"
         )
     return d
+
+
+@pytest.fixture(scope="session")
+def ict_arrays(ict_face_path):
+    """The arrays of ``ict_face.npz`` that registration tests use (numpy)."""
+    import numpy as np
+
+    d = np.load(ict_face_path)
+    return {k: d[k] for k in ("neutral", "faces", "identity_modes", "landmarks_ibug68")}
+
+
+@pytest.fixture(scope="session")
+def remeshed_case(ict_arrays, ict_rig):
+    """One new ICT identity on another mesh (6,500 vertices, mm, a rigid motion), a sketch of
+    it with known weights, and ``optimize_sketch`` run on it: ``(target, weights, sketch,
+    result)``. The registration inside (``result.space.registration``, made by
+    :func:`torchface.retarget.registration.register` with its defaults) is the most
+    expensive step of the suite, so the registration and intermediate-space tests share it."""
+    from torchface.retarget.intermediate import optimize_sketch
+    from torchface.synthetic import random_weights, synthetic_target
+
+    a = ict_arrays
+    target = synthetic_target(a["neutral"], a["faces"], a["identity_modes"],
+                              a["landmarks_ibug68"], seed=5, subdivisions=0, num_vertices=6500)
+    w = random_weights(ict_rig.num_shapes, seed=5)
+    sketch = target.sketch(ict_rig.deltas, w, seed=5)
+    res = optimize_sketch(ict_rig, target.trimesh(), target.trimesh(sketch),
+                          landmarks=target.landmarks)
+    return target, w, sketch, res

@@ -11,7 +11,7 @@ from torchface.cli import main
 
 def test_demo_writes_everything(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--size", "96", "--frames", "30"]) == 0
+    assert main(["demo", "--out", str(out), "--size", "64", "--frames", "30"]) == 0
     printed = capsys.readouterr().out
     assert str(out.resolve() / "report.html") in printed
     pngs = sorted(out.glob("*.png"))

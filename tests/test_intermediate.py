@@ -18,9 +18,8 @@ from torchface.synthetic import random_weights, remesh, synthetic_target
 
 
 @pytest.fixture(scope="module")
-def ict(ict_face_path):
-    d = np.load(ict_face_path)
-    return {k: d[k] for k in ("neutral", "faces", "identity_modes", "landmarks_ibug68")}
+def ict(ict_arrays):
+    return ict_arrays
 
 
 def _target(ict, seed, **kw):
@@ -35,13 +34,10 @@ def _scores(w_true, w_est, active=0.05):
 
 
 @pytest.fixture(scope="module")
-def case(ict, ict_rig):
-    target = _target(ict, 5, subdivisions=0, num_vertices=6500)
-    w = random_weights(ict_rig.num_shapes, seed=5)
-    sketch = target.sketch(ict_rig.deltas, w, seed=5)
-    res = optimize_sketch(ict_rig, target.trimesh(), target.trimesh(sketch),
-                          landmarks=target.landmarks)
-    return target, w, sketch, res
+def case(remeshed_case):
+    # optimize_sketch on a new identity re-meshed to 6,500 vertices (shared with the
+    # registration tests, see conftest.py)
+    return remeshed_case
 
 
 def test_recovers_known_weights_on_another_face_and_mesh(ict_rig, case):

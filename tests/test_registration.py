@@ -15,30 +15,28 @@ from torchface.retarget.registration import (
     register,
     similarity_transform,
 )
-from torchface.synthetic import synthetic_target
 
 
 @pytest.fixture(scope="module")
-def ict(ict_face_path):
-    d = np.load(ict_face_path)
-    return {k: d[k] for k in ("neutral", "faces", "identity_modes", "landmarks_ibug68")}
+def ict(ict_arrays):
+    return ict_arrays
 
 
 @pytest.fixture(scope="module")
-def target(ict):
-    return synthetic_target(ict["neutral"], ict["faces"], ict["identity_modes"],
-                            ict["landmarks_ibug68"], seed=11, subdivisions=0, num_vertices=6000)
+def target(remeshed_case):
+    return remeshed_case[0]
 
 
 @pytest.fixture(scope="module")
-def registered(ict, target):
-    return register(ict["neutral"], ict["faces"], (target.neutral, target.faces),
-                    template_landmarks=ict["landmarks_ibug68"], target_landmarks=target.landmarks)
+def registered(remeshed_case):
+    # register(rig neutral, rig faces, target, template_landmarks=ibug68, target_landmarks=...)
+    # with its defaults, as the intermediate space ran it (shared: the suite's costliest step)
+    return remeshed_case[3].space.registration
 
 
 def test_synthetic_target_is_another_mesh_in_mm(ict, target):
     V = len(ict["neutral"])
-    assert abs(len(target.neutral) - 6000) <= 10 and len(target.neutral) != V
+    assert abs(len(target.neutral) - 6500) <= 10 and len(target.neutral) != V
     check_mesh(target.neutral, target.faces, name="target")  # edge-manifold, finite
     # each target vertex is a convex combination of rig-topology vertices
     S = target.remesh

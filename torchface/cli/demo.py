@@ -148,7 +148,7 @@ def run(args) -> int:
         sketch = twist(rig, rig(w_true), generator=g)
         sketch_img = render(sketch)
         for mode, kwargs in (("full mesh", {}),
-                             ("68 landmarks", {"vertices": "ibug68", "rebuild": "laplacian"})):
+                             ("68 landmarks", {"vertex_ids": "ibug68", "rebuild": "laplacian"})):
             bar.set_postfix_str(f"{name}, {mode}")
             res = optimize_expression(rig, sketch, gammas=gammas, **kwargs)
             key = f"{name} ({mode})"
