@@ -1,6 +1,8 @@
 r"""Known-truth makers for tests, benchmarks and demos.
 
 * :func:`random_weights`: a few random active shapes, as the known-AU benchmark draws them.
+* :func:`known_au_sketches`: a batch of sketches made like the paper's first experiment (known
+  shapes and weights, noise on every vertex, a few vertices twisted).
 * :func:`synthetic_target` / :class:`SyntheticTarget`: a different person on a different mesh
   (identity modes, :func:`remesh`, units and a rigid motion), for the intermediate space.
 * :func:`synthesize_landmarks`: the 68 landmarks a pinhole camera sees of a rig driven by known
@@ -15,10 +17,10 @@ import numpy as np
 import torch
 from scipy import sparse
 
-from torchface.retarget.registration import _np
+from torchface.geometry.mesh import to_numpy
 
-__all__ = ["random_weights", "remesh", "SyntheticTarget", "synthetic_target",
-           "synthesize_landmarks"]
+__all__ = ["known_au_sketches", "random_weights", "remesh", "SyntheticTarget",
+           "synthetic_target", "synthesize_landmarks"]
 
 
 def _subdivide_midpoint(faces: np.ndarray, nv: int):
@@ -158,8 +160,8 @@ def remesh(
     Returns:
         ``faces`` ``(F', 3)`` int64 and ``S`` ``(V', V)`` sparse: new vertices ``= S @ vertices``.
     """
-    v = _np(vertices)
-    f = _np(faces, np.int64)
+    v = to_numpy(vertices)
+    f = to_numpy(faces, np.int64)
     rng = np.random.default_rng(seed)
     S = sparse.identity(len(v), format="csr")
     for _ in range(subdivisions):
@@ -188,7 +190,7 @@ class SyntheticTarget:
     def to_target(self, rig_topology_vertices) -> np.ndarray:
         """``(..., V, 3)`` rig-topology vertices (rig frame) -> target vertices (re-meshed,
         target frame and units)."""
-        x = _np(rig_topology_vertices)
+        x = to_numpy(rig_topology_vertices)
         x = self.scale * x @ self.rotation.T + self.translation
         flat = np.moveaxis(x, -2, 0)
         out = self.remesh @ flat.reshape(flat.shape[0], -1)
@@ -217,7 +219,7 @@ class SyntheticTarget:
             ``(V_target, 3)`` the target's sketch (target topology, frame and units).
         """
         rng = np.random.default_rng(seed)
-        D, w = _np(deltas), _np(weights).reshape(-1)
+        D, w = to_numpy(deltas), to_numpy(weights).reshape(-1)
         V = len(self.identity)
         x = self.identity + np.einsum("n,nvd->vd", w, D)
         x = x + noise * rng.standard_normal((V, 3))
@@ -276,8 +278,8 @@ def synthetic_target(
     from scipy.spatial.transform import Rotation
 
     rng = np.random.default_rng(seed)
-    x = _np(neutral)
-    modes = _np(identity_modes)
+    x = to_numpy(neutral)
+    modes = to_numpy(identity_modes)
     c = rng.standard_normal(modes.shape[0])
     ident = x + np.einsum("k,kvd->vd", c, modes)
     if subdivisions is None:
@@ -293,7 +295,7 @@ def synthetic_target(
     t = rng.standard_normal(3) * translation
     truth = units_scale * ident @ R.T + t
     tv = S @ truth
-    lm = _np(landmarks, np.int64)
+    lm = to_numpy(landmarks, np.int64)
     ids = cKDTree(tv).query(truth[lm])[1]
     return SyntheticTarget(
         neutral=tv, faces=f, landmarks=np.asarray(ids, np.int64), identity=ident, truth=truth,
@@ -331,9 +333,9 @@ def synthesize_landmarks(
     """
     from torchface.video.landmark_files import LandmarkTrack
     from torchface.video.lift import camera_matrix, project
-    from torchface.video.tracker import _correspondence
+    from torchface.video.schemes import scheme_vertices
 
-    ids = _correspondence(rig, "ibug68")[1].to(rig.device)
+    ids = scheme_vertices(rig, "ibug68")[1].to(rig.device)
     W = torch.as_tensor(weights, dtype=torch.float64)
     P = torch.as_tensor(pose, dtype=torch.float64)
     base = rig.neutral.double() if neutral is None else torch.as_tensor(neutral).double()
@@ -346,3 +348,35 @@ def synthesize_landmarks(
         uv = uv + noise_px * torch.randn(uv.shape, generator=g, dtype=torch.float64)
     return LandmarkTrack(uv.numpy().astype(np.float32), "ibug68", fps, tuple(image_size),
                          np.ones(uv.shape[0], bool))
+
+
+def known_au_sketches(
+    rig,
+    count,
+    *,
+    seed=0,
+    noise=0.05,
+    twist_fraction=0.05,
+    twist=0.3,
+    max_shapes=6,
+    low=0.2,
+    high=1.0,
+):
+    """``count`` random expressions of 1..max_shapes shapes with weights in [low, high],
+    Gaussian noise ``noise`` (rig units) on every vertex, and ``twist_fraction`` of the
+    vertices offset by ``twist`` in random directions. Returns ``(weights (B,N), sketch (B,V,3))``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    N, V = rig.num_shapes, rig.num_vertices
+    W = torch.zeros(count, N, dtype=rig.dtype)
+    for b in range(count):
+        k = int(torch.randint(1, max_shapes + 1, (1,), generator=g))
+        idx = torch.randperm(N, generator=g)[:k]
+        W[b, idx] = (torch.rand(k, generator=g) * (high - low) + low).to(rig.dtype)
+    S = rig(W) + noise * torch.randn(count, V, 3, generator=g, dtype=rig.dtype)
+    n_tw = int(round(twist_fraction * V))
+    for b in range(count):
+        ids = torch.randperm(V, generator=g)[:n_tw]
+        d = torch.randn(n_tw, 3, generator=g, dtype=rig.dtype)
+        S[b, ids] += twist * d / d.norm(dim=-1, keepdim=True)
+    return W, S

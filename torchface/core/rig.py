@@ -8,12 +8,17 @@ split of ``lbs`` and ``SMPL``).
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Hashable, Mapping, Sequence
+from typing import TypeVar
 
 import torch
 from torch import Tensor, nn
 
+from torchface.geometry.mesh import as_vertex_ids
+
 __all__ = ["BlendshapeRig", "blendshape"]
+
+T = TypeVar("T")
 
 
 def blendshape(neutral: Tensor, deltas: Tensor, weights: Tensor) -> Tensor:
@@ -144,6 +149,46 @@ class BlendshapeRig(nn.Module):
             self.add_landmarks(key, idx)
         self._cache: dict = {}
 
+    # -- derived data ----------------------------------------------------------------------
+    def cached(self, kind: str, key: Hashable, build: Callable[[], T]) -> T:
+        """Data derived from the buffers (a Gram matrix, a Laplacian factor, a dtype copy),
+        built once by ``build()`` and kept per ``(kind, key)`` until ``rig.to(...)`` or
+        :meth:`clear_cache` drops it. ``key`` must say everything ``build`` depends on besides
+        the buffers (vertex ids, alpha, ...)."""
+        store = self._cache.setdefault(kind, {})
+        if key not in store:
+            store[key] = build()
+        return store[key]
+
+    def clear_cache(self) -> None:
+        """Drop every :meth:`cached` item (after editing the buffers in place)."""
+        self._cache = {}
+
+    def as_dtype(self, dtype: torch.dtype) -> BlendshapeRig:
+        """This rig in ``dtype`` (``self`` when it already is): a cached copy, the buffers
+        converted once, so fits of float64 sketches on a float32 rig do not copy the deltas
+        every call. Unlike ``.to(dtype)`` it leaves ``self`` as it is.
+
+        Example:
+            >>> rig = BlendshapeRig(torch.zeros(4, 3), torch.ones(2, 4, 3))
+            >>> rig.as_dtype(torch.float64).dtype, rig.dtype
+            (torch.float64, torch.float32)
+        """
+        if dtype == self.dtype:
+            return self
+        return self.cached(
+            "as_dtype",
+            dtype,
+            lambda: BlendshapeRig(
+                self.neutral.to(dtype),
+                self.deltas.to(dtype),
+                self.faces,
+                self.names,
+                self.landmarks,
+                self.units,
+            ),
+        )
+
     # -- landmarks -------------------------------------------------------------------------
     def add_landmarks(self, name: str, vertex_ids) -> None:
         """Register a landmark set ``name`` -> ``(K,)`` vertex indices (checked in range)."""
@@ -205,17 +250,14 @@ class BlendshapeRig(nn.Module):
 
         Returns:
             A :class:`BlendshapeRig` with ``K`` vertices, same names, device and dtype.
+
+        Example:
+            >>> rig = BlendshapeRig(torch.zeros(4, 3), torch.ones(2, 4, 3), [[0, 1, 2], [1, 2, 3]])
+            >>> small = rig.subset([1, 2, 3])
+            >>> small.num_vertices, small.faces.tolist()
+            (3, [[0, 1, 2]])
         """
-        ids = _as_tensor(vertex_ids).to(self.device)
-        if ids.dtype == torch.bool:
-            if ids.shape != (self.num_vertices,):
-                raise ValueError(f"a mask must be ({self.num_vertices},), got {tuple(ids.shape)}")
-            ids = ids.nonzero().flatten()
-        ids = ids.long().flatten()
-        if ids.numel() == 0:
-            raise ValueError("vertex_ids is empty")
-        if ids.min() < 0 or ids.max() >= self.num_vertices:
-            raise ValueError(f"vertex_ids outside 0..{self.num_vertices - 1}")
+        ids = as_vertex_ids(vertex_ids, self.num_vertices, device=self.device)
         remap = torch.full((self.num_vertices,), -1, dtype=torch.long, device=self.device)
         remap[ids] = torch.arange(ids.numel(), device=self.device)
         faces = remap[self.faces] if self.faces.numel() else self.faces
@@ -230,14 +272,20 @@ class BlendshapeRig(nn.Module):
         )
 
     def select_shapes(self, names: Sequence[str]) -> BlendshapeRig:
-        """The rig with only the shapes ``names``, in that order."""
+        """The rig with only the shapes ``names``, in that order.
+
+        Example:
+            >>> rig = BlendshapeRig(torch.zeros(4, 3), torch.ones(3, 4, 3), names=["a", "b", "c"])
+            >>> rig.select_shapes(["c", "a"]).names
+            ['c', 'a']
+        """
         idx = [self.index(n) for n in names]
         return BlendshapeRig(
             self.neutral, self.deltas[idx], self.faces, list(names), self.landmarks, self.units
         )
 
     def _apply(self, fn, recurse=True):
-        self._cache = {}
+        self.clear_cache()
         return super()._apply(fn, recurse)
 
     def extra_repr(self) -> str:
