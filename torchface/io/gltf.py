@@ -112,8 +112,9 @@ class _Reader:
                       f"({elem} bytes)")
         return data, start, length, stride
 
-    def accessor(self, i, *, what: str) -> np.ndarray:
-        """``(count, width)`` float64 (dequantised) or integer array of accessor ``i``."""
+    def accessor(self, i, *, what: str, expect: int | None = None) -> np.ndarray:
+        """``(count, width)`` float64 (dequantised) or integer array of accessor ``i``
+        (``expect``: the count it must have, checked before anything is allocated)."""
         accs = self.g.accessors or []
         if not isinstance(i, int) or not 0 <= i < len(accs):
             self.fail(f"{what}: accessor {i} does not exist ({len(accs)} accessors)")
@@ -130,7 +131,11 @@ class _Reader:
         if count < 0 or count * width * 8 > self.max_bytes:
             self.fail(f"{what}: accessor {i} declares {count} elements, more than a rig is "
                       f"read up to")
+        if expect is not None and count != expect:
+            self.fail(f"{what}: accessor {i} has {count} elements, expected {expect}")
         elem = dt.itemsize * width
+        if a.bufferView is None and count * width * 8 > (64 << 20) and expect is None:
+            self.fail(f"{what}: accessor {i} declares {count} elements with no data")
         if a.bufferView is None:
             out = np.zeros((count, width), dt)
         else:
@@ -263,6 +268,14 @@ def read_gltf_rig(path, *, mesh: str | None = None, max_bytes: int | None = None
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such glTF file")
     r = _Reader(p, MAX_RIG_BYTES if max_bytes is None else int(max_bytes))
+    try:
+        return _read(r, p, mesh)
+    except (TypeError, AttributeError, KeyError, IndexError, OverflowError) as exc:
+        # fields of the wrong JSON type (a string count, a list where a number goes)
+        raise ValueError(f"{p}: malformed glTF ({type(exc).__name__}: {exc})") from None
+
+
+def _read(r: _Reader, p: Path, mesh: str | None) -> dict:
     meshes = r.g.meshes or []
     listing = []
     for i, m in enumerate(meshes):
@@ -338,7 +351,7 @@ def read_gltf_rig(path, *, mesh: str | None = None, max_bytes: int | None = None
             ti = tgt.get("POSITION") if isinstance(tgt, dict) else getattr(tgt, "POSITION", None)
             if ti is None:
                 continue  # a target that moves only normals or colours
-            dt = r.accessor(ti, what=f"{where} target {t} POSITION")
+            dt = r.accessor(ti, what=f"{where} target {t} POSITION", expect=len(v))
             if dt.shape != v.shape:
                 r.fail(f"{where} target {t} POSITION has {dt.shape[0]} x {dt.shape[1]} values, "
                        f"the base mesh {v.shape[0]} x 3")
