@@ -19,16 +19,69 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
-from contextlib import redirect_stderr, redirect_stdout
+from contextlib import contextmanager, redirect_stderr, redirect_stdout
 from pathlib import Path
 
-__all__ = ["RECORD", "SUMMARY_COLUMNS", "file_key", "plan", "run_clip", "run_local",
-           "run_ray", "run_batch", "write_summary", "RAY_MISSING"]
+__all__ = ["RECORD", "SUMMARY_COLUMNS", "EngineError", "batch_lock", "file_key", "plan",
+           "run_clip", "run_local", "run_ray", "run_batch", "write_summary", "RAY_MISSING"]
 
 RECORD = "batch.json"
+LOCK = "batch.lock"
 SUMMARY_COLUMNS = ("id", "status", "reason", "frames", "faces", "seconds", "source")
 RAY_MISSING = 'the ray engine needs Ray: pip install "torchface[ray]"'
 _LANDMARK_SUFFIXES = (".npz", ".csv")
+
+
+class EngineError(RuntimeError):
+    """The engine cannot run at all (Ray cannot start or join the cluster, the output folder is
+    in use by another batch): one line for the user."""
+
+
+@contextmanager
+def batch_lock(out):
+    """Hold ``out/batch.lock`` while a batch runs, so that two batches do not track the same
+    clips into one folder at once. A lock left by a process that is gone is taken over.
+
+    Raises:
+        EngineError: another live batch on this machine holds it.
+    """
+    import socket
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / LOCK
+    me = f"{socket.gethostname()} {os.getpid()}"
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                host, pid = path.read_text().split()
+                alive = host != socket.gethostname() or _alive(int(pid))
+            except (OSError, ValueError):
+                alive = False
+            if alive:
+                raise EngineError(f"{out} is in use by another torchface batch ({host}, pid "
+                                  f"{pid}); if it is not running, delete {path}") from None
+            path.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(me)
+        break
+    try:
+        yield
+    finally:
+        path.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def file_key(path) -> list:
@@ -100,12 +153,18 @@ _TRACKER: list = []
 
 
 def init_worker() -> None:
-    """Per worker process: one thread for torch (the workers share the cores)."""
+    """Per worker process: one thread for torch and OpenCV (the workers share the cores)."""
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+    _one_thread()
+
+
+def _one_thread() -> None:
+    import cv2
     import torch
 
     torch.set_num_threads(1)
+    cv2.setNumThreads(1)
 
 
 def _rig(spec):
@@ -160,12 +219,10 @@ def run_clip(task: dict) -> dict:
     """
     import argparse
 
-    import torch
-
     from torchface.cli.track import track_clip
 
     t0 = time.perf_counter()
-    torch.set_num_threads(1)
+    _one_thread()
     args = argparse.Namespace(**task["args"])
     out = Path(args.out)
     (out / RECORD).unlink(missing_ok=True)
@@ -257,11 +314,15 @@ def run_ray(tasks: list[dict], workers: int | None = None, address: str | None =
 
     started = False
     if not ray.is_initialized():
-        if address:
-            ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
-        else:
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
-                     logging_level=logging.WARNING)
+        try:
+            if address:
+                ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
+            else:
+                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
+                         logging_level=logging.WARNING)
+        except Exception as exc:  # noqa: BLE001 - Ray raises many kinds here
+            where = f"join the Ray cluster at {address}" if address else "start a local Ray"
+            raise EngineError(f"cannot {where}: {_one_line(exc)}") from None
         started = True
     try:
         limit = int(workers or max(1, int(ray.cluster_resources().get("CPU", 1))))
@@ -331,13 +392,18 @@ def run_batch(tasks: list[dict], out, *, engine: str = "local", workers: int | N
     Raises:
         ValueError: an unknown engine or ``workers < 1``.
         ImportError: ``engine="ray"`` without Ray.
+        EngineError: Ray cannot start or join ``address``; another batch is using ``out``.
     """
     if engine not in ("local", "ray"):
         raise ValueError(f"engine must be 'local' or 'ray', got {engine!r}")
     if workers is not None and workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    with batch_lock(out):
+        return _run_batch(tasks, out, engine, workers, address, retry_failed, progress, log)
+
+
+def _run_batch(tasks, out, engine, workers, address, retry_failed, progress, log):
     todo, skipped = plan(tasks, retry_failed=retry_failed)
     results = {r["id"]: r for r in skipped}
     order = [t["id"] for t in tasks]

@@ -124,7 +124,7 @@ def run(args) -> int:
     import time
     from pathlib import Path
 
-    from torchface.batch.runner import RAY_MISSING, run_batch
+    from torchface.batch.runner import RAY_MISSING, EngineError, run_batch
     from torchface.cli import CommandError
 
     t0 = time.perf_counter()
@@ -148,8 +148,11 @@ def run(args) -> int:
         rig = str(Path(rig).expanduser().absolute())
 
     tasks = _tasks(args, out, rig)
-    results = run_batch(tasks, out, engine=engine, workers=args.workers, address=args.address,
-                        retry_failed=args.retry_failed)
+    try:
+        results = run_batch(tasks, out, engine=engine, workers=args.workers,
+                            address=args.address, retry_failed=args.retry_failed)
+    except EngineError as exc:
+        raise CommandError(str(exc)) from None
     count = {s: sum(r["status"] == s for r in results) for s in ("done", "failed", "skipped")}
     print(f"batch: {count['done']} done, {count['failed']} failed, {count['skipped']} skipped "
           f"in {time.perf_counter() - t0:.1f} s -> {out / 'summary.csv'}")
