@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from torchface.cli._safety import image_size, number
+
 HELP = "track a face video, images or a landmark file: weights per frame, glTF, preview"
 DESCRIPTION = """\
 Track the face in SOURCE (a video, an image, a folder of images, or a landmark file .npz /
@@ -13,8 +15,19 @@ Writes into OUT: weights.csv (frame,time_s,face_found,rx,ry,rz,tx,ty,tz, then on
 shape; written as frames finish), live_link.csv (Live Link Face layout, for ARKit-named rigs),
 animation.glb (glTF 2.0: mesh, morph targets, weights and head-pose animation), preview.mp4
 (video with landmarks and the fitted face beside the animated rig), curves.png (main weights),
-track_state.npz (the calibration, for --resume).
+track_state.npz (the calibration, for --resume), run.json (what identifies the run: source and
+rig content hashes, the options). OUT is locked while a run writes into it; an earlier run's
+outputs in OUT are removed first (--resume keeps the rows of the same run and refuses another
+source, rig or options).
 """
+
+#: everything a run writes into OUT (removed before a fresh run, so none is left over)
+OUTPUTS = ("weights.csv", "live_link.csv", "animation.glb", "preview.mp4", "curves.png",
+           "track_state.npz", "run.json")
+#: what is rebuilt from weights.csv at the end of every run (removed first on --resume too)
+DERIVED = ("live_link.csv", "animation.glb", "preview.mp4", "curves.png")
+#: at most this many points per curve in curves.png (a long track is drawn as its envelope)
+CURVE_POINTS = 4000
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,24 +36,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="rig: .npz, ICT FaceKit folder, folder of OBJs, or 'builtin' "
                              "(default)")
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--smooth", type=float, default=1.0,
+    parser.add_argument("--smooth", type=number(float, min=0, max=1000,
+                                                why="frames; the smoothing window grows with it"),
+                        default=1.0,
                         help="temporal smoothing time scale in frames, 0 = off (default 1)")
-    parser.add_argument("--neutral-frame", type=int, default=None, metavar="K",
+    parser.add_argument("--neutral-frame", type=number(int, min=0), default=None, metavar="K",
                         help="frame K shows the neutral face (default: estimated)")
-    parser.add_argument("--lam", type=float, default=None, help="lambda of eq (9)")
-    parser.add_argument("--gamma", type=float, default=0.0, help="gamma of eq (9) (default 0)")
+    parser.add_argument("--lam", type=number(float, min=0, max=1e6,
+                                             why="far past the point where every weight is 0"),
+                        default=None, help="lambda of eq (9)")
+    parser.add_argument("--gamma", type=number(float, min=0, max=1e6,
+                                               why="far past the point where every weight is 0"),
+                        default=0.0, help="gamma of eq (9) (default 0)")
     parser.add_argument("--solver", choices=("exact", "lbfgs"), default="exact")
-    parser.add_argument("--iterations", type=int, default=3,
+    parser.add_argument("--iterations", type=number(int, min=1, max=100), default=3,
                         help="pose/expression alternations per frame (default 3; 2 is about "
                              "20%% faster, a little less accurate)")
-    parser.add_argument("--focal", type=float, default=None,
-                        help="focal length in pixels (default max(W, H))")
+    parser.add_argument("--focal", type=number(float, min=0, min_open=True, max=1e7,
+                                               why="pixels"),
+                        default=None, help="focal length in pixels (default max(W, H))")
     parser.add_argument("--scheme", choices=("ibug68", "mediapipe468"), default=None,
                         help="landmark scheme to fit (default: the source's / automatic)")
+    parser.add_argument("--image-size", type=image_size, default=None, metavar="WxH",
+                        help="frame size in pixels of a landmark file that does not record it "
+                             "(OpenFace CSV), e.g. 1280x720")
     parser.add_argument("--no-preview", action="store_true", help="skip preview.mp4")
     parser.add_argument("--resume", action="store_true",
                         help="continue an interrupted run in OUT from its last written frame")
-    parser.add_argument("--chunk", type=int, default=256, help="frames per batch (default 256)")
+    parser.add_argument("--chunk", type=number(int, min=1, max=65536,
+                                               why="frames held in memory per batch"),
+                        default=256, help="frames per batch (default 256)")
 
 
 def _settings(args) -> dict:
@@ -50,124 +75,303 @@ def _settings(args) -> dict:
             "iterations": int(args.iterations)}
 
 
+def _envelope(blocks, T: int, points: int):
+    """Times, weights and face flags of a track for plotting, at most ``points`` rows: a long
+    track is cut into buckets and each bucket drawn by its minimum and maximum (peaks kept)."""
+    import numpy as np
+
+    if T <= points:
+        parts = list(blocks)
+        return (np.concatenate([p["time_s"] for p in parts]),
+                np.concatenate([p["weights"] for p in parts]),
+                np.concatenate([p["face_found"] for p in parts]))
+    n_b = points // 2
+    size = -(-T // n_b)
+    n_b = -(-T // size)
+    t_lo, t_hi = np.full(n_b, np.nan), np.full(n_b, np.nan)
+    w_lo = w_hi = None
+    found = np.ones(n_b, bool)
+    for p in blocks:
+        b = (p["frame"] // size).astype(np.int64)
+        w = p["weights"]
+        if w_lo is None:
+            w_lo = np.full((n_b, w.shape[1]), np.inf)
+            w_hi = np.full((n_b, w.shape[1]), -np.inf)
+        np.minimum.at(w_lo, b, w)
+        np.maximum.at(w_hi, b, w)
+        np.fmin.at(t_lo, b, p["time_s"])
+        np.fmax.at(t_hi, b, p["time_s"])
+        np.logical_and.at(found, b, p["face_found"])
+    keep = np.isfinite(t_lo)
+    t = np.stack([t_lo[keep], t_hi[keep]], 1).reshape(-1)
+    w = np.stack([w_lo[keep], w_hi[keep]], 1).reshape(-1, w_lo.shape[1])
+    f = np.repeat(found[keep], 2)
+    # a one-frame bucket has equal times: nudge so times still increase
+    same = np.r_[False, np.diff(t) <= 0]
+    t[same] = t[np.flatnonzero(same) - 1] + 1e-9
+    return t, w, f
+
+
+def _open_source(args, source):
+    """A landmark file as a stream (memory independent of its length), else the path."""
+    from torchface.cli import CommandError
+    from torchface.video.landmark_files import is_landmark_file
+
+    if source.is_file() and is_landmark_file(source):
+        from torchface.video.landmark_stream import open_landmark_stream
+
+        stream = open_landmark_stream(source, image_size=args.image_size)
+        if args.neutral_frame is not None:
+            k = args.neutral_frame
+            if k >= len(stream):
+                raise CommandError(f"--neutral-frame {k}: {source} has {len(stream)} frames "
+                                   f"(0..{len(stream) - 1})")
+            if not stream.valid[k]:
+                raise CommandError(f"--neutral-frame {k}: {source} has no face in frame {k}")
+        return stream
+    if args.image_size is not None:
+        raise CommandError("--image-size is for landmark files (a video's or image's frames "
+                           "have their own size)")
+    return str(source)
+
+
 def run(args) -> int:
     import sys
     from pathlib import Path
+
+    from torchface.cli import CommandError
+    from torchface.cli._safety import OutputLock, check_output_files, describe_holder, prepare_out
+    from torchface.io.rigs import load_rig
+
+    source = Path(args.source)
+    if not source.exists():
+        raise CommandError(f"{source}: no such file or folder")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CommandError(f"--out {out} is a file, not a folder")
+    rig = load_rig(args.rig)
+    src = _open_source(args, source)
+    created = not out.exists()
+    prepare_out(out)
+    lock = OutputLock(out, getattr(args, "_command_line", "torchface track"))
+    try:
+        lock.acquire()
+    except BaseException:
+        if created:
+            _rmdir_quietly(out)
+        raise
+    try:
+        if lock.took_over:
+            print(f"torchface track: note: took over the lock of a run that is gone "
+                  f"({describe_holder(lock.took_over)})", file=sys.stderr)
+        check_output_files(out, OUTPUTS)
+        return _run_locked(args, rig, source, src, out)
+    finally:
+        lock.release()
+        if created:
+            _rmdir_quietly(out)  # only when the run left nothing in it (rmdir of an empty one)
+
+
+def _rmdir_quietly(path) -> None:
+    import contextlib
+
+    with contextlib.suppress(OSError):
+        path.rmdir()
+
+
+def _run_locked(args, rig, source, src, out) -> int:
+    import json
+    import sys
 
     import numpy as np
     import torch
 
     from torchface.cli import CommandError
-    from torchface.export.csv import WeightsCSVWriter, read_weights_csv, write_live_link_csv
-    from torchface.io.rigs import load_rig
+    from torchface.cli._safety import (
+        MANIFEST_NAME,
+        atomic_path,
+        manifest_mismatch,
+        read_manifest,
+        remove_outputs,
+        rig_fingerprint,
+        source_fingerprint,
+        write_text_atomic,
+    )
+    from torchface.export.csv import WeightsCSVWriter
     from torchface.video.tracker import track_iter
 
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise CommandError(f"--out {out} is a file, not a folder")
-    if args.smooth < 0:
-        raise CommandError(f"--smooth must be >= 0, got {args.smooth}")
-    if args.chunk < 1:
-        raise CommandError(f"--chunk must be >= 1, got {args.chunk}")
-    if args.iterations < 1:
-        raise CommandError(f"--iterations must be >= 1, got {args.iterations}")
-    rig = load_rig(args.rig)
-    out.mkdir(parents=True, exist_ok=True)
     csv_path, state_path = out / "weights.csv", out / "track_state.npz"
     settings = _settings(args)
+    options = {**settings, "neutral_frame": args.neutral_frame, "scheme": args.scheme,
+               "image_size": None if getattr(src, "image_size", None) is None
+               else list(src.image_size)}
+    manifest = {
+        "version": 1, "command": "track",
+        "source": source_fingerprint(source),
+        "rig": {"spec": str(args.rig), "sha256": rig_fingerprint(rig)},
+        "options": options,
+    }
 
     neutral, start = None, 0
-    if args.resume and csv_path.exists():
+    resuming = bool(args.resume and csv_path.exists())
+    if resuming:
+        old = read_manifest(out)
+        if old is None:
+            raise CommandError(f"cannot resume {out}: it has no {MANIFEST_NAME} (what "
+                               "identifies the run it holds); run again without --resume")
+        why = manifest_mismatch(old, manifest)
+        if why:
+            raise CommandError(f"cannot resume {out}: {why}; run again without --resume or "
+                               "with the same source, rig and options")
+        remove_outputs(out, DERIVED)
         writer = WeightsCSVWriter(csv_path, rig.names, resume=True)
         start = writer.next_frame
         if state_path.exists():
-            st = np.load(state_path, allow_pickle=False)
-            old = {k: st[k].item() for k in settings if k in st.files}
-            if old and old != {k: settings[k] for k in old}:
+            try:
+                with np.load(state_path, allow_pickle=False) as st:
+                    neutral = torch.from_numpy(np.array(st["neutral"])).to(rig.dtype)
+            except Exception as exc:  # noqa: BLE001 - any damage is the same one line
                 writer.close()
                 raise CommandError(
-                    f"cannot resume {out}: it was tracked with other settings {old}; run "
-                    "again without --resume or with the same options")
-            neutral = torch.from_numpy(st["neutral"]).to(rig.dtype)
+                    f"cannot resume {out}: {state_path.name} is damaged ({type(exc).__name__}: "
+                    f"{exc}); run again without --resume") from None
     else:
         if args.resume:
             print(f"torchface track: nothing to resume in {out}; starting afresh", file=sys.stderr)
+        remove_outputs(out, OUTPUTS)
+        write_text_atomic(out / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
         writer = WeightsCSVWriter(csv_path, rig.names)
     keep_landmarks = not args.no_preview
     acc = {"frames": [], "landmarks": [], "fitted": []}
     info: dict = {}
     n_rows = 0
+    ok = False
     try:
-        for chunk in track_iter(args.source, rig, smooth=args.smooth,
-                                neutral_frame=args.neutral_frame, solver=args.solver,
-                                lam=args.lam, gamma=args.gamma, focal=args.focal,
-                                scheme=args.scheme, chunk_size=args.chunk, start=start,
-                                iterations=args.iterations,
-                                neutral=neutral, progress=None, info=info):
-            if n_rows == 0 and not (args.resume and state_path.exists()):
+        for chunk in track_iter(src, rig, smooth=args.smooth,
+                                     neutral_frame=args.neutral_frame, solver=args.solver,
+                                     lam=args.lam, gamma=args.gamma, focal=args.focal,
+                                     scheme=args.scheme, chunk_size=args.chunk, start=start,
+                                     iterations=args.iterations,
+                                     neutral=neutral, progress=None, info=info):
+            if n_rows == 0 and neutral is None:
                 sol = info["solver"]
-                np.savez(state_path, neutral=sol.lifter.neutral.cpu().numpy(),
-                         camera=sol.camera.cpu().numpy(), scheme=np.str_(info["scheme"]),
-                         fps=np.float64(info["fps"]),
-                         image_size=np.asarray(info["image_size"], np.int64),
-                         **{k: np.asarray(v) for k, v in settings.items()})
-            writer.write(chunk.frames, chunk.times, chunk.face_found, chunk.pose, chunk.weights)
+                with atomic_path(state_path) as tmp:
+                    np.savez(tmp, neutral=sol.lifter.neutral.cpu().numpy(),
+                             camera=sol.camera.cpu().numpy(), scheme=np.str_(info["scheme"]),
+                             fps=np.float64(info["fps"]),
+                             image_size=np.asarray(info["image_size"], np.int64),
+                             **{k: np.asarray(v) for k, v in settings.items()})
+            writer.write(chunk.frames, chunk.times, chunk.face_found, chunk.pose,
+                         chunk.weights)
             n_rows += len(chunk)
             if keep_landmarks:
                 acc["frames"].append(chunk.frames.numpy())
                 acc["landmarks"].append(chunk.landmarks.numpy())
                 acc["fitted"].append(chunk.fitted.numpy())
+        ok = True
     finally:
         writer.close()
+        if not ok and n_rows == 0 and not resuming:
+            # a run that tracked nothing leaves nothing behind
+            remove_outputs(out, OUTPUTS)
     if not info:
         raise CommandError("nothing was tracked")
-
-    data = read_weights_csv(csv_path)
-    T = len(data["frame"])
+    T = writer.next_frame
     if T == 0:
+        remove_outputs(out, OUTPUTS)
         raise CommandError(f"{args.source}: no frames were tracked")
-    found = data["face_found"]
-    if not found.any():
-        print(f"torchface track: warning: no face found in any of the {T} frames",
-              file=sys.stderr)
+    degenerate = getattr(src, "degenerate", 0)
+    if degenerate:
+        print(f"torchface track: warning: {degenerate} frames have all their landmarks at one "
+              "point (not a face): tracked as frames without a face", file=sys.stderr)
     sol = info["solver"]
     fps = float(info["fps"])
-
-    from torchface.export.gltf import write_animation_glb
-    from torchface.export.video import write_curves_png
-
     yfov = 2.0 * float(np.arctan(info["image_size"][1] / (2.0 * float(sol.camera[1, 1]))))
-    write_animation_glb(out / "animation.glb", rig, data["weights"], pose=data["pose"], fps=fps,
-                        times=data["time_s"], yfov=yfov)
-    write_curves_png(out / "curves.png", data["weights"], rig.names, data["time_s"], found)
-    wrote_ll = write_live_link_csv(out / "live_link.csv", rig.names, data["time_s"],
-                                   data["weights"], data["pose"], fps)
 
-    if not args.no_preview:
-        from torchface.export.video import write_preview
-
-        lm = fit = None
-        if acc["frames"]:
-            frames = np.concatenate(acc["frames"])
-            lm_new = np.concatenate(acc["landmarks"])
-            fit_new = np.concatenate(acc["fitted"])
-            lm = np.full((T, *lm_new.shape[1:]), np.nan, np.float32)
-            fit = np.full((T, *fit_new.shape[1:]), np.nan, np.float32)
-            pos = np.searchsorted(data["frame"], frames)
-            lm[pos], fit[pos] = lm_new, fit_new
-        if fit is not None:
-            # frames from an earlier run (--resume): their fitted landmarks from the CSV
-            miss = ~np.isfinite(fit).all((1, 2))
-            if miss.any():
-                w = torch.from_numpy(data["weights"][miss]).to(rig.dtype)
-                p = torch.from_numpy(data["pose"][miss]).to(rig.dtype)
-                fit[miss] = sol.project_fitted(p, w).numpy()
-        write_preview(out / "preview.mp4", rig, data["weights"], data["pose"], sol.camera,
-                      info["image_size"], fps=fps, frames=info.get("frame_source"),
-                      face_found=found, landmarks=lm, fitted=fit, progress=None)
-
-    n_found = int(found.sum())
+    if args.no_preview:
+        n_found, wrote_ll = _export_streamed(out, rig, csv_path, T, fps, yfov)
+    else:
+        n_found, wrote_ll = _export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc)
+    if n_found == 0:
+        print(f"torchface track: warning: no face found in any of the {T} frames",
+              file=sys.stderr)
     extra = ", live_link.csv" if wrote_ll else ""
     print(f"tracked {T} frames ({n_found} with a face) -> {out}/weights.csv{extra}, "
           f"animation.glb, curves.png" + ("" if args.no_preview else ", preview.mp4"))
     return 0
+
+
+def _export_streamed(out, rig, csv_path, T, fps, yfov):
+    """glb, curves.png and live_link.csv from weights.csv block by block: memory independent
+    of the track's length."""
+    from torchface.cli._safety import atomic_path
+    from torchface.export.csv import arkit_mapping, iter_weights_csv, write_live_link_csv
+    from torchface.export.gltf_stream import write_animation_glb_stream
+    from torchface.export.video import write_curves_png
+
+    rows = iter_weights_csv
+    n_found = [0]
+
+    def counted():
+        for d in rows(csv_path):
+            n_found[0] += int(d["face_found"].sum())
+            yield d
+
+    t, w, f = _envelope(counted(), T, CURVE_POINTS)
+    with atomic_path(out / "animation.glb") as tmp:
+        write_animation_glb_stream(
+            tmp, rig, lambda: ((d["time_s"], d["weights"], d["pose"]) for d in rows(csv_path)),
+            fps=fps, yfov=yfov)
+    with atomic_path(out / "curves.png") as tmp:
+        write_curves_png(tmp, w, rig.names, t, f)
+    wrote_ll = arkit_mapping(rig.names) is not None
+    if wrote_ll:
+        with atomic_path(out / "live_link.csv") as tmp:
+            for i, d in enumerate(rows(csv_path)):
+                write_live_link_csv(tmp, rig.names, d["time_s"], d["weights"], d["pose"], fps,
+                                    append=i > 0)
+    return n_found[0], wrote_ll
+
+
+def _export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc):
+    """All exports with the preview video (which needs every frame's landmarks anyway)."""
+    import numpy as np
+    import torch
+
+    from torchface.cli._safety import atomic_path
+    from torchface.export.csv import read_weights_csv, write_live_link_csv
+    from torchface.export.gltf import write_animation_glb
+    from torchface.export.video import write_curves_png, write_preview
+
+    data = read_weights_csv(csv_path)
+    found = data["face_found"]
+    with atomic_path(out / "animation.glb") as tmp:
+        write_animation_glb(tmp, rig, data["weights"], pose=data["pose"], fps=fps,
+                            times=data["time_s"], yfov=yfov)
+    t, w, f = _envelope(iter([data]), T, CURVE_POINTS)
+    with atomic_path(out / "curves.png") as tmp:
+        write_curves_png(tmp, w, rig.names, t, f)
+    with atomic_path(out / "live_link.csv") as tmp:
+        wrote_ll = write_live_link_csv(tmp, rig.names, data["time_s"], data["weights"],
+                                       data["pose"], fps)
+    lm = fit = None
+    if acc["frames"]:
+        frames = np.concatenate(acc["frames"])
+        lm_new = np.concatenate(acc["landmarks"])
+        fit_new = np.concatenate(acc["fitted"])
+        lm = np.full((T, *lm_new.shape[1:]), np.nan, np.float32)
+        fit = np.full((T, *fit_new.shape[1:]), np.nan, np.float32)
+        pos = np.searchsorted(data["frame"], frames)
+        lm[pos], fit[pos] = lm_new, fit_new
+    if fit is not None:
+        # frames from an earlier run (--resume): their fitted landmarks from the CSV
+        miss = ~np.isfinite(fit).all((1, 2))
+        if miss.any():
+            w_m = torch.from_numpy(data["weights"][miss]).to(rig.dtype)
+            p_m = torch.from_numpy(data["pose"][miss]).to(rig.dtype)
+            fit[miss] = sol.project_fitted(p_m, w_m).numpy()
+    with atomic_path(out / "preview.mp4") as tmp:
+        write_preview(tmp, rig, data["weights"], data["pose"], sol.camera,
+                      info["image_size"], fps=fps, frames=info.get("frame_source"),
+                      face_found=found, landmarks=lm, fitted=fit, progress=None)
+    return int(found.sum()), wrote_ll

@@ -27,6 +27,7 @@ __all__ = [
     "POSE_COLUMNS",
     "WeightsCSVWriter",
     "read_weights_csv",
+    "iter_weights_csv",
     "ARKIT_NAMES",
     "arkit_mapping",
     "write_live_link_csv",
@@ -92,25 +93,53 @@ class WeightsCSVWriter:
             self._file.flush()
 
     def _prepare_resume(self) -> None:
-        with open(self.path, "rb") as f:
-            data = f.read()
-        text = data.decode("utf-8", errors="replace")
-        first, _, _ = text.partition("\n")
-        if first.strip() != self.header:
-            raise ValueError(
-                f"{self.path}: cannot resume: its columns are not this rig's "
-                f"({len(first.split(','))} columns, expected {len(self.header.split(','))})"
-            )
-        # keep whole rows only: a run killed mid-write leaves a torn last line
-        keep = data.rfind(b"\n") + 1
+        # line by line: a long track's CSV is not read into memory
         ncol = len(self.header.split(","))
-        lines = data[:keep].decode("utf-8").splitlines()[1:]
-        while lines and len(lines[-1].split(",")) != ncol:
-            keep -= len(lines.pop().encode("utf-8")) + 1
-        if keep < len(data):
+        keep, expect, line_no = 0, 0, 0
+        with open(self.path, "rb") as f:
+            first = f.readline()
+            if first.decode("utf-8", errors="replace").strip() != self.header:
+                raise ValueError(
+                    f"{self.path}: cannot resume: its columns are not this rig's "
+                    f"({len(first.split(b','))} columns, expected {ncol})"
+                )
+            keep = len(first) if first.endswith(b"\n") else 0
+            torn = not first.endswith(b"\n")
+            line_no = 1
+            for raw in f:
+                line_no += 1
+                if not raw.endswith(b"\n"):
+                    torn = True  # a run killed mid-write leaves a torn last line
+                    break
+                fields = raw.rstrip(b"\r\n").split(b",")
+                if len(fields) != ncol:
+                    if f.read(1):
+                        raise ValueError(
+                            f"{self.path}, line {line_no}: {len(fields)} values, expected {ncol} "
+                            "(the file was edited or damaged); run again without --resume")
+                    torn = True
+                    break
+                try:
+                    frame = int(fields[0])
+                except ValueError:
+                    raise ValueError(
+                        f"{self.path}, line {line_no}: frame {fields[0][:20]!r} is not a frame "
+                        "number (the file was edited or damaged); run again without "
+                        "--resume") from None
+                if frame != expect:
+                    raise ValueError(
+                        f"{self.path}, line {line_no}: frame {frame} where frame {expect} "
+                        "belongs (rows missing, repeated or out of order: the file was edited); "
+                        "run again without --resume")
+                expect += 1
+                keep += len(raw)
+        if torn:
             with open(self.path, "r+b") as f:
                 f.truncate(keep)
-        self.next_frame = int(lines[-1].split(",", 1)[0]) + 1 if lines else 0
+            if keep == 0:
+                with open(self.path, "w", newline="") as f:
+                    f.write(self.header + "\n")
+        self.next_frame = expect
 
     def write(self, frames, times, face_found, pose, weights) -> None:
         """Append rows and flush.
@@ -189,6 +218,54 @@ def read_weights_csv(path) -> dict:
     }
 
 
+def iter_weights_csv(path, rows: int = 4096):
+    """Read a ``weights.csv`` back in blocks of ``rows`` frames (memory independent of its
+    length).
+
+    Yields:
+        dicts as :func:`read_weights_csv` returns, for consecutive blocks of rows.
+
+    Raises:
+        ValueError: a file without our leading columns, a row of another width or with a value
+            that is not a number (naming the line).
+    """
+    path = Path(path)
+    with open(path) as f:
+        header = f.readline().strip().split(",")
+        if tuple(header[: len(_LEAD)]) != _LEAD:
+            raise ValueError(f"{path}: not a torchface weights.csv (columns {header[:4]}...)")
+        names = header[len(_LEAD):]
+        ncol = len(header)
+        line_no = 1
+        while True:
+            lines = []
+            for line in f:
+                line_no += 1
+                if line.strip():
+                    lines.append((line_no, line))
+                if len(lines) == rows:
+                    break
+            if not lines:
+                return
+            data = np.empty((len(lines), ncol))
+            for j, (no, line) in enumerate(lines):
+                vals = line.rstrip("\r\n").split(",")
+                if len(vals) != ncol:
+                    raise ValueError(f"{path}, line {no}: {len(vals)} values, expected {ncol}")
+                try:
+                    data[j] = [float(v) for v in vals]
+                except ValueError:
+                    raise ValueError(f"{path}, line {no}: a value that is not a number") from None
+            yield {
+                "frame": data[:, 0].astype(np.int64),
+                "time_s": data[:, 1],
+                "face_found": data[:, 2] > 0.5,
+                "pose": data[:, 3:9],
+                "weights": data[:, 9:],
+                "names": names,
+            }
+
+
 def _canonical(name: str) -> str:
     """``eyeBlink_L`` / ``eyeBlinkLeft`` / ``EyeBlinkLeft`` -> ``EyeBlinkLeft``."""
     n = name.strip()
@@ -254,13 +331,16 @@ def head_yaw_pitch_roll(pose) -> np.ndarray:
     return np.stack([yaw, pitch, roll], -1)
 
 
-def write_live_link_csv(path, names: Sequence[str], times, weights, pose, fps: float) -> bool:
+def write_live_link_csv(path, names: Sequence[str], times, weights, pose, fps: float, *,
+                        append: bool = False) -> bool:
     """Write a Live Link Face style CSV (one row per frame).
 
     Args:
         path: output file.
         names: the rig's shape names.
         times: ``(T,)`` seconds; weights: ``(T, N)``; pose: ``(T, 6)``; fps: frame rate.
+        append: add the rows to an existing file (no header): a long track is written block
+            by block.
 
     Returns:
         ``True`` when written, ``False`` (nothing written) when the names are not ARKit names.
@@ -280,8 +360,9 @@ def write_live_link_csv(path, names: Sequence[str], times, weights, pose, fps: f
     cols = ["Timecode", "BlendShapeCount", *ARKIT_NAMES, *_LIVE_LINK_EXTRA]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as f:
-        f.write(",".join(cols) + "\n")
+    with open(path, "a" if append else "w", newline="") as f:
+        if not append:
+            f.write(",".join(cols) + "\n")
         for i in range(T):
             vals = [_timecode(times[i], fps), str(len(ARKIT_NAMES) + len(_LIVE_LINK_EXTRA))]
             vals += [_fmt(v) for v in curves[i]] + [_fmt(v) for v in extra[i]]

@@ -304,7 +304,15 @@ class _Stream:
     def __init__(self, source, scheme=None, tracker=None, fps=None):
         self.frame_source = None
         self.tracker = tracker
+        self.lazy = None
         track = None
+        if hasattr(source, "iter_points"):  # torchface.video.landmark_stream: frame by frame
+            self.lazy = source.as_scheme(scheme)
+            self.fps = float(fps or source.fps)
+            self.image_size = tuple(int(s) for s in source.image_size)
+            self.length = len(source)
+            self.native = self.scheme = self.lazy.scheme
+            return
         if hasattr(source, "landmarks") and hasattr(source, "scheme"):
             track = source
         elif isinstance(source, (str, os.PathLike)) and Path(source).suffix.lower() in \
@@ -369,6 +377,9 @@ class _Stream:
 
     def points(self, start: int = 0) -> Iterator[tuple]:
         """``(index, time_s, points (P, D) float32 | None)`` from frame ``start`` on."""
+        if self.lazy is not None:
+            yield from self.lazy.iter_points(start, self.fps)
+            return
         if self.frame_source is None:
             for i in range(start, self.length):
                 p = self.track_landmarks[i] if self.track_valid[i] else None
