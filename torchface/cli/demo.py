@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from torchface.cli._safety import number
+
 HELP = "run the paper's experiments on the built-in rig and write figures and report.html"
 DESCRIPTION = (
     "Three sketched expressions (AU combinations with twisted vertices, one pushed past the AU "
@@ -29,9 +31,12 @@ SHOWN_GAMMAS = (0, 10, 30, 100)
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="torchface-demo", metavar="DIR",
                         help="output folder (default ./torchface-demo)")
-    parser.add_argument("--size", type=int, default=240, help="render size in pixels")
-    parser.add_argument("--frames", type=int, default=90, help="frames of the synthetic track")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the twists and noise")
+    parser.add_argument("--size", type=number(int, min=32, max=4096, why="pixels"), default=240,
+                        help="render size in pixels (default 240)")
+    parser.add_argument("--frames", type=number(int, min=2, max=100000), default=90,
+                        help="frames of the synthetic track (default 90)")
+    parser.add_argument("--seed", type=number(int, min=0, max=2**32 - 1), default=0,
+                        help="seed of the twists and noise (default 0)")
 
 
 def twist(rig, sketch, *, count: int = 4, amplitude: float = 0.25, radius: float = 1.0,
@@ -67,11 +72,9 @@ def synthetic_track(rig, frames: int, *, fps: float = 30.0, image_size=(640, 480
     """
     import math
 
-    import numpy as np
     import torch
 
-    from torchface.video import LandmarkTrack
-    from torchface.video.lift import camera_matrix, project
+    from torchface.synthetic import synthesize_landmarks
 
     t = torch.arange(frames, dtype=torch.float64) / fps
     dur = frames / fps
@@ -90,30 +93,32 @@ def synthetic_track(rig, frames: int, *, fps: float = 30.0, image_size=(640, 480
     for name, c in curves.items():
         if name in rig.names:
             W[:, rig.index(name)] = c
-    ids = rig.landmarks["ibug68"]
-    pts = rig.neutral.double()[ids] + torch.einsum("tn,nkc->tkc", W, rig.deltas.double()[:, ids])
     pose = torch.zeros(frames, 6, dtype=torch.float64)
     pose[:, 0] = 0.12 * torch.sin(2 * math.pi * t / dur)  # pitch
     pose[:, 1] = 0.25 * torch.sin(2 * math.pi * 0.7 * t / dur + 0.4)  # yaw
     pose[:, 2] = 0.05 * torch.sin(2 * math.pi * 1.3 * t / dur)
     pose[:, 3] = 1.5 * torch.sin(2 * math.pi * t / dur)
     pose[:, 5] = -55.0
-    cam = camera_matrix(image_size, dtype=torch.float64)
-    px = project(pts, pose, cam)
-    g = torch.Generator().manual_seed(seed)
-    px = px + 0.4 * torch.randn(px.shape, generator=g, dtype=torch.float64)
-    track = LandmarkTrack(
-        landmarks=px.numpy().astype(np.float32), scheme="ibug68", fps=fps,
-        image_size=tuple(image_size), valid=np.ones(frames, bool),
-    )
+    track = synthesize_landmarks(rig, W, pose, image_size=tuple(image_size), noise_px=0.4,
+                                 fps=fps, seed=seed)
     return track, W.float(), pose.float()
 
 
 def run(args) -> int:
+    import time
+
+    from torchface.cli._safety import OutputLock, prepare_out
+
+    t0 = time.perf_counter()
+    out = prepare_out(args.out)
+    with OutputLock(out, getattr(args, "_command_line", "torchface demo")):
+        return _demo(args, out, t0)
+
+
+def _demo(args, out, t0) -> int:
     import json
     import sys
     import time
-    from pathlib import Path
 
     import torch
     from tqdm.auto import tqdm
@@ -124,9 +129,6 @@ def run(args) -> int:
     from torchface.export.report import GammaSlider, write_report
     from torchface.render.raster import fit_camera, render_mesh
 
-    t0 = time.perf_counter()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(args.seed)
     rig = load_builtin_rig()
     colors = builtin_vertex_colors()
@@ -214,7 +216,7 @@ def run(args) -> int:
     )
     bar.update(1)
     bar.close()
-    written = sorted(p.name for p in out.iterdir())
+    written = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
     print(f"torchface demo: wrote {len(written)} files to {out.resolve()} "
           f"in {time.perf_counter() - t0:.1f} s")
     print(f"  open {report.resolve()}")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from torchface.cli._safety import number
+
 HELP = "fit blendshape weights to a sketched mesh (Algorithm 1: gamma sweep, best e_rms)"
 
 DESCRIPTION = """\
@@ -18,7 +20,18 @@ topology) needs --neutral TARGET_NEUTRAL.obj: the intermediate model space (regi
 Index files (--vertices FILE, --landmarks FILE) hold 0-based vertex indices: a text file of
 integers (whitespace or comma separated, '#' starts a comment), a JSON list (or an object with
 a "landmarks", "indices" or "vertices" list), or a .npy integer array.
+
+The output folder is checked (and locked) before anything is computed; each output is written
+to a temporary file and renamed, so a failed run leaves no half-written file.
 """
+
+#: what a fit writes into --out (an earlier fit's are removed first)
+OUTPUTS = ("result.json", "optimized.obj", "gamma_curve.png")
+#: at most this many gammas in one sweep: each is a solve and a whole optimised mesh kept in
+#: memory (10x the paper's 101)
+MAX_GAMMAS = 1001
+#: lambda and gamma above this drive every weight to 0 long before (and overflow float32)
+MAX_REG = 1e6
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,32 +42,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="vertices to fit: 'all' (default), 'landmarks' (the rig's ibug68 set), the name of "
              "another landmark set of the rig, or an index FILE (a simplified mesh)",
     )
-    parser.add_argument("--lam", type=float, default=None,
+    parser.add_argument("--lam", type=number(float, min=0, max=MAX_REG,
+                                             why="far past the point where every weight is 0"),
+                        default=None,
                         help="lambda of eq (9) (default: chosen by the number of vertices fitted, "
                              "torchface.core.fit.default_lambda)")
     g = parser.add_mutually_exclusive_group()
-    g.add_argument("--gamma", type=float, default=None, help="fix gamma (no sweep)")
+    g.add_argument("--gamma", type=number(float, min=0, max=MAX_REG,
+                                          why="far past the point where every weight is 0"),
+                   default=None, help="fix gamma (no sweep)")
     g.add_argument("--gammas", default="0:100:1",
                    help="sweep START:STOP:STEP, STOP included (default 0:100:1, the paper's)")
     parser.add_argument("--rebuild", choices=["blendshape", "laplacian"], default="blendshape",
                         help="full-mesh rebuild after fitting a vertex subset (default blendshape)")
-    parser.add_argument("--alpha", type=float, default=0.5,
+    parser.add_argument("--alpha", type=number(float, min=0, min_open=True, max=1e6),
+                        default=0.5,
                         help="anchor weight of eq (12) for --rebuild laplacian (default 0.5)")
     parser.add_argument("--laplacian", choices=["uniform", "cotangent"], default="uniform",
                         help="Laplacian weights for --rebuild laplacian (default uniform)")
-    parser.add_argument("--lower", type=float, default=0.0, help="lower weight bound (default 0)")
-    parser.add_argument("--upper", type=float, default=1.0, help="upper weight bound (default 1)")
+    parser.add_argument("--lower", type=number(float, min=-1e3, max=1e3), default=0.0,
+                        help="lower weight bound (default 0)")
+    parser.add_argument("--upper", type=number(float, min=-1e3, max=1e3), default=1.0,
+                        help="upper weight bound (default 1)")
     parser.add_argument("--neutral", default=None,
                         help="the target's own neutral mesh: fit a sketch of another face through "
                              "the intermediate model space (registration)")
     parser.add_argument("--landmarks", default=None,
                         help="with --neutral: index FILE of the target's landmark vertices")
-    parser.add_argument("--top", type=int, default=8, help="shapes shown in the table (default 8)")
+    parser.add_argument("--top", type=number(int, min=0, max=10000), default=8,
+                        help="shapes shown in the table (default 8, 0: no table)")
     parser.add_argument("--out", required=True, help="output folder")
 
 
 def parse_gammas(text: str) -> list[float]:
     """``"START:STOP:STEP"`` (STOP included when a step lands on it) or ``"a,b,c"`` -> floats."""
+    import math
+
     import numpy as np
 
     from torchface.cli import CommandError
@@ -67,10 +90,16 @@ def parse_gammas(text: str) -> list[float]:
                 parts.append(1.0)
             if len(parts) != 3:
                 raise ValueError
+            if not all(math.isfinite(p) for p in parts):
+                raise CommandError(f"--gammas {text!r}: START, STOP and STEP must be finite")
             start, stop, step = parts
             if step <= 0 or stop < start:
                 raise CommandError(f"--gammas {text!r}: need STOP >= START and STEP > 0")
             n = int(np.floor((stop - start) / step + 1e-9)) + 1
+            if n > MAX_GAMMAS:
+                raise CommandError(
+                    f"--gammas {text!r}: {n} gammas, at most {MAX_GAMMAS} (each is a solve and a "
+                    "whole optimised mesh kept in memory); take a larger STEP")
             values = [start + i * step for i in range(n)]
         else:
             values = [float(p) for p in text.replace(",", " ").split()]
@@ -78,8 +107,16 @@ def parse_gammas(text: str) -> list[float]:
         raise CommandError(f"--gammas {text!r}: expected START:STOP:STEP (e.g. 0:100:1)") from None
     if not values:
         raise CommandError("--gammas is empty")
+    if len(values) > MAX_GAMMAS:
+        raise CommandError(f"--gammas: {len(values)} gammas, at most {MAX_GAMMAS} (each is a solve "
+                           "and a whole optimised mesh kept in memory)")
+    if not all(math.isfinite(v) for v in values):
+        raise CommandError(f"--gammas {text!r}: every gamma must be a finite number")
     if min(values) < 0:
         raise CommandError(f"--gammas {text!r}: gamma must be >= 0")
+    if max(values) > MAX_REG:
+        raise CommandError(f"--gammas {text!r}: gamma must be <= {MAX_REG:g} (far past the point "
+                           "where every weight is 0)")
     return values
 
 
@@ -195,6 +232,8 @@ def _check_topology(rig, verts, faces, path) -> None:
 def _table(names, weights, top: int) -> str:
     import numpy as np
 
+    if top <= 0:
+        return ""
     w = np.asarray(weights, dtype=np.float64)
     order = [i for i in np.argsort(-w, kind="stable") if w[i] > 1e-3][:top]
     if not order:
@@ -207,29 +246,59 @@ def _table(names, weights, top: int) -> str:
 
 
 def run(args) -> int:
+    from pathlib import Path
+
+    from torchface.cli import CommandError
+    from torchface.cli._safety import (
+        OutputLock,
+        atomic_path,
+        check_output_files,
+        prepare_out,
+        remove_outputs,
+    )
+    from torchface.core.fit import DEFAULT_LAMBDA
+
+    lam = DEFAULT_LAMBDA if args.lam is None else args.lam
+    if args.lower >= args.upper:
+        raise CommandError(f"--lower {args.lower:g} must be below --upper {args.upper:g}")
+    if args.landmarks is not None and args.neutral is None:
+        raise CommandError("--landmarks needs --neutral (the target face's landmark vertices)")
+    gammas = [args.gamma] if args.gamma is not None else parse_gammas(args.gammas)
+    for flag in ("sketch", "neutral", "landmarks"):
+        p = getattr(args, flag)
+        if p is not None and not Path(p).is_file():
+            raise CommandError(f"--{flag} {p}: no such file")
+    out = Path(args.out)
+    created = not out.exists()
+    prepare_out(out)
+    lock = OutputLock(out, getattr(args, "_command_line", "torchface fit"))
+    try:
+        lock.acquire()
+        check_output_files(out, OUTPUTS)
+        remove_outputs(out, OUTPUTS)
+        return _fit(args, out, lam, gammas, atomic_path)
+    finally:
+        lock.release()
+        if created:
+            import contextlib
+
+            with contextlib.suppress(OSError):
+                out.rmdir()  # only if the run left nothing
+
+
+def _fit(args, out, lam, gammas, atomic_path) -> int:
     import json
+    import math
     import sys
     from pathlib import Path
 
     import torch
 
     from torchface.cli import CommandError
-    from torchface.core.fit import DEFAULT_LAMBDA
     from torchface.export.gamma_plot import plot_gamma_curve
     from torchface.io.obj import read_obj, write_obj
     from torchface.io.rigs import load_rig
 
-    lam = DEFAULT_LAMBDA if args.lam is None else args.lam
-    if lam is not None and lam < 0:
-        raise CommandError(f"--lam must be >= 0, got {lam}")
-    if args.gamma is not None and args.gamma < 0:
-        raise CommandError(f"--gamma must be >= 0, got {args.gamma}")
-    if args.alpha <= 0:
-        raise CommandError(f"--alpha must be > 0, got {args.alpha}")
-    if args.landmarks is not None and args.neutral is None:
-        raise CommandError("--landmarks needs --neutral (the target face's landmark vertices)")
-    gammas = [args.gamma] if args.gamma is not None else parse_gammas(args.gammas)
-    out = Path(args.out)
     rig = load_rig(args.rig)
     sketch_v, sketch_f = read_obj(args.sketch)
 
@@ -296,13 +365,24 @@ def run(args) -> int:
         mesh_v, mesh_f = res.best_mesh, rig.faces
 
     result.update(rig=str(args.rig), sketch=str(args.sketch))
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
-    write_obj(out / "optimized.obj", mesh_v, mesh_f)
+    bad = [k for k, v in (("weights", weights), ("e_rms", rms))
+           if not all(math.isfinite(float(x)) for x in v)]
+    if bad or not torch.isfinite(torch.as_tensor(mesh_v)).all():
+        raise CommandError(f"the fit of {args.sketch} gave non-finite {' and '.join(bad) or 'mesh'}"
+                           " (is the sketch or the rig finite and in sensible units?)")
+    try:
+        text = json.dumps(result, indent=2, allow_nan=False) + "\n"
+    except ValueError:
+        raise CommandError(f"the fit of {args.sketch} gave a non-finite number") from None
+    with atomic_path(out / "result.json") as tmp:
+        tmp.write_text(text)
+    with atomic_path(out / "optimized.obj") as tmp:
+        write_obj(tmp, mesh_v, mesh_f)
     title = f"{Path(args.sketch).name}: e_rms against gamma"
     units = rig.units if args.neutral is None else ""
-    plot_gamma_curve(res_gammas, rms, out / "gamma_curve.png", best_gamma=best_gamma,
-                     fit_rms=fit_rms, units=units, title=title)
+    with atomic_path(out / "gamma_curve.png") as tmp:
+        plot_gamma_curve(res_gammas, rms, tmp, best_gamma=best_gamma,
+                         fit_rms=fit_rms, units=units, title=title)
 
     best_i = min(range(len(res_gammas)), key=lambda i: abs(res_gammas[i] - best_gamma))
     unit = "" if units in ("", "unknown") else f" {units}"
@@ -310,7 +390,8 @@ def run(args) -> int:
     lam_text = "default" if lam_used is None else f"{lam_used:.4g}"
     print(f"best gamma {best_gamma:g} of {len(res_gammas)}  e_rms {rms[best_i]:.4g}{unit}  "
           f"(lambda {lam_text})")
-    print(_table(names, weights, args.top))
+    if args.top > 0:
+        print(_table(names, weights, args.top))
     print(f"wrote {out / 'result.json'}, {out / 'optimized.obj'}, {out / 'gamma_curve.png'}",
           file=sys.stderr)
     return 0

@@ -11,6 +11,7 @@ from __future__ import annotations
 import base64
 import html
 import json
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -154,7 +155,8 @@ def write_report(
             "gammas": [float(x) for x in s.gammas],
             "images": [data_uri(b) for b in s.images],
             "weights": np.round(w, 4).tolist(),
-            "names": list(s.names),
+            # shown through innerHTML: escaped here, so a name is text, never markup
+            "names": [html.escape(str(n)) for n in s.names],
             "rms": [float(x) for x in s.rms],
             "best": int(s.best_index),
             "top_k": int(s.top_k),
@@ -188,10 +190,23 @@ def write_report(
 <title>{html.escape(title)}</title><style>{_CSS}</style></head>
 <body>
 {"".join(body)}
-<script>var TF_DATA = {json.dumps(data)};
+<script>var TF_DATA = {_script_json(data)};
 {_JS}</script>
 </body></html>
 """
     path = Path(path)
-    path.write_text(doc, encoding="utf-8")
+    # through a temporary file: a failed write never leaves half a report
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text(doc, encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
     return path
+
+
+def _script_json(data) -> str:
+    """JSON safe inside ``<script>``: no ``</script>`` or ``<!--`` can end the block."""
+    text = json.dumps(data)
+    return text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
