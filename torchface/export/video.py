@@ -80,13 +80,39 @@ def write_curves_png(path, weights, names, times, face_found=None, *, top: int =
     return path
 
 
-def _renderer():
-    try:
-        from torchface.render.raster import PinholeCamera, fit_camera, render_mesh
+def gaze_offsets(weights, names):
+    """Iris offsets of the preview from the rig's eye-look shapes.
 
-        return render_mesh, PinholeCamera, fit_camera
-    except ImportError:
+    Args:
+        weights: ``(T, N)``; names: the rig's ``N`` shape names.
+
+    Returns:
+        ``(T, 2, 2)`` per eye (subject's right, left) the offset ``(image right, up)`` as a
+        fraction of the eye's half width, or ``None`` when the rig has no eye-look shapes
+        (ARKit/ICT ``eyeLookOut_L`` ... or ``EyeLookOutLeft`` ...).
+    """
+    from torchface.export.gaze import eye_look_weights
+
+    look = eye_look_weights(weights, names)
+    if look is None:
         return None
+    # (T, eye, [in, out, up, down]); the subject's left is image right in a frontal view
+    sign = np.array([-1.0, 1.0])[None, :]  # looking "out" moves the right eye to image left
+    dx = (look[..., 1] - look[..., 0]) * sign
+    dy = look[..., 2] - look[..., 3]
+    return 0.5 * np.stack([dx, dy], -1)
+
+
+def _dots(image, pts, color, scale: float) -> None:
+    """2 x 2 pixel dots (landmarks), in place; NaN points are skipped."""
+    h, w = image.shape[:2]
+    p = np.asarray(pts, np.float64)[:, :2] * scale
+    p = p[np.isfinite(p).all(1)].astype(np.int64)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            x, y = p[:, 0] + dx, p[:, 1] + dy
+            ok = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+            image[y[ok], x[ok]] = color
 
 
 def write_preview(
@@ -104,8 +130,17 @@ def write_preview(
     fitted=None,
     max_height: int = 480,
     progress: bool | None = False,
+    workers: int | None = None,
+    progress_stream=None,
 ) -> Path:
     """Write the preview video.
+
+    Left: the frame with the fitted face drawn over it through the tracking camera (head pose
+    and expression, 55 % opaque), the observed landmarks (green) and the fitted face's
+    landmarks (red). Right: the rig from the front, animated by the weights and the head
+    rotation. Both are drawn by :class:`torchface.render.preview.PreviewRenderer` (eyes with
+    an iris that follows the eye-look shapes, lids that close, a dark open mouth) on
+    ``workers`` threads.
 
     Args:
         path: output ``.mp4``.
@@ -118,7 +153,9 @@ def write_preview(
         face_found: ``(T,)`` bool; landmarks: ``(T, P, D)`` observed (pixels);
             fitted: ``(T, K, 2)`` fitted landmarks (pixels).
         max_height: frames taller than this are scaled down (the preview is for looking).
-        progress: progress bar.
+        progress: ``None``: a bar on a terminal, plain lines otherwise; ``False``: silent.
+        workers: rendering threads (default: the CPU count, at most 4).
+        progress_stream: where progress lines go (default stderr).
 
     Returns:
         The path written.
@@ -126,11 +163,14 @@ def write_preview(
     Raises:
         ValueError: the video writer cannot be opened.
     """
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
     import cv2
     import torch
-    from tqdm.auto import tqdm
 
     from torchface.video.lift import axis_angle_to_matrix
+    from torchface.video.progress import Progress
 
     W = torch.as_tensor(_np(weights), dtype=rig.dtype)
     P = torch.as_tensor(_np(pose), dtype=torch.float64)
@@ -149,75 +189,81 @@ def write_preview(
                              (w1 + panel, h1))
     if not writer.isOpened():
         raise ValueError(f"cannot open a video writer for {path}")
-    rend = _renderer()
-    faces = rig.faces
+    renderer = side_cam = None
+    if rig.faces.numel():
+        from torchface.render.preview import PreviewRenderer
+        from torchface.render.raster import OrthographicCamera, PinholeCamera, fit_camera
+
+        renderer = PreviewRenderer(rig)
+        side_cam = fit_camera(rig.neutral, (panel, panel), margin=0.08)
+    else:
+        warnings.warn("preview without the rendered face (the rig has no triangles): "
+                      "landmarks only", stacklevel=2)
+    gaze = gaze_offsets(_np(weights), list(rig.names))
     flip = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
-    side_cam = None
-    if rend is not None and faces.numel():
-        side_cam = rend[2](rig.neutral, (panel, panel), margin=0.08)
-    warned = rend is None or not faces.numel()
-    if warned:
-        warnings.warn("preview without the rendered face (torchface.render.raster is not available "
-                      "or the rig has no triangles): landmarks only", stacklevel=2)
-    it = iter(frames) if frames is not None else None
-    bar = tqdm(total=T, desc="preview", unit="frame",
-               disable=None if progress is None else not progress, leave=False)
-    try:
-        for t in range(T):
-            image = None
-            if it is not None:
-                item = next(it, None)
-                image = None if item is None else item[2]
-            if image is None:
-                image = np.full((h0, w0, 3), 96, np.uint8)
-            left = image
-            right = np.full((panel, panel, 3), 255, np.uint8)
-            if rend is not None and faces.numel() and not (warned and rend is None):
-                try:
+    failed: list = []
+
+    def compose(t: int, image):
+        if image is None:
+            image = np.full((h0, w0, 3), 96, np.uint8)
+        left = image if image.shape[:2] == (h1, w1) else \
+            cv2.resize(image, (w1, h1), interpolation=cv2.INTER_AREA)
+        left = np.ascontiguousarray(left[..., ::-1])  # RGB
+        right = np.full((panel, panel, 3), 255, np.uint8)
+        if renderer is not None and not failed:
+            try:
+                with torch.no_grad():
                     verts = rig(W[t])
-                    R = axis_angle_to_matrix(P[t, :3])
-                    if found[t]:
-                        cam = rend[1](focal=(float(K[0, 0]) * s, float(K[1, 1]) * s),
-                                      rotation=(flip @ R).to(rig.dtype),
-                                      translation=tuple((flip @ P[t, 3:]).tolist()),
-                                      principal=(float(K[0, 2]) * s, float(K[1, 2]) * s))
-                        small = cv2.resize(left, (w1, h1), interpolation=cv2.INTER_AREA)
-                        rgb = np.ascontiguousarray(small[..., ::-1])
-                        over, mask = rend[0](verts, faces, image_size=(h1, w1), camera=cam,
-                                             background=torch.from_numpy(rgb),
-                                             return_mask=True)
-                        over = over.numpy()
-                        m = mask.numpy()[..., None] * 0.55
-                        left = (rgb * (1 - m) + over * m).astype(np.uint8)[..., ::-1]
-                    # the rig, head rotation only, framed once for the whole video
-                    c = rig.neutral.mean(0)
-                    v_rot = (verts - c) @ R.to(rig.dtype).T + c
-                    right = rend[0](v_rot, faces, image_size=(panel, panel),
-                                    camera=side_cam).numpy()[..., ::-1]
-                except Exception as exc:  # noqa: BLE001 - the preview must not kill a run
-                    if not warned:
-                        warnings.warn(f"preview rendering failed ({exc}); landmarks only",
-                                      stacklevel=2)
-                    warned = True
-                    rend = None
-            if left.shape[:2] != (h1, w1):
-                left = cv2.resize(left, (w1, h1), interpolation=cv2.INTER_AREA)
-            left = np.ascontiguousarray(left)
-            if found[t]:
-                if lms is not None:
-                    for u, v in (lms[t, :, :2] * s):
-                        if np.isfinite(u) and np.isfinite(v):
-                            cv2.circle(left, (int(u), int(v)), 1, (60, 220, 60), -1)
-                if fit is not None:
-                    for u, v in (fit[t] * s):
-                        if np.isfinite(u) and np.isfinite(v):
-                            cv2.circle(left, (int(u), int(v)), 1, (40, 40, 235), -1)
-            else:
-                cv2.putText(left, "no face", (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7,
-                            (0, 0, 255), 2)
-            writer.write(np.ascontiguousarray(np.concatenate([left, right], 1)))
-            bar.update(1)
+                R = axis_angle_to_matrix(P[t, :3])
+                g = None if gaze is None else gaze[t]
+                if found[t]:
+                    cam = PinholeCamera(focal=(float(K[0, 0]) * s, float(K[1, 1]) * s),
+                                        rotation=(flip @ R).to(rig.dtype),
+                                        translation=tuple((flip @ P[t, 3:]).tolist()),
+                                        principal=(float(K[0, 2]) * s, float(K[1, 2]) * s))
+                    left, _ = renderer.render(verts, cam, (h1, w1), background=left, gaze=g,
+                                              alpha=0.55)
+                # the rig, head rotation only, framed once for the whole video
+                rot = OrthographicCamera(scale=side_cam.scale, center=side_cam.center,
+                                         rotation=R.to(torch.float32))
+                right, _ = renderer.render(verts, rot, (panel, panel), gaze=g)
+            except Exception as exc:  # noqa: BLE001 - the preview must not kill a run
+                failed.append(exc)
+        left = np.ascontiguousarray(left[..., ::-1])
+        right = np.ascontiguousarray(right[..., ::-1])
+        if found[t]:
+            if lms is not None:
+                _dots(left, lms[t], (60, 220, 60), s)
+            if fit is not None:
+                _dots(left, fit[t], (40, 40, 235), s)
+        else:
+            cv2.putText(left, "no face", (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7,
+                        (0, 0, 255), 2)
+        return np.ascontiguousarray(np.concatenate([left, right], 1))
+
+    n_workers = workers or min(4, os.cpu_count() or 1)
+    it = iter(frames) if frames is not None else None
+    bar = Progress(T, "preview", enabled=progress, stream=progress_stream)
+    pending: list = []
+    try:
+        with ThreadPoolExecutor(max_workers=n_workers) as pool:
+            for t in range(T):
+                image = None
+                if it is not None:
+                    item = next(it, None)
+                    image = None if item is None else item[2]
+                pending.append(pool.submit(compose, t, image))
+                # keep a few frames in flight, write in order
+                while len(pending) > 2 * n_workers:
+                    writer.write(pending.pop(0).result())
+                    bar.update(1)
+            while pending:
+                writer.write(pending.pop(0).result())
+                bar.update(1)
     finally:
         bar.close()
         writer.release()
+    if failed:
+        warnings.warn(f"preview rendering failed ({failed[0]}); landmarks only", stacklevel=2)
     return path
+

@@ -434,7 +434,7 @@ def track_iter(
     Yields:
         :class:`TrackChunk` of consecutive frames, ``start`` first.
     """
-    from tqdm.auto import tqdm
+    from torchface.video.progress import Progress
 
     if smooth < 0:
         raise ValueError(f"smooth must be >= 0, got {smooth}")
@@ -453,8 +453,7 @@ def track_iter(
     dim = 3 if scheme == "mediapipe468" else 2
     dtype = rig.dtype
 
-    bar = tqdm(total=stream.length or None, initial=start, desc="tracking", unit="frame",
-               disable=None if progress is None else not progress, leave=False)
+    bar = Progress(stream.length, "tracking", initial=start, enabled=progress)
     first = max(0, int(start) - margin)
     items = stream.points(0 if neutral is None else first)
 
@@ -666,7 +665,8 @@ def track(
         calibration_frames: how many leading frames the neutral is estimated from.
         chunk_size: frames per solver batch.
         tracker: a landmark tracker for image sources (default ``FaceTracker()``).
-        progress: show a progress bar (``None``: only on a terminal).
+        progress: ``None``: a progress bar on a terminal, plain lines on a non-terminal
+            stderr (:class:`torchface.video.progress.Progress`); ``False``: silent.
 
     Returns:
         :class:`TrackResult`.
