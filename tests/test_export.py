@@ -84,6 +84,31 @@ def test_arkit_mapping_and_live_link(tmp_path, ict_rig):
                                    np.zeros((1, 6)), 30.0)
 
 
+def test_live_link_gaze_and_rounding(tmp_path, ict_rig):
+    """Eye yaw/pitch from the eye-look shapes; no round-off dust like 2.93e-33 in the CSV."""
+    import math
+
+    T = 3
+    w = np.zeros((T, ict_rig.num_shapes))
+    w[0, ict_rig.index("eyeLookOut_L")] = 1.0  # left eye to the subject's left
+    w[0, ict_rig.index("eyeLookIn_R")] = 1.0  # right eye too
+    w[1, ict_rig.index("eyeLookDown_L")] = 0.5
+    w[1, ict_rig.index("eyeLookDown_R")] = 0.5
+    w[2, ict_rig.index("jawOpen")] = 2.93e-33
+    path = tmp_path / "ll.csv"
+    assert write_live_link_csv(path, ict_rig.names, np.arange(T) / 30, w, np.zeros((T, 6)), 30)
+    text = path.read_text()
+    assert "e-" not in text
+    lines = text.splitlines()
+    header = lines[0].split(",")
+    rows = [dict(zip(header[2:], map(float, r.split(",")[2:]), strict=True)) for r in lines[1:]]
+    full = math.radians(30)
+    assert rows[0]["LeftEyeYaw"] == pytest.approx(full, abs=1e-5)
+    assert rows[0]["RightEyeYaw"] == pytest.approx(full, abs=1e-5)
+    assert rows[1]["LeftEyePitch"] == pytest.approx(full / 2, abs=1e-5)
+    assert rows[1]["LeftEyeYaw"] == 0 and rows[2]["JawOpen"] == 0
+
+
 def test_glb_read_back(tmp_path, ict_rig):
     pygltflib = pytest.importorskip("pygltflib")
     from torchface.export.gltf import write_animation_glb

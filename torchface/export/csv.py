@@ -54,6 +54,9 @@ _LIVE_LINK_EXTRA = ("HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePi
 
 
 def _fmt(x: float) -> str:
+    # six significant digits, and round-off dust (2.93e-33) written as 0
+    if abs(x) < 5e-7:
+        return "0"
     return f"{x:.6g}"
 
 
@@ -262,6 +265,10 @@ def write_live_link_csv(path, names: Sequence[str], times, weights, pose, fps: f
         names: the rig's shape names.
         times: ``(T,)`` seconds; weights: ``(T, N)``; pose: ``(T, 6)``; fps: frame rate.
 
+    The eye yaw/pitch columns come from the rig's eye-look shapes
+    (:func:`torchface.export.gaze.eye_angles`: radians, yaw towards the subject's left,
+    pitch down, as the head's); eye roll is 0.
+
     Returns:
         ``True`` when written, ``False`` (nothing written) when the names are not ARKit names.
     """
@@ -276,7 +283,15 @@ def write_live_link_csv(path, names: Sequence[str], times, weights, pose, fps: f
         if a in mapping:
             curves[:, j] = weights[:, mapping[a]].mean(1)
     head = head_yaw_pitch_roll(pose) if T else np.zeros((0, 3))
-    extra = np.concatenate([head, np.zeros((T, 6))], 1)
+    eyes = np.zeros((T, 6))
+    from torchface.export.gaze import eye_angles
+
+    angles = eye_angles(weights, names) if T else None
+    if angles is not None:
+        # Live Link's order: left eye yaw, pitch, roll, then the right eye (roll stays 0)
+        eyes[:, [0, 1]] = angles[:, 1]
+        eyes[:, [3, 4]] = angles[:, 0]
+    extra = np.concatenate([head, eyes], 1)
     cols = ["Timecode", "BlendShapeCount", *ARKIT_NAMES, *_LIVE_LINK_EXTRA]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
