@@ -41,6 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="continue an interrupted run in OUT from its last written frame")
     parser.add_argument("--chunk", type=int, default=256, help="frames per batch (default 256)")
+    parser.add_argument("--faces", default="largest", metavar="largest|all|N",
+                        help="which faces: the largest (default), all (one folder per face, "
+                             "ids kept across frames, faces.csv), or the face with id N")
 
 
 def _settings(args) -> dict:
@@ -60,6 +63,7 @@ def run(args) -> int:
     from torchface.cli import CommandError
     from torchface.export.csv import WeightsCSVWriter, read_weights_csv, write_live_link_csv
     from torchface.io.rigs import load_rig
+    from torchface.video.landmark_files import is_landmark_file
     from torchface.video.tracker import track_iter
 
     out = Path(args.out)
@@ -71,6 +75,19 @@ def run(args) -> int:
         raise CommandError(f"--chunk must be >= 1, got {args.chunk}")
     if args.iterations < 1:
         raise CommandError(f"--iterations must be >= 1, got {args.iterations}")
+    from torchface.video.faces import parse_faces
+
+    faces = parse_faces(getattr(args, "faces", "largest"))
+    if faces == "all":
+        from torchface.cli.track_faces import run_all_faces
+
+        return run_all_faces(args, run)
+    face_tracker = None
+    if not is_landmark_file(args.source):
+        from torchface.video.faces import SelectedFaceTracker, largest_face_tracker
+
+        face_tracker = largest_face_tracker() if faces == "largest" else \
+            SelectedFaceTracker(faces)
     rig = load_rig(args.rig)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, state_path = out / "weights.csv", out / "track_state.npz"
@@ -103,7 +120,8 @@ def run(args) -> int:
                                 lam=args.lam, gamma=args.gamma, focal=args.focal,
                                 scheme=args.scheme, chunk_size=args.chunk, start=start,
                                 iterations=args.iterations,
-                                neutral=neutral, progress=None, info=info):
+                                neutral=neutral, progress=None, info=info,
+                                tracker=face_tracker):
             if n_rows == 0 and not (args.resume and state_path.exists()):
                 sol = info["solver"]
                 np.savez(state_path, neutral=sol.lifter.neutral.cpu().numpy(),
@@ -162,10 +180,18 @@ def run(args) -> int:
                 w = torch.from_numpy(data["weights"][miss]).to(rig.dtype)
                 p = torch.from_numpy(data["pose"][miss]).to(rig.dtype)
                 fit[miss] = sol.project_fitted(p, w).numpy()
+        images = info.get("frame_source")
+        if images is None:  # --faces all: a face's landmarks, drawn over the source's frames
+            images = getattr(args, "_preview_frames", None)
         write_preview(out / "preview.mp4", rig, data["weights"], data["pose"], sol.camera,
-                      info["image_size"], fps=fps, frames=info.get("frame_source"),
+                      info["image_size"], fps=fps, frames=images,
                       face_found=found, landmarks=lm, fitted=fit, progress=None)
 
+    seen = getattr(face_tracker, "max_faces", 0)
+    if seen > 1:
+        which = "the largest" if faces == "largest" else f"face {faces}"
+        print(f"torchface track: note: up to {seen} faces in a frame; tracked {which} "
+              "(--faces all tracks each)", file=sys.stderr)
     n_found = int(found.sum())
     extra = ", live_link.csv" if wrote_ll else ""
     print(f"tracked {T} frames ({n_found} with a face) -> {out}/weights.csv{extra}, "
