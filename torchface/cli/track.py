@@ -41,6 +41,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="continue an interrupted run in OUT from its last written frame")
     parser.add_argument("--chunk", type=int, default=256, help="frames per batch (default 256)")
+    parser.add_argument("--live", action="store_true",
+                        help="SOURCE is a camera index, a stream URL or a video file played in "
+                             "real time: track causally, print each frame's latency")
+    parser.add_argument("--latency", type=float, default=33.0, metavar="MS",
+                        help="--live: lag budget of the causal (One-Euro) filter in ms, 0 = "
+                             "off (default 33)")
+    parser.add_argument("--max-frames", type=int, default=None, metavar="N",
+                        help="--live: stop after N frames")
     parser.add_argument("--faces", default="largest", metavar="largest|all|N",
                         help="which faces: the largest (default), all (one folder per face, "
                              "ids kept across frames, faces.csv), or the face with id N")
@@ -75,6 +83,10 @@ def run(args) -> int:
         raise CommandError(f"--chunk must be >= 1, got {args.chunk}")
     if args.iterations < 1:
         raise CommandError(f"--iterations must be >= 1, got {args.iterations}")
+    if getattr(args, "live", False):
+        from torchface.cli.track_live import run_live
+
+        return run_live(args)
     from torchface.video.faces import parse_faces
 
     faces = parse_faces(getattr(args, "faces", "largest"))

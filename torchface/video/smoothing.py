@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-__all__ = ["whittaker_smooth", "smoothing_margin", "jitter"]
+__all__ = ["whittaker_smooth", "smoothing_margin", "jitter", "OneEuroFilter", "one_euro_filter"]
 
 
 def whittaker_smooth(y: np.ndarray, smooth: float, valid: np.ndarray | None = None) -> np.ndarray:
@@ -109,3 +109,84 @@ def jitter(weights, face_found=None) -> float:
             return 0.0
         d2 = d2[ok]
     return float(np.abs(d2).mean())
+
+
+class OneEuroFilter:
+    r"""Causal smoothing for live input: the One-Euro filter (Casiez, Roussel & Vogel, CHI 2012).
+
+    An exponential low-pass whose cut-off rises with the signal's speed: steady values are
+    smoothed hard (little jitter), fast movements pass with little lag. Per channel, for a
+    sample ``x_t`` after ``dt`` seconds::
+
+        alpha(fc) = 1 / (1 + 1 / (2 pi fc dt))
+        dx_t  = alpha(d_cutoff) (x_t - z_{t-1}) / dt + (1 - alpha(d_cutoff)) dx_{t-1}
+        fc_t  = min_cutoff + beta |dx_t|
+        z_t   = alpha(fc_t) x_t + (1 - alpha(fc_t)) z_{t-1}
+
+    Output ``t`` depends on samples ``<= t`` only. The lag of a slowly moving signal is the
+    low-pass time constant ``1 / (2 pi min_cutoff)``: ``latency`` sets ``min_cutoff`` from that
+    budget (the default 1/30 s: one frame at 30 frames/s).
+
+    Args:
+        latency: lag budget in seconds at rest (sets ``min_cutoff = 1 / (2 pi latency)``);
+            ignored when ``min_cutoff`` is given.
+        min_cutoff: cut-off frequency at rest, Hz.
+        beta: how fast the cut-off rises with speed (per unit of ``|dx/dt|``).
+        d_cutoff: cut-off of the speed estimate, Hz.
+
+    Example:
+        >>> f = OneEuroFilter(latency=0.05)
+        >>> [round(float(f(np.array([v]), t / 30)[0]), 3) for t, v in enumerate([0, 1, 1, 1])]
+        [0.0, 0.548, 0.809, 0.918]
+    """
+
+    def __init__(self, latency: float = 1 / 30, *, min_cutoff: float | None = None,
+                 beta: float = 0.5, d_cutoff: float = 1.0) -> None:
+        if min_cutoff is None:
+            if latency <= 0:
+                raise ValueError(f"latency must be > 0 seconds, got {latency}")
+            min_cutoff = 1.0 / (2.0 * math.pi * latency)
+        if min_cutoff <= 0 or d_cutoff <= 0 or beta < 0:
+            raise ValueError("min_cutoff and d_cutoff must be > 0 and beta >= 0")
+        self.min_cutoff, self.beta, self.d_cutoff = float(min_cutoff), float(beta), \
+            float(d_cutoff)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the state (the next sample passes unfiltered)."""
+        self._z = self._dx = self._t = None
+
+    @staticmethod
+    def _alpha(fc, dt):
+        return 1.0 / (1.0 + 1.0 / (2.0 * math.pi * fc * dt))
+
+    def __call__(self, x, t: float) -> np.ndarray:
+        """Filter one sample.
+
+        Args:
+            x: ``(C,)`` (any shape) values; t: its time in seconds (increasing).
+
+        Returns:
+            The filtered values, float64, the shape of ``x``.
+        """
+        x = np.asarray(x, np.float64)
+        if self._z is None or t <= self._t:
+            self._z, self._dx, self._t = x.copy(), np.zeros_like(x), float(t)
+            return self._z.copy()
+        dt = float(t) - self._t
+        a_d = self._alpha(self.d_cutoff, dt)
+        self._dx = a_d * (x - self._z) / dt + (1.0 - a_d) * self._dx
+        fc = self.min_cutoff + self.beta * np.abs(self._dx)
+        a = self._alpha(fc, dt)
+        self._z = a * x + (1.0 - a) * self._z
+        self._t = float(t)
+        return self._z.copy()
+
+
+def one_euro_filter(y, times, **kwargs) -> np.ndarray:
+    """:class:`OneEuroFilter` over a whole sequence ``y (T, C)`` at ``times (T,)`` seconds
+    (causal: row ``t`` of the result depends on rows ``<= t`` only)."""
+    y = np.asarray(y, np.float64)
+    f = OneEuroFilter(**kwargs)
+    return np.stack([f(row, float(t)) for row, t in zip(y, np.asarray(times), strict=True)]) \
+        if len(y) else y.copy()

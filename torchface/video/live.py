@@ -1,0 +1,326 @@
+"""Live input: a camera, a stream or a video file played in real time, tracked causally.
+
+* :class:`LiveSource`: frames from ``cv2.VideoCapture`` (a camera index such as ``0``, a stream
+  URL such as ``rtsp://...``, or a video file). A file can be *played in real time*: each frame
+  is due at its own timestamp after the start, and frames that are already late when the
+  tracker asks for the next one are skipped (grabbed, not decoded), as a camera would have
+  dropped them. Each frame carries the wall-clock time it arrived, so the latency is measured
+  from arrival to result.
+* :class:`LiveTracker`: one frame in, one result out, using only what came before: landmarks
+  (:class:`~torchface.video.detector.FaceTracker`), pose and eq (9) for that frame
+  (:class:`~torchface.video.tracker.SequenceSolver`), then the causal
+  :class:`~torchface.video.smoothing.OneEuroFilter` (the offline smoother looks ahead and
+  cannot serve live input). The person's neutral is estimated from the first face frame at
+  once and again, robustly, once ``calibration_frames`` face frames have been seen; from then
+  on it is fixed. Changing a later frame therefore never changes an earlier result.
+
+Example:
+    >>> tracker = LiveTracker(load_rig("ict_face.npz"), image_size=(640, 360))  # doctest: +SKIP
+    >>> for frame in tracker.run(LiveSource(0)):                               # doctest: +SKIP
+    ...     print(frame.index, f"{1e3 * frame.latency_s:.1f} ms", frame.weights.max())
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["LiveSource", "LiveTracker", "LiveFrame", "open_live"]
+
+
+class LiveSource:
+    """Frames of a camera, a stream or a video file, as they arrive.
+
+    Args:
+        source: a camera index (int or digits, e.g. ``"0"``), a stream URL (``scheme://``) or
+            a video file.
+        realtime: play a file at its own frame rate, skipping frames that are late (default
+            ``True``; ``False`` delivers every frame as fast as it is asked for). Cameras and
+            streams are real time anyway.
+        fps: frame rate to assume where the source does not report one (default 30).
+
+    Attributes:
+        kind: ``"camera"``, ``"stream"`` or ``"file"``; fps; size ``(W, H)``; dropped: frames
+            skipped so far because they were late.
+
+    Raises:
+        ValueError: the source cannot be opened or gives no frame.
+    """
+
+    def __init__(self, source, *, realtime: bool = True, fps: float | None = None) -> None:
+        import cv2
+
+        s = str(source).strip()
+        if isinstance(source, int) or s.isdigit():
+            self.kind, target = "camera", int(s)
+        elif "://" in s:
+            self.kind, target = "stream", s
+        else:
+            if not Path(s).is_file():
+                raise ValueError(f"{s}: no such video file (or camera index / stream URL)")
+            self.kind, target = "file", s
+        self.source = target
+        self.cap = cv2.VideoCapture(target)
+        if not self.cap.isOpened():
+            raise ValueError(f"{s}: cannot open this {self.kind} with OpenCV")
+        own = float(self.cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        self.fps = float(fps or (own if 1.0 <= own <= 1000.0 else 30.0))
+        w = int(self.cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        h = int(self.cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        self.size = (w, h)
+        self.realtime = bool(realtime)
+        self.dropped = 0
+
+    def close(self) -> None:
+        self.cap.release()
+
+    def __enter__(self) -> LiveSource:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def frames(self):
+        """Iterate over ``(index, time_s, image_bgr, arrived)``: the source's frame index, its
+        time (file: ``index / fps``; camera and stream: seconds since the first frame), the
+        ``(H, W, 3)`` uint8 image and the ``time.perf_counter()`` at which it arrived."""
+        start = None
+        index = -1
+        while True:
+            if self.kind == "file" and self.realtime:
+                index += 1
+                due = index / self.fps
+                if start is None:
+                    start = time.perf_counter()
+                now = time.perf_counter() - start
+                if now > due + 1.0 / self.fps:
+                    # late by more than a frame: a camera would have dropped it
+                    if not self.cap.grab():
+                        return
+                    self.dropped += 1
+                    continue
+                if now < due:
+                    time.sleep(due - now)
+                ok, image = self.cap.read()
+                if not ok:
+                    return
+                yield index, due, image, start + max(due, now)
+                continue
+            ok, image = self.cap.read()
+            arrived = time.perf_counter()
+            if not ok:
+                return
+            index += 1
+            if start is None:
+                start = arrived
+            t = index / self.fps if self.kind == "file" else arrived - start
+            yield index, t, image, arrived
+
+    __iter__ = frames
+
+
+def open_live(source, **kwargs) -> LiveSource:
+    """:class:`LiveSource` (``kwargs`` as there)."""
+    return LiveSource(source, **kwargs)
+
+
+@dataclass
+class LiveFrame:
+    """One live result.
+
+    Attributes:
+        index: source frame index; time_s: its time in seconds.
+        weights: ``(N,)``; pose: ``(6,)`` (:mod:`torchface.video.lift` convention).
+        face_found: a face was found (else the last result is held).
+        latency_s: seconds from the frame's arrival to this result.
+        score: the face mesh's confidence (0 without a face).
+        residual_px: mean distance of the fitted landmarks from the observed ones (pixels,
+            NaN without a face).
+    """
+
+    index: int
+    time_s: float
+    weights: np.ndarray
+    pose: np.ndarray
+    face_found: bool
+    latency_s: float
+    score: float = 0.0
+    residual_px: float = float("nan")
+
+
+class LiveTracker:
+    """Causal frame-by-frame tracking (see the module docstring).
+
+    Args:
+        rig: the :class:`~torchface.core.rig.BlendshapeRig`.
+        image_size: ``(W, H)`` of the frames.
+        latency: the One-Euro filter's lag budget at rest, seconds (0: no filter).
+        beta: the filter's speed coefficient.
+        calibration_frames: face frames after which the neutral is estimated again and fixed.
+        tracker: landmark tracker (default :class:`~torchface.video.detector.FaceTracker`).
+        focal, lam, gamma, iterations, scheme: as for :func:`torchface.video.tracker.track`
+            (``iterations`` alternations on a face's first frame).
+        warm_start: after a face's first frame, one pose/expression alternation started from
+            the previous frame's result (about 3 times faster; ``False``: ``iterations``
+            alternations from scratch every frame).
+        threads: torch threads while a frame is solved (one frame's matrices are small: more
+            threads only add synchronisation; ``None`` leaves torch's setting).
+
+    Raises:
+        ValueError: a rig without the needed landmarks.
+    """
+
+    def __init__(self, rig, image_size, *, latency: float = 1 / 30, beta: float = 0.5,
+                 calibration_frames: int = 30, tracker=None, focal=None, lam=None,
+                 gamma: float = 0.0, iterations: int = 3, scheme: str | None = None,
+                 warm_start: bool = True, threads: int | None = 1) -> None:
+        from torchface.video.smoothing import OneEuroFilter
+        from torchface.video.tracker import SequenceSolver, _correspondence
+
+        if scheme is None:
+            try:
+                _correspondence(rig, "mediapipe468")
+                scheme = "mediapipe468"
+            except (ValueError, ImportError, KeyError):
+                scheme = "ibug68"
+        self.rig = rig
+        self.scheme = scheme
+        self.solver = SequenceSolver(rig, scheme, image_size, focal=focal, lam=lam,
+                                     gamma=gamma, iterations=iterations)
+        self.filter = OneEuroFilter(latency, beta=beta) if latency and latency > 0 else None
+        self.calibration_frames = max(1, int(calibration_frames))
+        self._tracker = tracker
+        self._seen: list = []
+        self._calibrated = False
+        self._last = (np.zeros(rig.num_shapes), self.solver.rest_pose.double().numpy())
+        self._prev = None
+        self.warm_start = bool(warm_start)
+        self.threads = threads
+
+    @property
+    def tracker(self):
+        if self._tracker is None:
+            from torchface.video.detector import FaceTracker
+
+            self._tracker = FaceTracker()
+        return self._tracker
+
+    def warm_up(self) -> None:
+        """Load the models and run each once on a blank frame, so that the first real frame
+        is not slowed by set-up (call before the source starts playing)."""
+        from torchface.video.detector import FaceTracker, Roi
+
+        tr = self.tracker
+        if isinstance(tr, FaceTracker):
+            w, h = self.solver.image_size
+            blank = np.full((max(h, 8), max(w, 8), 3), 128, np.uint8)
+            tr.detector.detect(blank)
+            tr.mesh.run(blank, Roi(center=(w / 2, h / 2), size=min(w, h) / 2, angle=0.0))
+        # the solver's first linear-algebra calls are slow (library set-up): solve once on
+        # the rig's own neutral as the camera would see it, and start afresh
+        import torch
+
+        from torchface.video.tracker import SCHEME_POINTS
+
+        sol = self.solver
+        before = torch.get_num_threads()
+        if self.threads is not None:
+            torch.set_num_threads(self.threads)
+        dim = 3 if self.scheme == "mediapipe468" else 2
+        pts = torch.zeros(1, SCHEME_POINTS[self.scheme], dim, dtype=self.rig.dtype)
+        with torch.no_grad():
+            uv = sol.project_fitted(sol.rest_pose[None], torch.zeros(1, self.rig.num_shapes,
+                                                                     dtype=self.rig.dtype))
+            pts[0, sol.point_ids, :2] = uv[0]
+            sol.solve(pts)
+            sol.calibrate(pts, torch.ones(1, dtype=torch.bool))
+            sol.solve(pts)
+        sol.lifter.set_neutral(sol.lifter.rig_neutral)
+        torch.set_num_threads(before)
+
+    def _points(self, face):
+        lm = np.asarray(face.landmarks, np.float32)
+        if self.scheme == "ibug68":
+            from torchface.video import mediapipe_to_ibug68
+
+            lm = np.asarray(mediapipe_to_ibug68(lm), np.float32)[:, :2]
+        return lm
+
+    def step(self, image, index: int, time_s: float, arrived: float | None = None) -> LiveFrame:
+        """Track one frame (``arrived``: its ``time.perf_counter()`` arrival, default now)."""
+        import torch
+
+        arrived = time.perf_counter() if arrived is None else arrived
+        if self.threads is None:
+            return self._step(image, index, time_s, arrived)
+        before = torch.get_num_threads()
+        torch.set_num_threads(self.threads)
+        try:
+            return self._step(image, index, time_s, arrived)
+        finally:
+            torch.set_num_threads(before)
+
+    def _step(self, image, index, time_s, arrived) -> LiveFrame:
+        import torch
+
+        face = self.tracker.process(image)
+        if face is None:
+            w, p = self._last
+            self._prev = None
+            if self.filter is not None:
+                self.filter.reset()
+            return LiveFrame(index, time_s, w.copy(), p.copy(), False,
+                             time.perf_counter() - arrived)
+        pts = torch.from_numpy(self._points(face))[None]
+        sol = self.solver
+        if not self._calibrated:
+            self._seen.append(pts[0])
+            if len(self._seen) == 1 or len(self._seen) == self.calibration_frames:
+                stack = torch.stack(self._seen)
+                sol.calibrate(stack, torch.ones(len(stack), dtype=torch.bool))
+                self._prev = None
+            if len(self._seen) >= self.calibration_frames:
+                self._calibrated, self._seen = True, []
+        with torch.no_grad():
+            if self._prev is None or not self.warm_start:
+                r = sol.solve(pts)
+                w_t, p_t = r["weights"], r["pose"]
+            else:
+                # one alternation, warm from the previous frame's pose and expression (the
+                # offline solver alternates several times per frame; across frames the
+                # previous frame is the better start, and it is in the past)
+                uv, z = sol._split(pts)
+                w_prev, p_prev = self._prev
+                p_t = sol.lifter.pose(uv, w_prev, init=p_prev)
+                w_t = sol.fit(sol.lifter.sketch(uv, p_t, w_prev, z), init=w_prev)
+            self._prev = (w_t, p_t)
+        w = w_t[0].double().numpy()
+        p = p_t[0].double().numpy()
+        if self.filter is not None:
+            z = self.filter(np.concatenate([w, p]), time_s)
+            w, p = z[: w.size], z[w.size:]
+            if sol.lower is not None or sol.upper is not None:
+                w = np.clip(w, sol.lower, sol.upper)
+        with torch.no_grad():
+            fitted = sol.project_fitted(torch.from_numpy(p[None]).to(self.rig.dtype),
+                                        torch.from_numpy(w[None]).to(self.rig.dtype))[0]
+        obs = pts[0, sol.point_ids, :2].to(fitted.dtype)
+        resid = float((fitted - obs).norm(dim=-1).mean())
+        self._last = (w, p)
+        return LiveFrame(index, time_s, w, p, True, time.perf_counter() - arrived,
+                         float(face.score), resid)
+
+    def run(self, source, max_frames: int | None = None):
+        """Track a :class:`LiveSource` (or any iterable of ``(index, time_s, image[,
+        arrived])``), yielding a :class:`LiveFrame` per frame, at most ``max_frames``."""
+        n = 0
+        for item in source:
+            if max_frames is not None and n >= max_frames:
+                return
+            index, t, image = item[:3]
+            arrived = item[3] if len(item) > 3 else None
+            yield self.step(image, index, t, arrived)
+            n += 1
