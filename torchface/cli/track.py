@@ -41,6 +41,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="continue an interrupted run in OUT from its last written frame")
     parser.add_argument("--chunk", type=int, default=256, help="frames per batch (default 256)")
+    parser.add_argument("--units", choices=("m", "cm", "mm"), default=None,
+                        help="the rig's length units, where its files do not say")
+    parser.add_argument("--mesh", default=None,
+                        help="glTF rig: the mesh whose morph targets are the shapes")
+    parser.add_argument("--names", choices=("arkit", "facs"), default=None,
+                        help="also write weights_arkit.csv / weights_facs.csv: the weights in "
+                             "ARKit or FACS AU names (torchface.names)")
     parser.add_argument("--live", action="store_true",
                         help="SOURCE is a camera index, a stream URL or a video file played in "
                              "real time: track causally, print each frame's latency")
@@ -62,32 +69,12 @@ def _settings(args) -> dict:
 
 
 def run(args) -> int:
-    import sys
-    from pathlib import Path
-
-    import numpy as np
-    import torch
-
-    from torchface.cli import CommandError
-    from torchface.export.csv import WeightsCSVWriter, read_weights_csv, write_live_link_csv
-    from torchface.io.rigs import load_rig
-    from torchface.video.landmark_files import is_landmark_file
-    from torchface.video.tracker import track_iter
-
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise CommandError(f"--out {out} is a file, not a folder")
-    if args.smooth < 0:
-        raise CommandError(f"--smooth must be >= 0, got {args.smooth}")
-    if args.chunk < 1:
-        raise CommandError(f"--chunk must be >= 1, got {args.chunk}")
-    if args.iterations < 1:
-        raise CommandError(f"--iterations must be >= 1, got {args.iterations}")
     if getattr(args, "live", False):
         from torchface.cli.track_live import run_live
 
         return run_live(args)
     from torchface.video.faces import parse_faces
+    from torchface.video.landmark_files import is_landmark_file
 
     faces = parse_faces(getattr(args, "faces", "largest"))
     if faces == "all":
@@ -100,7 +87,54 @@ def run(args) -> int:
 
         face_tracker = largest_face_tracker() if faces == "largest" else \
             SelectedFaceTracker(faces)
-    rig = load_rig(args.rig)
+    track_clip(args, tracker=face_tracker)
+    seen = getattr(face_tracker, "max_faces", 0)
+    if seen > 1:
+        import sys
+
+        which = "the largest" if faces == "largest" else f"face {faces}"
+        print(f"torchface track: note: up to {seen} faces in a frame; tracked {which} "
+              "(--faces all tracks each)", file=sys.stderr)
+    return 0
+
+
+def track_clip(args, *, rig=None, tracker=None) -> dict:
+    """Everything ``torchface track`` does for one clip, from its parsed arguments.
+
+    ``torchface batch`` calls this for each clip so that a batch gives the same weights as
+    single runs. ``rig`` (a loaded :class:`~torchface.core.rig.BlendshapeRig`) and ``tracker``
+    (a :class:`~torchface.video.FaceTracker`, reset by the caller) let a worker reuse what it
+    loaded for earlier clips; by default both are made from ``args``.
+
+    Returns:
+        dict with ``frames`` (rows in ``weights.csv``), ``faces`` (rows with a face) and
+        ``out`` (the output folder).
+
+    Raises:
+        CommandError, ValueError, FileNotFoundError: a user error (one line).
+    """
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+    import torch
+
+    from torchface.cli import CommandError
+    from torchface.export.csv import WeightsCSVWriter, read_weights_csv, write_live_link_csv
+    from torchface.io.rigs import load_rig
+    from torchface.video.tracker import track_iter
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CommandError(f"--out {out} is a file, not a folder")
+    if args.smooth < 0:
+        raise CommandError(f"--smooth must be >= 0, got {args.smooth}")
+    if args.chunk < 1:
+        raise CommandError(f"--chunk must be >= 1, got {args.chunk}")
+    if args.iterations < 1:
+        raise CommandError(f"--iterations must be >= 1, got {args.iterations}")
+    if rig is None:
+        rig = load_rig(args.rig, units=args.units, mesh=args.mesh)
     out.mkdir(parents=True, exist_ok=True)
     csv_path, state_path = out / "weights.csv", out / "track_state.npz"
     settings = _settings(args)
@@ -132,8 +166,8 @@ def run(args) -> int:
                                 lam=args.lam, gamma=args.gamma, focal=args.focal,
                                 scheme=args.scheme, chunk_size=args.chunk, start=start,
                                 iterations=args.iterations,
-                                neutral=neutral, progress=None, info=info,
-                                tracker=face_tracker):
+                                tracker=tracker,
+                                neutral=neutral, progress=None, info=info):
             if n_rows == 0 and not (args.resume and state_path.exists()):
                 sol = info["solver"]
                 np.savez(state_path, neutral=sol.lifter.neutral.cpu().numpy(),
@@ -170,6 +204,12 @@ def run(args) -> int:
     write_animation_glb(out / "animation.glb", rig, data["weights"], pose=data["pose"], fps=fps,
                         times=data["time_s"], yfov=yfov)
     write_curves_png(out / "curves.png", data["weights"], rig.names, data["time_s"], found)
+    if args.names is not None:
+        from torchface.names import convert_weights
+
+        conv, conv_names = convert_weights(data["weights"], rig.names, args.names)
+        with WeightsCSVWriter(out / f"weights_{args.names}.csv", conv_names) as w_conv:
+            w_conv.write(data["frame"], data["time_s"], found, data["pose"], conv.numpy())
     wrote_ll = write_live_link_csv(out / "live_link.csv", rig.names, data["time_s"],
                                    data["weights"], data["pose"], fps)
 
@@ -199,13 +239,8 @@ def run(args) -> int:
                       info["image_size"], fps=fps, frames=images,
                       face_found=found, landmarks=lm, fitted=fit, progress=None)
 
-    seen = getattr(face_tracker, "max_faces", 0)
-    if seen > 1:
-        which = "the largest" if faces == "largest" else f"face {faces}"
-        print(f"torchface track: note: up to {seen} faces in a frame; tracked {which} "
-              "(--faces all tracks each)", file=sys.stderr)
     n_found = int(found.sum())
     extra = ", live_link.csv" if wrote_ll else ""
     print(f"tracked {T} frames ({n_found} with a face) -> {out}/weights.csv{extra}, "
           f"animation.glb, curves.png" + ("" if args.no_preview else ", preview.mp4"))
-    return 0
+    return {"frames": T, "faces": n_found, "out": out}

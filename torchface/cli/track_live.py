@@ -32,7 +32,7 @@ def run_live(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CommandError(f"--out {out} is a file, not a folder")
-    rig = load_rig(args.rig)
+    rig = load_rig(args.rig, units=getattr(args, "units", None), mesh=getattr(args, "mesh", None))
     source = LiveSource(args.source, realtime=True)
     tracker = LiveTracker(rig, source.size, latency=latency_ms / 1e3, focal=args.focal,
                           lam=args.lam, gamma=args.gamma, scheme=args.scheme)

@@ -26,21 +26,11 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from torchface.geometry.mesh import as_faces, as_vertex_ids
+
 __all__ = ["LaplacianDeformer", "laplacian_matrix"]
 
 _KINDS = ("uniform", "cotangent")
-
-
-def _as_faces(faces, num_vertices: int, device) -> Tensor:
-    faces = faces if isinstance(faces, Tensor) else torch.as_tensor(np.asarray(faces))
-    if faces.is_floating_point() or faces.is_complex():
-        raise ValueError(f"faces must be integer triangles, got dtype {faces.dtype}")
-    faces = faces.to(device=device, dtype=torch.long)
-    if faces.ndim != 2 or faces.shape[1] != 3:
-        raise ValueError(f"faces must be (F, 3) triangles, got {tuple(faces.shape)}")
-    if faces.numel() and (faces.min() < 0 or faces.max() >= num_vertices):
-        raise ValueError(f"faces index vertices outside 0..{num_vertices - 1}")
-    return faces
 
 
 def _check_vertices(vertices) -> Tensor:
@@ -56,6 +46,38 @@ def _check_vertices(vertices) -> Tensor:
 def _sparse(indices: Tensor, values: Tensor, n: int) -> Tensor:
     # indices are built here and known to be in range: skip torch's invariant checks
     return torch.sparse_coo_tensor(indices, values, (n, n), check_invariants=False).coalesce()
+
+
+def _edge_weights(vertices: Tensor, faces: Tensor, kind: str) -> tuple[Tensor, Tensor]:
+    """``(2, E)`` directed edges ``i -> j`` and their weights: 1 per distinct edge (uniform)
+    or half the cotangent of each opposite angle, summed when coalesced (cotangent)."""
+    num_v = vertices.shape[0]
+    device, dtype = vertices.device, vertices.dtype
+    if kind == "uniform":
+        i = faces[:, [0, 1, 2]].reshape(-1)  # the three edges of each triangle
+        j = faces[:, [1, 2, 0]].reshape(-1)
+        ij = torch.stack([torch.cat([i, j]), torch.cat([j, i])])
+        ij = ij[:, ij[0] != ij[1]]
+        # an edge shared by two triangles counts once: coalesce, then reset the weights to 1
+        ij = _sparse(ij, torch.ones(ij.shape[1], dtype=dtype, device=device), num_v).indices()
+        w = torch.ones(ij.shape[1], dtype=dtype, device=device)
+    else:
+        v = vertices[faces]  # (F, 3 corners, 3)
+        # corner k is opposite the edge (k+1, k+2)
+        a = v[:, [1, 2, 0]] - v[:, [0, 1, 2]]
+        b = v[:, [2, 0, 1]] - v[:, [0, 1, 2]]
+        cross = torch.linalg.cross(a, b).norm(dim=-1)
+        scale = (a * a).sum(-1).amax().clamp_min(torch.finfo(dtype).tiny)
+        cot = (a * b).sum(-1) / cross.clamp_min(torch.finfo(dtype).eps * scale)  # (F, 3)
+        # edge opposite corner 0 is (1, 2), etc.
+        ei = faces[:, [1, 2, 0]].reshape(-1)
+        ej = faces[:, [2, 0, 1]].reshape(-1)
+        half = 0.5 * cot.reshape(-1)
+        ij = torch.stack([torch.cat([ei, ej]), torch.cat([ej, ei])])
+        w = torch.cat([half, half])
+        keep = ij[0] != ij[1]
+        ij, w = ij[:, keep], w[keep]
+    return ij, w
 
 
 def laplacian_matrix(
@@ -121,31 +143,8 @@ def laplacian_matrix(
     vertices = _check_vertices(vertices)
     num_v = vertices.shape[0]
     device, dtype = vertices.device, vertices.dtype
-    faces = _as_faces(faces, num_v, device)
-    if kind == "uniform":
-        i = faces[:, [0, 1, 2]].reshape(-1)  # the three edges of each triangle
-        j = faces[:, [1, 2, 0]].reshape(-1)
-        ij = torch.stack([torch.cat([i, j]), torch.cat([j, i])])
-        ij = ij[:, ij[0] != ij[1]]
-        # an edge shared by two triangles counts once: coalesce, then reset the weights to 1
-        ij = _sparse(ij, torch.ones(ij.shape[1], dtype=dtype, device=device), num_v).indices()
-        w = torch.ones(ij.shape[1], dtype=dtype, device=device)
-    else:
-        v = vertices[faces]  # (F, 3 corners, 3)
-        # corner k is opposite the edge (k+1, k+2)
-        a = v[:, [1, 2, 0]] - v[:, [0, 1, 2]]
-        b = v[:, [2, 0, 1]] - v[:, [0, 1, 2]]
-        cross = torch.linalg.cross(a, b).norm(dim=-1)
-        scale = (a * a).sum(-1).amax().clamp_min(torch.finfo(dtype).tiny)
-        cot = (a * b).sum(-1) / cross.clamp_min(torch.finfo(dtype).eps * scale)  # (F, 3)
-        # edge opposite corner 0 is (1, 2), etc.
-        ei = faces[:, [1, 2, 0]].reshape(-1)
-        ej = faces[:, [2, 0, 1]].reshape(-1)
-        half = 0.5 * cot.reshape(-1)
-        ij = torch.stack([torch.cat([ei, ej]), torch.cat([ej, ei])])
-        w = torch.cat([half, half])
-        keep = ij[0] != ij[1]
-        ij, w = ij[:, keep], w[keep]
+    faces = as_faces(faces, num_v, device)
+    ij, w = _edge_weights(vertices, faces, kind)
     adj = _sparse(ij, w, num_v)
     ij, w = adj.indices(), adj.values()
     total = torch.zeros(num_v, dtype=dtype, device=device).index_add(0, ij[0], w)
@@ -282,15 +281,9 @@ class LaplacianDeformer(nn.Module):
         if not torch.isfinite(rest).all():
             raise ValueError("rest_vertices has NaN or Inf")
         num_v = rest.shape[0]
-        faces = _as_faces(faces, num_v, rest.device)
-        anchors = anchors if isinstance(anchors, Tensor) else torch.as_tensor(np.asarray(anchors))
-        if anchors.numel() == 0:
-            raise ValueError("anchors is empty: eq (12) needs at least one anchor")
-        if anchors.is_floating_point():
-            raise ValueError(f"anchors must be integer vertex indices, got dtype {anchors.dtype}")
-        anchors = anchors.to(device=rest.device, dtype=torch.long).flatten()
-        if anchors.min() < 0 or anchors.max() >= num_v:
-            raise ValueError(f"anchors index vertices outside 0..{num_v - 1}")
+        faces = as_faces(faces, num_v, rest.device)
+        anchors = as_vertex_ids(anchors, num_v, name="anchors", device=rest.device,
+                                allow_mask=False)
         alpha = float(alpha)
         if not alpha > 0:
             raise ValueError(f"alpha must be > 0, got {alpha}")
