@@ -74,6 +74,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chunk", type=number(int, min=1, max=65536,
                                                why="frames held in memory per batch"),
                         default=256, help="frames per batch (default 256)")
+    parser.add_argument("--live", action="store_true",
+                        help="SOURCE is a camera index, a stream URL or a video file played in "
+                             "real time: track causally, print each frame's latency")
+    parser.add_argument("--latency", type=float, default=33.0, metavar="MS",
+                        help="--live: lag budget of the causal (One-Euro) filter in ms, 0 = "
+                             "off (default 33)")
+    parser.add_argument("--max-frames", type=int, default=None, metavar="N",
+                        help="--live: stop after N frames")
+    parser.add_argument("--faces", default="largest", metavar="largest|all|N",
+                        help="which faces: the largest (default), all (one folder per face, "
+                             "ids kept across frames, faces.csv), or the face with id N")
 
 
 def _settings(args) -> dict:
@@ -144,7 +155,32 @@ def _open_source(args, source):
 
 
 def run(args) -> int:
-    track_clip(args)
+    if getattr(args, "live", False):
+        from torchface.cli.track_live import run_live
+
+        return run_live(args)
+    from torchface.video.faces import parse_faces
+    from torchface.video.landmark_files import is_landmark_file
+
+    faces = parse_faces(getattr(args, "faces", "largest"))
+    if faces == "all":
+        from torchface.cli.track_faces import run_all_faces
+
+        return run_all_faces(args, run)
+    face_tracker = None
+    if not is_landmark_file(args.source):
+        from torchface.video.faces import SelectedFaceTracker, largest_face_tracker
+
+        face_tracker = largest_face_tracker() if faces == "largest" else \
+            SelectedFaceTracker(faces)
+    track_clip(args, tracker=face_tracker)
+    seen = getattr(face_tracker, "max_faces", 0)
+    if seen > 1:
+        import sys
+
+        which = "the largest" if faces == "largest" else f"face {faces}"
+        print(f"torchface track: note: up to {seen} faces in a frame; tracked {which} "
+              "(--faces all tracks each)", file=sys.stderr)
     return 0
 
 
@@ -320,7 +356,8 @@ def _run_locked(args, rig, source, src, out, tracker=None) -> dict:
     if args.no_preview:
         n_found, wrote_ll = _export_streamed(out, rig, csv_path, T, fps, yfov)
     else:
-        n_found, wrote_ll = _export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc)
+        n_found, wrote_ll = _export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc,
+                                          getattr(args, "_preview_frames", None))
     if n_found == 0:
         print(f"torchface track: warning: no face found in any of the {T} frames",
               file=sys.stderr)
@@ -381,7 +418,7 @@ def _export_streamed(out, rig, csv_path, T, fps, yfov):
     return n_found[0], wrote_ll
 
 
-def _export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc):
+def _export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc, preview_frames=None):
     """All exports with the preview video (which needs every frame's landmarks anyway)."""
     import numpy as np
     import torch
@@ -419,7 +456,10 @@ def _export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc):
             p_m = torch.from_numpy(data["pose"][miss]).to(rig.dtype)
             fit[miss] = sol.project_fitted(p_m, w_m).numpy()
     with atomic_path(out / "preview.mp4") as tmp:
+        images = info.get("frame_source")
+        if images is None:  # --faces all: a face's landmarks, drawn over the source's frames
+            images = preview_frames
         write_preview(tmp, rig, data["weights"], data["pose"], sol.camera,
-                      info["image_size"], fps=fps, frames=info.get("frame_source"),
+                      info["image_size"], fps=fps, frames=images,
                       face_found=found, landmarks=lm, fitted=fit, progress=None)
     return int(found.sum()), wrote_ll
