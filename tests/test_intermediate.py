@@ -137,3 +137,19 @@ def test_bad_input(ict, ict_rig, case):
         no_lm._landmark_names = []
         IntermediateSpace(no_lm, mesh, landmarks=target.landmarks)
     assert torch.isfinite(case[3].weights).all()
+
+
+def test_results_share_the_family_and_serialise(case):
+    import json
+
+    res = case[3]
+    d = res.to_dict()
+    assert d["best_gamma"] == res.best_gamma and len(d["weights"]) == len(res.names)
+    assert "mesh" not in d and "space" not in d
+    json.dumps(d, allow_nan=False)
+    reg = res.space.registration.to_dict()
+    assert len(reg["vertices"]) == len(res.space.registration.vertices)
+    assert reg["iterations"] == len(reg["history"])
+    json.dumps(reg, allow_nan=False)
+    bmap = res.space.map.to_dict()
+    assert set(bmap) >= {"face_ids", "barycentric", "offsets"} and "corners" not in bmap

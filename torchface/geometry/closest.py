@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchface.geometry.mesh import boundary_edges, face_normals, to_numpy, vertex_normals
+from torchface.geometry.mesh import boundary_edges, to_numpy, vertex_normals
 
 __all__ = ["MeshQuery", "closest_on_segments", "closest_points"]
 
@@ -25,7 +25,7 @@ class MeshQuery:
             reasonably even mesh; raise it for long, thin triangles).
 
     Attributes:
-        face_normals: ``(F, 3)`` and vertex_normals: ``(V, 3)`` unit normals;
+        vertex_normals: ``(V, 3)`` unit normals;
         boundary_edges: set of sorted ``(a, b)`` border edges; boundary_vertex: ``(V,)``
         bool; vertex_faces: ``(V, W)`` the triangles of each vertex (-1 padded).
     """
@@ -45,7 +45,6 @@ class MeshQuery:
         vf = np.full((nv, width), -1, dtype=np.int64)
         vf[vids, rank] = order // 3
         self.vertex_faces = vf
-        self.face_normals = face_normals(vertices, faces)
         self.vertex_normals = vertex_normals(vertices, faces)
         border = boundary_edges(faces)
         self.boundary_edges = {tuple(e) for e in border.tolist()}

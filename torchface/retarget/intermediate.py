@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchface.core.results import ResultMixin
 from torchface.core.rig import BlendshapeRig
 from torchface.retarget.registration import (
     BarycentricMap,
@@ -62,7 +63,7 @@ INTERMEDIATE_LAMBDA = 0.003
 
 
 @dataclass
-class SketchResult:
+class SketchResult(ResultMixin):
     """What :func:`optimize_sketch` returns.
 
     Attributes:
@@ -95,6 +96,7 @@ class SketchResult:
     template_sketch: np.ndarray
     seconds: float = 0.0
     space: IntermediateSpace | None = field(default=None, repr=False)
+    dict_exclude = ("mesh", "space", "template_expression", "template_sketch")
 
     def dominant(self, k: int = 5) -> list[tuple[str, float]]:
         """The ``k`` largest weights as ``(name, weight)`` pairs."""
