@@ -92,22 +92,29 @@ def test_fit_weights_batched_equals_per_item_and_stays_in_the_box(seed, shapes, 
         assert torch.allclose(fit_weights(rig, sketch[b], lam=0.01, gamma=1.0), w[b], atol=1e-8)
 
 
-@QUICK
-@given(st.integers(3, 7), st.integers(0, 2**31 - 1), st.integers(1, 6))
-def test_laplacian_reproduces_the_rest_mesh(n, seed, count):
+@st.composite
+def anchored_grids(draw):
+    """A wavy ``n x n`` grid mesh, ``count`` random anchors and a generator for targets."""
+    n, seed, count = draw(st.integers(3, 7)), draw(st.integers(0, 2**31 - 1)), draw(
+        st.integers(1, 6))
     v, f = grid_mesh(n, seed=seed % 1000)
     g = torch.Generator().manual_seed(seed)
-    anchors = torch.randperm(n * n, generator=g)[:count]
+    return v, f, torch.randperm(n * n, generator=g)[:count], g
+
+
+@QUICK
+@given(anchored_grids())
+def test_laplacian_reproduces_the_rest_mesh(case):
+    v, f, anchors, _ = case
     deformer = LaplacianDeformer(v, f, anchors, alpha=0.5)
     assert torch.allclose(deformer(v[anchors]), v, atol=1e-9)
 
 
 @QUICK
-@given(st.integers(3, 7), st.integers(0, 2**31 - 1), st.integers(1, 6))
-def test_laplacian_anchors_are_met_as_alpha_grows(n, seed, count):
-    v, f = grid_mesh(n, seed=seed % 1000)
-    g = torch.Generator().manual_seed(seed)
-    anchors = torch.randperm(n * n, generator=g)[:count]
+@given(anchored_grids())
+def test_laplacian_anchors_are_met_as_alpha_grows(case):
+    v, f, anchors, g = case
+    count = anchors.numel()
     targets = v[anchors] + 0.5 * torch.randn(count, 3, generator=g, dtype=v.dtype)
     residuals = []
     for alpha in (0.1, 0.5, 2.0, 10.0, 100.0):
