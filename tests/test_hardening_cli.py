@@ -395,6 +395,7 @@ def test_two_runs_one_folder_kill_and_resume(capsys, rig, tmp_path):
     code, _, err = _run(capsys, "track", src, *args, "--resume")
     assert code == 2 and "source file differs" in err
     _one_line_error(err, "track")
+    assert not (out / LOCK_NAME).exists()  # the stale lock was taken over (and given back)
     src.write_bytes(saved)
     # another file: refused
     code, _, err = _run(capsys, "track", other, *args, "--resume")
@@ -412,7 +413,6 @@ def test_two_runs_one_folder_kill_and_resume(capsys, rig, tmp_path):
     # the right resume takes over the stale lock and completes every frame once
     code, _, err = _run(capsys, "track", src, *args, "--resume")
     assert code == 0, err
-    assert "took over the lock" in err
     frames = read_weights_csv(out / "weights.csv")["frame"]
     np.testing.assert_array_equal(frames, np.arange(T))
     assert not (out / LOCK_NAME).exists()

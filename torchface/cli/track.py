@@ -136,11 +136,10 @@ def _open_source(args, source):
 
 
 def run(args) -> int:
-    import sys
     from pathlib import Path
 
     from torchface.cli import CommandError
-    from torchface.cli._safety import OutputLock, check_output_files, describe_holder, prepare_out
+    from torchface.cli._safety import OutputLock, check_output_files, prepare_out
     from torchface.io.rigs import load_rig
 
     source = Path(args.source)
@@ -161,11 +160,8 @@ def run(args) -> int:
             _rmdir_quietly(out)
         raise
     try:
-        if lock.took_over:
-            print(f"torchface track: note: took over the lock of a run that is gone "
-                  f"({describe_holder(lock.took_over)})", file=sys.stderr)
         check_output_files(out, OUTPUTS)
-        return _run_locked(args, rig, source, src, out)
+        return _run_locked(args, rig, source, src, out, lock.took_over)
     finally:
         lock.release()
         if created:
@@ -179,7 +175,7 @@ def _rmdir_quietly(path) -> None:
         path.rmdir()
 
 
-def _run_locked(args, rig, source, src, out) -> int:
+def _run_locked(args, rig, source, src, out, took_over=None) -> int:
     import json
     import sys
 
@@ -190,6 +186,7 @@ def _run_locked(args, rig, source, src, out) -> int:
     from torchface.cli._safety import (
         MANIFEST_NAME,
         atomic_path,
+        describe_holder,
         manifest_mismatch,
         read_manifest,
         remove_outputs,
@@ -241,6 +238,9 @@ def _run_locked(args, rig, source, src, out) -> int:
         remove_outputs(out, OUTPUTS)
         write_text_atomic(out / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
         writer = WeightsCSVWriter(csv_path, rig.names)
+    if took_over:
+        print(f"torchface track: note: took over the lock of a run that is gone "
+              f"({describe_holder(took_over)})", file=sys.stderr)
     keep_landmarks = not args.no_preview
     acc = {"frames": [], "landmarks": [], "fitted": []}
     info: dict = {}
