@@ -177,7 +177,6 @@ def run(args) -> int:
     seen = getattr(face_tracker, "max_faces", 0)
     if seen > 1:
         import sys
-
         which = "the largest" if faces == "largest" else f"face {faces}"
         print(f"torchface track: note: up to {seen} faces in a frame; tracked {which} "
               "(--faces all tracks each)", file=sys.stderr)
@@ -199,11 +198,10 @@ def track_clip(args, *, rig=None, tracker=None) -> dict:
     Raises:
         CommandError, ValueError, FileNotFoundError: a user error (one line).
     """
-    import sys
     from pathlib import Path
 
     from torchface.cli import CommandError
-    from torchface.cli._safety import OutputLock, check_output_files, describe_holder, prepare_out
+    from torchface.cli._safety import OutputLock, check_output_files, prepare_out
     from torchface.io.rigs import load_rig
 
     source = Path(args.source)
@@ -225,11 +223,8 @@ def track_clip(args, *, rig=None, tracker=None) -> dict:
             _rmdir_quietly(out)
         raise
     try:
-        if lock.took_over:
-            print(f"torchface track: note: took over the lock of a run that is gone "
-                  f"({describe_holder(lock.took_over)})", file=sys.stderr)
         check_output_files(out, OUTPUTS)
-        return _run_locked(args, rig, source, src, out, tracker)
+        return _run_locked(args, rig, source, src, out, tracker, lock.took_over)
     finally:
         lock.release()
         if created:
@@ -243,7 +238,7 @@ def _rmdir_quietly(path) -> None:
         path.rmdir()
 
 
-def _run_locked(args, rig, source, src, out, tracker=None) -> dict:
+def _run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> dict:
     import json
     import sys
 
@@ -254,6 +249,7 @@ def _run_locked(args, rig, source, src, out, tracker=None) -> dict:
     from torchface.cli._safety import (
         MANIFEST_NAME,
         atomic_path,
+        describe_holder,
         manifest_mismatch,
         read_manifest,
         remove_outputs,
@@ -305,6 +301,9 @@ def _run_locked(args, rig, source, src, out, tracker=None) -> dict:
         remove_outputs(out, OUTPUTS)
         write_text_atomic(out / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
         writer = WeightsCSVWriter(csv_path, rig.names)
+    if took_over:
+        print(f"torchface track: note: took over the lock of a run that is gone "
+              f"({describe_holder(took_over)})", file=sys.stderr)
     keep_landmarks = not args.no_preview
     acc = {"frames": [], "landmarks": [], "fitted": []}
     info: dict = {}
