@@ -87,6 +87,13 @@ def test_track_all_faces_cli(tmp_path, capsys, feat_media, models_dir):
     assert main(["track", str(feat_media / "multi_face.jpg"), "--out", str(tmp_path / "l"),
                  "--no-preview"]) == 0
     assert "faces in a frame; tracked the largest" in capsys.readouterr().err
+    # per-frame confidence: the face mesh's score and the reprojection error
+    head, row = (tmp_path / "l" / "confidence.csv").read_text().splitlines()
+    assert head == "frame,face_found,score,residual_px,residual_iod,rms"
+    frame, found, score, res, res_iod, rms = row.split(",")
+    assert (frame, found) == ("0", "1") and 0.5 < float(score) <= 1
+    # one photo is its own neutral: the fit is exact there
+    assert 0 <= float(res_iod) < 0.2 and float(res) >= 0 and float(rms) >= 0
     assert main(["track", str(feat_media / "multi_face.jpg"), "--faces", "x", "--out",
                  str(tmp_path / "x")]) == 2
     assert "--faces must be" in capsys.readouterr().err

@@ -204,3 +204,7 @@ def test_track_prints_progress_to_a_log(tmp_path, capsys, builtin_rig):
     err = capsys.readouterr().err
     assert "torchface: tracking: 40 frames in" in err
     assert "torchface: preview: 40 frames in" in err
+    rows = (tmp_path / "o" / "confidence.csv").read_text().splitlines()
+    assert len(rows) == 41 and rows[1].split(",")[2] == ""  # a landmark file has no scores
+    res = np.array([float(r.split(",")[3]) for r in rows[1:]])
+    assert (res > 0).all() and np.median(res) < 2.0  # pixels, with 0.5 px landmark noise

@@ -160,6 +160,11 @@ def track_clip(args, *, rig=None, tracker=None) -> dict:
     acc = {"frames": [], "landmarks": [], "fitted": []}
     info: dict = {}
     n_rows = 0
+    conf = None  # confidence.csv
+    if tracker is not None and not hasattr(tracker, "scores"):
+        from torchface.export.confidence import ScoreRecorder
+
+        tracker = ScoreRecorder(tracker)
     try:
         for chunk in track_iter(args.source, rig, smooth=args.smooth,
                                 neutral_frame=args.neutral_frame, solver=args.solver,
@@ -176,6 +181,18 @@ def track_clip(args, *, rig=None, tracker=None) -> dict:
                          image_size=np.asarray(info["image_size"], np.int64),
                          **{k: np.asarray(v) for k, v in settings.items()})
             writer.write(chunk.frames, chunk.times, chunk.face_found, chunk.pose, chunk.weights)
+            if conf is None:
+                from torchface.export.confidence import ConfidenceCSVWriter
+                from torchface.video.tracker import EYE_CORNERS
+
+                conf = ConfidenceCSVWriter(out / "confidence.csv", EYE_CORNERS[info["scheme"]],
+                                           resume=bool(args.resume and start > 0))
+                # the tracker saw every frame in order from the first one the stream read
+                first_read = 0 if neutral is None else max(0, start - info["margin"])
+            rec = getattr(tracker, "scores", None)
+            conf.write(chunk, None if rec is None else
+                       (lambda f, rec=rec, o=first_read: rec[f - o] if 0 <= f - o < len(rec)
+                        else None))
             n_rows += len(chunk)
             if keep_landmarks:
                 acc["frames"].append(chunk.frames.numpy())
@@ -183,6 +200,8 @@ def track_clip(args, *, rig=None, tracker=None) -> dict:
                 acc["fitted"].append(chunk.fitted.numpy())
     finally:
         writer.close()
+        if conf is not None:
+            conf.close()
     if not info:
         raise CommandError("nothing was tracked")
 
