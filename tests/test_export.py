@@ -187,3 +187,20 @@ def test_curves_and_preview(tmp_path, ict_rig):
         n += 1
         assert frame.shape == (240, 320 + 240, 3)
     assert n == T
+
+
+def test_live_link_from_a_facs_rig(tmp_path):
+    """The built-in rig's Action Units become ARKit curves (AU45 -> eyeBlink, AU26 -> jawOpen)."""
+    from torchface.builtin import load_builtin_rig
+
+    rig = load_builtin_rig()
+    w = np.zeros((2, rig.num_shapes))
+    w[1, rig.index("AU45L")] = 1.0
+    w[1, rig.index("AU26")] = 0.6  # jawOpen is the mean of Jaw Drop and Mouth Stretch
+    w[1, rig.index("AU27")] = 0.6
+    path = tmp_path / "ll.csv"
+    assert write_live_link_csv(path, rig.names, [0.0, 1 / 30], w, np.zeros((2, 6)), 30.0)
+    header, _, row = path.read_text().splitlines()
+    vals = dict(zip(header.split(",")[2:], map(float, row.split(",")[2:]), strict=True))
+    assert vals["EyeBlinkLeft"] == pytest.approx(1.0) and vals["EyeBlinkRight"] == 0
+    assert vals["JawOpen"] == pytest.approx(0.6, abs=1e-6)

@@ -257,6 +257,22 @@ def head_yaw_pitch_roll(pose) -> np.ndarray:
     return np.stack([yaw, pitch, roll], -1)
 
 
+def _facs_to_arkit(weights: np.ndarray, names: Sequence[str]):
+    """``(weights (T, 52), ARKit names)`` for a rig whose names are FACS units (or other
+    names :mod:`torchface.names` knows), or ``None`` when fewer than 10 ARKit curves would get
+    a shape."""
+    try:
+        import torch
+
+        from torchface.names import ARKIT_SHAPES, name_map
+    except ImportError:
+        return None
+    M = name_map(list(names), "arkit", dtype=torch.float64).numpy()
+    if int((M.sum(1) > 0).sum()) < 10:
+        return None
+    return weights @ M.T, list(ARKIT_SHAPES)
+
+
 def write_live_link_csv(path, names: Sequence[str], times, weights, pose, fps: float) -> bool:
     """Write a Live Link Face style CSV (one row per frame).
 
@@ -265,17 +281,27 @@ def write_live_link_csv(path, names: Sequence[str], times, weights, pose, fps: f
         names: the rig's shape names.
         times: ``(T,)`` seconds; weights: ``(T, N)``; pose: ``(T, 6)``; fps: frame rate.
 
-    The eye yaw/pitch columns come from the rig's eye-look shapes
+    Rigs with FACS Action-Unit names (the built-in rig) are mapped to ARKit curves by
+    :func:`torchface.names.name_map` (each ARKit curve the mean of its units). The eye
+    yaw/pitch columns come from the rig's eye-look shapes
     (:func:`torchface.export.gaze.eye_angles`: radians, yaw towards the subject's left,
     pitch down, as the head's); eye roll is 0.
 
     Returns:
-        ``True`` when written, ``False`` (nothing written) when the names are not ARKit names.
+        ``True`` when written, ``False`` (nothing written) when the names are neither ARKit nor
+        FACS names.
     """
     mapping = arkit_mapping(names)
-    if mapping is None:
-        return False
     weights = np.asarray(weights, dtype=np.float64)
+    if mapping is None:
+        # FACS-named rigs (the built-in one): their Action Units through torchface.names
+        converted = _facs_to_arkit(weights, names)
+        if converted is None:
+            return False
+        weights, names = converted
+        mapping = arkit_mapping(names)
+        if mapping is None:
+            return False
     times = np.asarray(times, dtype=np.float64).reshape(-1)
     T = weights.shape[0]
     curves = np.zeros((T, len(ARKIT_NAMES)))
