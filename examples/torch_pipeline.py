@@ -1,11 +1,17 @@
 """torchface modules inside your own torch optimisation.
 
-Fits head rotation and blendshape weights jointly by gradient descent through the rig
-(eq 1), with the regression loss of eq (9) as a prior, to a posed, expressive copy of the
-built-in face; then back-propagates through ``fit_weights`` (the exact solver is
-differentiable w.r.t. the sketch).
+Recovers the head rotation and the expression of a posed, expressive copy of the built-in
+face (AU12L 0.8, AU26 0.5, head turned 0.2 rad): the rotation is optimised by gradient
+descent, and at every step the weights are the *exact* solution of eq (9) for the
+de-rotated face (:func:`torchface.core.fit.fit_weights` is differentiable with respect to the
+sketch, so the loss back-propagates through the solver to the rotation). Plain gradient
+descent on the weights themselves crawls here: AU26 (jaw drop) and AU27 (mouth stretch) move
+the same vertices, and after 200 Adam steps AU26 is still at 0.23. Then it shows which
+vertex the fitted AU12L weight is most sensitive to.
 
-    python examples/torch_pipeline.py [--steps 200]
+    python examples/torch_pipeline.py [--steps 100]
+
+Prints the recovered rotation and weights next to the truth (the run is exact to about 0.01).
 """
 
 import argparse
@@ -19,7 +25,7 @@ from torchface.video.lift import axis_angle_to_matrix
 
 def main(argv=None):
     p = argparse.ArgumentParser()
-    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--steps", type=int, default=100)
     args = p.parse_args(argv)
     torch.manual_seed(0)
     rig = load_builtin_rig()
@@ -28,19 +34,19 @@ def main(argv=None):
     r_true = torch.tensor([0.05, 0.2, 0.0])
     target = rig(w_true) @ axis_angle_to_matrix(r_true).T
 
-    logits = torch.full((rig.num_shapes,), -3.0, requires_grad=True)
     rot = torch.zeros(3, requires_grad=True)
-    opt = torch.optim.Adam([logits, rot], lr=0.05)
+    opt = torch.optim.Adam([rot], lr=0.02)
     for _ in range(args.steps):
-        w = torch.sigmoid(logits)  # weights in (0, 1), the box of eq (9)
-        face = rig(w) @ axis_angle_to_matrix(rot).T
-        loss = ((face - target) ** 2).mean() + 1e-4 * w.sum()
+        sketch = target @ axis_angle_to_matrix(rot)  # the face with the head rotation undone
+        w = fit_weights(rig, sketch)  # eq (9), exact and differentiable
+        loss = ((rig(w) - sketch) ** 2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
-    w = torch.sigmoid(logits).detach()
+    w = w.detach()
     print(f"rotation {rot.detach().numpy().round(3)} (true {r_true.numpy()})")
-    print(f"AU12L {w[rig.index('AU12L')]:.2f} (0.8), AU26 {w[rig.index('AU26')]:.2f} (0.5)")
+    print(f"AU12L {w[rig.index('AU12L')]:.2f} (0.8), AU26 {w[rig.index('AU26')]:.2f} (0.5), "
+          f"largest other {w[w_true == 0].max():.2f} (0)")
 
     # gradients through the exact solver: how the fitted AU12L weight depends on the sketch
     sketch = rig(w_true).clone().requires_grad_(True)

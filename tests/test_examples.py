@@ -24,13 +24,34 @@ def _run(name, argv, capsys):
 
 
 def test_torch_pipeline(capsys):
-    out = _run("torch_pipeline.py", ["--steps", "150"], capsys)
-    assert "AU12L" in out and "fit_weights" in out
+    """It reaches its own target: the true rotation and weights, to about 0.01."""
+    import re
+
+    out = _run("torch_pipeline.py", [], capsys)
+    m = re.search(r"AU12L ([\d.]+) \(0.8\), AU26 ([\d.]+) \(0.5\), largest other ([\d.]+)", out)
+    assert m, out
+    au12, au26, other = map(float, m.groups())
+    assert abs(au12 - 0.8) <= 0.02 and abs(au26 - 0.5) <= 0.02 and other <= 0.03
+    rot = re.search(r"rotation \[\s*([-\d.]+)\s+([-\d.]+)\s+([-\d.]+)\s*\]", out)
+    assert abs(float(rot.group(2)) - 0.2) <= 0.005
+    assert "fit_weights AU12L 0.80" in out
 
 
 def test_sketch_to_expression_builtin(tmp_path, capsys):
-    out = _run("sketch_to_expression.py", ["--out", str(tmp_path / "o.obj")], capsys)
+    out = _run("sketch_to_expression.py", ["--self-test", "--out", str(tmp_path / "o.obj")],
+               capsys)
+    assert "self-test sketch: AU12L 0.7, AU25 0.4" in out
     assert "suggested gamma" in out and (tmp_path / "o.obj").exists()
+    # the two shapes of the sketch lead the result
+    lines = [ln.split() for ln in out.splitlines() if ln.startswith("  ")]
+    assert {lines[0][0], lines[1][0]} == {"AU12L", "AU25"}
+    # a sketch file: the result is optimized.obj next to it (as `torchface fit` names it)
+    import shutil
+
+    sketch = tmp_path / "mine.obj"
+    shutil.copy(tmp_path / "o.obj", sketch)
+    out = _run("sketch_to_expression.py", [str(sketch)], capsys)
+    assert (tmp_path / "optimized.obj").exists() and "optimized.obj" in out
 
 
 def test_sketch_to_expression_ict_folder(ict_mini_path, tmp_path, capsys):
