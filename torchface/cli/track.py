@@ -309,6 +309,11 @@ def _run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> di
     info: dict = {}
     n_rows = 0
     ok = False
+    conf = None  # confidence.csv
+    if tracker is not None and not hasattr(tracker, "scores"):
+        from torchface.export.confidence import ScoreRecorder
+
+        tracker = ScoreRecorder(tracker)
     try:
         for chunk in track_iter(src, rig, smooth=args.smooth,
                                      neutral_frame=args.neutral_frame, solver=args.solver,
@@ -327,6 +332,18 @@ def _run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> di
                              **{k: np.asarray(v) for k, v in settings.items()})
             writer.write(chunk.frames, chunk.times, chunk.face_found, chunk.pose,
                          chunk.weights)
+            if conf is None:
+                from torchface.export.confidence import ConfidenceCSVWriter
+                from torchface.video.tracker import EYE_CORNERS
+
+                conf = ConfidenceCSVWriter(out / "confidence.csv", EYE_CORNERS[info["scheme"]],
+                                           resume=bool(args.resume and start > 0))
+                # the tracker saw every frame in order from the first one the stream read
+                first_read = 0 if neutral is None else max(0, start - info["margin"])
+            rec = getattr(tracker, "scores", None)
+            conf.write(chunk, None if rec is None else
+                       (lambda f, rec=rec, o=first_read: rec[f - o] if 0 <= f - o < len(rec)
+                        else None))
             n_rows += len(chunk)
             if keep_landmarks:
                 acc["frames"].append(chunk.frames.numpy())
@@ -338,6 +355,8 @@ def _run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> di
         if not ok and n_rows == 0 and not resuming:
             # a run that tracked nothing leaves nothing behind
             remove_outputs(out, OUTPUTS)
+        if conf is not None:
+            conf.close()
     if not info:
         raise CommandError("nothing was tracked")
     T = writer.next_frame
@@ -389,7 +408,7 @@ def _export_streamed(out, rig, csv_path, T, fps, yfov):
     """glb, curves.png and live_link.csv from weights.csv block by block: memory independent
     of the track's length."""
     from torchface.cli._safety import atomic_path
-    from torchface.export.csv import arkit_mapping, iter_weights_csv, write_live_link_csv
+    from torchface.export.csv import has_live_link, iter_weights_csv, write_live_link_csv
     from torchface.export.gltf_stream import write_animation_glb_stream
     from torchface.export.video import write_curves_png
 
@@ -408,7 +427,7 @@ def _export_streamed(out, rig, csv_path, T, fps, yfov):
             fps=fps, yfov=yfov)
     with atomic_path(out / "curves.png") as tmp:
         write_curves_png(tmp, w, rig.names, t, f)
-    wrote_ll = arkit_mapping(rig.names) is not None
+    wrote_ll = has_live_link(rig.names)
     if wrote_ll:
         with atomic_path(out / "live_link.csv") as tmp:
             for i, d in enumerate(rows(csv_path)):
