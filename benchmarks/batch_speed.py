@@ -10,7 +10,7 @@ as a cluster is started once for many batches. The configurations run interleave
 seconds a worker spent on a clip (it grows when workers compete for cores), and the scaling
 ratio (clips/min with 2 workers over 1; the target is >= 1.6).
 
-    python benchmarks/batch_speed.py [--video PATH] [--rig PATH] [--clips 6] [--repeats 1]
+    python benchmarks/batch_speed.py [--video PATH] [--rig PATH] [--clips 8] [--repeats 1]
         [--engines local,ray] [--out benchmarks/results/batch_speed.md]
 """
 
@@ -41,16 +41,33 @@ def _defaults():
     return (video if video.exists() else None), (rig if rig.exists() else "builtin")
 
 
+class _Stamps(io.StringIO):
+    """The command's stdout, with the time each per-clip line ("[k/n] id: ...") came."""
+
+    def __init__(self):
+        super().__init__()
+        self.times: list[float] = []
+
+    def write(self, text):
+        if text.startswith("["):
+            self.times.append(time.perf_counter())
+        return super().write(text)
+
+
 def one_batch(clips_dir: Path, rig, engine: str, workers: int, tmp: Path) -> dict:
     from torchface.cli import main
 
     out = tmp / f"out-{engine}-{workers}-{time.monotonic_ns()}"
     argv = ["batch", str(clips_dir), "--rig", str(rig), "--out", str(out), "--no-preview",
             "--engine", engine, "--workers", str(workers)]
-    with contextlib.redirect_stdout(io.StringIO()):
+    stamps = _Stamps()
+    with contextlib.redirect_stdout(stamps):
         t0 = time.perf_counter()
         code = main(argv)
         wall = time.perf_counter() - t0
+    t = stamps.times
+    # steady state: the clips after each worker's first, over the time they took
+    steady = (len(t) - workers) / (t[-1] - t[workers - 1]) if len(t) > workers else float("nan")
     with open(out / "summary.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     shutil.rmtree(out, ignore_errors=True)
@@ -58,7 +75,8 @@ def one_batch(clips_dir: Path, rig, engine: str, workers: int, tmp: Path) -> dic
     if code != 0 or len(done) != len(rows):
         raise RuntimeError(f"{engine} x{workers}: {[(r['id'], r['reason']) for r in rows]}")
     return {"wall": wall, "clips": len(rows), "clip_s": sum(float(r["seconds"]) for r in done)
-            / len(done), "frames": sum(int(r["frames"]) for r in done)}
+            / len(done), "frames": sum(int(r["frames"]) for r in done),
+            "steady": 60 * steady}
 
 
 def main() -> int:
@@ -66,7 +84,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--video", type=Path, default=video)
     ap.add_argument("--rig", default=rig)
-    ap.add_argument("--clips", type=int, default=6)
+    ap.add_argument("--clips", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--engines", default="local,ray")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" /
@@ -107,8 +125,9 @@ def main() -> int:
                         if engine == "ray":
                             ray.shutdown()
                     print(f"[{rep + 1}/{a.repeats}] {engine} x{workers}: {r['wall']:.1f} s, "
-                          f"{60 * r['clips'] / r['wall']:.1f} clips/min, "
-                          f"{r['clip_s']:.2f} s a clip in a worker", flush=True)
+                          f"{60 * r['clips'] / r['wall']:.1f} clips/min, steady "
+                          f"{r['steady']:.1f} clips/min, {r['clip_s']:.2f} s a clip in a "
+                          "worker", flush=True)
                     key = (engine, workers)
                     if key not in best or r["wall"] < best[key]["wall"]:
                         best[key] = r
@@ -124,20 +143,25 @@ def main() -> int:
         f"Python {platform.python_version()}, {os.cpu_count()} CPUs, load average "
         f"{load0[0]:.1f} before and {load1[0]:.1f} after.",
         "",
-        "| engine | workers | seconds | clips/min | s a clip in a worker | scaling (2 / 1) |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| engine | workers | seconds | clips/min | scaling | steady clips/min | scaling "
+        "| s a clip in a worker |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for engine in engines:
         cpm = {w: 60 * best[(engine, w)]["clips"] / best[(engine, w)]["wall"] for w in (1, 2)}
+        st = {w: best[(engine, w)]["steady"] for w in (1, 2)}
         for w in (1, 2):
             r = best[(engine, w)]
             ratio = f"{cpm[2] / cpm[1]:.2f}x" if w == 2 else ""
-            lines.append(f"| {engine} | {w} | {r['wall']:.1f} | {cpm[w]:.1f} | "
-                         f"{r['clip_s']:.2f} | {ratio} |")
-    lines += ["", "Whole-command times, worker start-up included, `ray.init` not; best of "
-              f"{a.repeats}. The seconds a clip takes inside a worker rise with 2 workers when "
-              "the cores are shared with other work: numbers from a loaded machine are an "
-              "underestimate of the scaling."]
+            sratio = f"{st[2] / st[1]:.2f}x" if w == 2 else ""
+            lines.append(f"| {engine} | {w} | {r['wall']:.1f} | {cpm[w]:.1f} | {ratio} | "
+                         f"{st[w]:.1f} | {sratio} | {r['clip_s']:.2f} |")
+    lines += ["", "seconds and clips/min: the whole command, worker start-up (imports, models, "
+              "rig) included, `ray.init` not. Steady: the clips after each worker's first over "
+              "the time between their results, the rate a long batch runs at. Scaling: 2 "
+              f"workers over 1 (target >= 1.6x). Best of {a.repeats} (by whole-command time). "
+              "The seconds a clip takes inside a worker rise with 2 workers when the cores are "
+              "shared with other work: on a loaded machine the scaling is underestimated."]
     text = "\n".join(lines) + "\n"
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(text)

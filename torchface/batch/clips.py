@@ -61,7 +61,7 @@ def _is_manifest(p: Path) -> bool:
     if suffix != ".csv":
         return False
     try:
-        with open(p, newline="", encoding="utf-8") as f:
+        with open(p, newline="", encoding="utf-8-sig") as f:
             header = next(csv.reader(f), [])
     except (OSError, UnicodeDecodeError, csv.Error):
         return False
@@ -111,7 +111,8 @@ def read_manifest(path) -> list[Clip]:
                                      f"{type(obj).__name__}")
                 rows.append((n, obj))
     else:
-        with open(p, newline="", encoding="utf-8") as f:
+        # utf-8-sig: spreadsheets save CSV with a byte-order mark before "path"
+        with open(p, newline="", encoding="utf-8-sig") as f:
             reader = csv.DictReader(f)
             if not reader.fieldnames or "path" not in [h.strip().lower()
                                                       for h in reader.fieldnames]:

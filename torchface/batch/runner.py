@@ -346,6 +346,14 @@ def run_ray(tasks: list[dict], workers: int | None = None, address: str | None =
 
 
 # --------------------------------------------------------------------------- the batch
+def _cpus() -> int:
+    """CPUs this process may use (a container's or ``taskset``'s limit, not the machine's)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def write_summary(path, results: Iterable[dict]) -> None:
     """Write ``summary.csv``: one row a clip, :data:`SUMMARY_COLUMNS`."""
     import csv
@@ -426,7 +434,7 @@ def _run_batch(tasks, out, engine, workers, address, retry_failed, progress, log
             f"({engine})")
     if todo:
         if engine == "local":
-            n = workers or os.cpu_count() or 1
+            n = workers or _cpus()
             stream = run_local(todo, n)
         else:
             stream = run_ray(todo, workers, address)
