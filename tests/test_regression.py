@@ -5,7 +5,8 @@ from scipy.optimize import minimize
 
 import torchface
 from torchface import ExpressionRegression, fit_weights, rms_error, sweep_gamma
-from torchface.core.regression import system
+from torchface.core.fit import system
+from torchface.core.rig import BlendshapeRig
 from torchface.core.solvers import kkt_residual
 
 from ._sketches import known_au_sketches
@@ -54,7 +55,7 @@ def test_exact_matches_scipy_in_objective(ict_rig, sketches, gamma, where):
     vertices = None if where == "full" else ict_rig.landmarks["ibug68"]
     lam = torchface.default_lambda(ict_rig.num_vertices if vertices is None else len(vertices))
     for b in range(3):
-        w = fit_weights(ict_rig, sketches[1][b], lam=lam, gamma=gamma, vertices=vertices)
+        w = fit_weights(ict_rig, sketches[1][b], lam=lam, gamma=gamma, vertex_ids=vertices)
         _, ref, f = _scipy_reference(ict_rig, sketches[1][b], lam, gamma, vertices)
         ours = f(w.double().numpy())[0]
         assert ours <= ref * (1 + 1e-7), (ours, ref)
@@ -94,8 +95,8 @@ def test_upper_none_and_plain_least_squares(ict_rig64, sketches):
     w_up = fit_weights(rig, S * 1.5 - rig.neutral * 0.5, upper=None)
     assert (w_up >= 0).all() and w_up.max() > 1.0  # an exaggerated sketch goes past the peak
     # negative weights allowed: l1 splitting gives KKT-optimal answer of the |w| objective
-    wneg = fit_weights(rig, S[lm], vertices=lm, lower=-1.0, upper=1.0)
-    reg = ExpressionRegression(rig, torchface.default_lambda(68), 0.0, -1.0, 1.0, vertices=lm)
+    wneg = fit_weights(rig, S[lm], vertex_ids=lm, lower=-1.0, upper=1.0)
+    reg = ExpressionRegression(rig, torchface.default_lambda(68), 0.0, -1.0, 1.0, vertex_ids=lm)
     base = reg(wneg, S[lm])
     g = torch.Generator().manual_seed(3)
     for _ in range(5):
@@ -105,10 +106,10 @@ def test_upper_none_and_plain_least_squares(ict_rig64, sketches):
 
 def test_batched_equals_per_item(ict_rig, sketches):
     lm = ict_rig.landmarks["ibug68"]
-    W = fit_weights(ict_rig, sketches[1].reshape(2, 4, -1, 3), vertices=lm)
+    W = fit_weights(ict_rig, sketches[1].reshape(2, 4, -1, 3), vertex_ids=lm)
     assert W.shape == (2, 4, ict_rig.num_shapes)
     for b in range(8):
-        one = fit_weights(ict_rig, sketches[1][b][lm], vertices=lm)
+        one = fit_weights(ict_rig, sketches[1][b][lm], vertex_ids=lm)
         torch.testing.assert_close(W.reshape(8, -1)[b], one, atol=1e-6, rtol=0)
     W = fit_weights(ict_rig, sketches[1])
     for b in range(0, 8, 3):
@@ -121,7 +122,7 @@ def test_gradcheck_wrt_sketch(ict_rig64, sketches):
     S = sketches[1][:1, lm].double().clone().requires_grad_(True)
 
     def f(s):
-        return fit_weights(rig, s, vertices=lm, lam=0.01, gamma=3.0)
+        return fit_weights(rig, s, vertex_ids=lm, lam=0.01, gamma=3.0)
 
     assert torch.autograd.gradcheck(f, (S,), eps=1e-6, atol=1e-6)
 
@@ -131,8 +132,8 @@ def test_lbfgs_matches_exact(ict_rig64, sketches, where, gamma):
     rig = ict_rig64
     vertices = rig.landmarks["ibug68"] if where == "landmarks" else None
     S = sketches[1][:3].double() if where == "landmarks" else sketches[1][:1].double()
-    we = fit_weights(rig, S, gamma=gamma, vertices=vertices)
-    wl = fit_weights(rig, S, gamma=gamma, vertices=vertices, solver="lbfgs")
+    we = fit_weights(rig, S, gamma=gamma, vertex_ids=vertices)
+    wl = fit_weights(rig, S, gamma=gamma, vertex_ids=vertices, solver="lbfgs")
     assert (wl >= 0).all() and (wl <= 1).all()
     assert (we - wl).abs().max() < 1e-4
 
@@ -155,15 +156,15 @@ def test_sweep_gamma(ict_rig, sketches):
         torch.testing.assert_close(
             res.weights[i], fit_weights(ict_rig, S, gamma=g), atol=1e-5, rtol=0
         )
-    # on the fitted vertices a larger penalty can only raise e_rms (DESIGN.md section 4)
+    # on the fitted vertices a larger penalty can only raise e_rms (docs/method.md)
     assert (res.rms[1:] >= res.rms[:-1] - 1e-6).all()
     assert res.best_gamma == 0.0
     torch.testing.assert_close(res.rms, rms_error(ict_rig(res.weights), S))
     # ridge spreads weight: more active shapes, smaller largest weight
     assert (res.weights[-1] > 0.01).sum() >= (res.weights[0] > 0.01).sum()
     lm = ict_rig.landmarks["ibug68"]
-    ex = sweep_gamma(ict_rig, S, [0.0, 14.0], vertices=lm)
-    lb = sweep_gamma(ict_rig, S, [0.0, 14.0], vertices=lm, solver="lbfgs")
+    ex = sweep_gamma(ict_rig, S, [0.0, 14.0], vertex_ids=lm)
+    lb = sweep_gamma(ict_rig, S, [0.0, 14.0], vertex_ids=lm, solver="lbfgs")
     assert (lb.weights - ex.weights).abs().max() < 1e-3
 
 
@@ -171,7 +172,7 @@ def test_errors(ict_rig):
     with pytest.raises(ValueError, match="sketch has 10 vertices"):
         fit_weights(ict_rig, torch.zeros(10, 3))
     with pytest.raises(ValueError, match="expected 68"):
-        fit_weights(ict_rig, torch.zeros(10, 3), vertices=ict_rig.landmarks["ibug68"])
+        fit_weights(ict_rig, torch.zeros(10, 3), vertex_ids=ict_rig.landmarks["ibug68"])
     with pytest.raises(ValueError, match="solver"):
         fit_weights(ict_rig, ict_rig.neutral, solver="nope")
     with pytest.raises(ValueError, match="exceeds"):
@@ -183,3 +184,66 @@ def test_rms_error():
     b = torch.zeros(2, 4, 3)
     b[:, :, 0] = 2.0
     torch.testing.assert_close(rms_error(a, b), torch.tensor([2.0, 2.0]))
+
+
+def _tiny_rig():
+    g = torch.Generator().manual_seed(3)
+    return BlendshapeRig(torch.randn(20, 3, generator=g), torch.randn(5, 20, 3, generator=g),
+                         names=[f"s{i}" for i in range(5)])
+
+
+@pytest.mark.parametrize("kwargs", [
+    dict(lam=float("nan")), dict(lam=float("inf")), dict(lam=-1.0), dict(gamma=float("nan")),
+    dict(gamma=float("inf")), dict(lower=float("nan")), dict(upper=float("inf")),
+    dict(lower=float("-inf")), dict(lower=1.0, upper=0.0),
+])
+def test_numbers_are_checked_at_the_door(kwargs):
+    rig = _tiny_rig()
+    sketch = rig.neutral
+    with pytest.raises(ValueError, match="lam|gamma|lower|upper|bound"):
+        fit_weights(rig, sketch, **kwargs)
+    sweep_kwargs = {k: v for k, v in kwargs.items() if k != "gamma"}
+    if sweep_kwargs:
+        with pytest.raises(ValueError, match="lam|lower|upper|bound"):
+            sweep_gamma(rig, sketch, [0.0, 1.0], **sweep_kwargs)
+
+
+def test_bad_gammas_and_empty_batches():
+    rig = _tiny_rig()
+    for gammas in ([0.0, float("nan")], [float("inf")], [-1.0], []):
+        with pytest.raises(ValueError, match="gammas"):
+            sweep_gamma(rig, rig.neutral, gammas)
+    empty = torch.zeros(0, 20, 3)
+    assert fit_weights(rig, empty).shape == (0, 5)
+    assert fit_weights(rig, empty, solver="lbfgs").shape == (0, 5)
+    assert fit_weights(rig, empty[:, :4], vertex_ids=[0, 1, 2, 3]).shape == (0, 5)
+    res = sweep_gamma(rig, empty, [0.0, 1.0, 2.0])
+    assert res.weights.shape == (0, 3, 5) and res.rms.shape == (0, 3)
+    assert res.best_index.shape == (0,) and res.best_weights.shape == (0, 5)
+
+
+def test_results_are_json_safe_and_share_names():
+    import json
+
+    rig = _tiny_rig()
+    one = sweep_gamma(rig, rig(torch.tensor([0.5, 0, 0, 0.2, 0])), [0.0, 5.0])
+    assert isinstance(one.best_index, int) and isinstance(one.best_gamma, float)
+    d = one.to_dict()
+    assert set(d) >= {"gammas", "weights", "rms", "best_index", "best_gamma", "best_weights"}
+    assert d["best_index"] == one.best_index and len(d["weights"]) == 2
+    json.dumps(d, allow_nan=False)
+    batch = sweep_gamma(rig, rig(torch.rand(3, 5)), [0.0, 5.0])
+    assert batch.best_index.shape == (3,) and batch.best_index.dtype == torch.long
+    json.dumps(batch.to_dict(), allow_nan=False)
+
+
+def test_rig_cache_is_public_and_cleared_by_to():
+    rig = _tiny_rig()
+    s = system(rig, [0, 1, 2])
+    assert system(rig, torch.tensor([0, 1, 2])) is s
+    assert rig.cached("system", (0, 1, 2), lambda: None) is s
+    r64 = rig.as_dtype(torch.float64)
+    assert r64.dtype == torch.float64 and rig.as_dtype(torch.float64) is r64
+    assert rig.as_dtype(rig.dtype) is rig
+    rig.to(torch.float64)
+    assert system(rig, [0, 1, 2]) is not s and system(rig, [0, 1, 2]).neutral.dtype == torch.float64

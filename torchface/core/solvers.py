@@ -1,19 +1,20 @@
 """An exact, batched solver of box-constrained quadratic programs.
 
 Eq (9) with ``W >= 0`` is the smooth QP ``min 0.5 w^T Q w + q^T w,  lower <= w <= upper`` on the
-``N x N`` Gram matrix (DESIGN.md section 1). The paper solved it with MATLAB's
+``N x N`` Gram matrix (``docs/method.md``). The paper solved it with MATLAB's
 trust-region-reflective ``lsqlin``; here it is an active-set method, block principal pivoting
 (Judice & Pires 1994; Kim & Park 2011): guess which weights sit at a bound, solve the others
 *exactly*, swap every weight that breaks a KKT condition, repeat. Once the active set is right
 the answer is exact to round-off; sparse expressions need a handful of iterations and no line
 search.
 
-The Hessian of eq (9) on 68 landmarks has a condition number of about 2.5e5 (DESIGN.md
-section 4): first-order methods crawl there, exact solves on the free set do not care. The
-free sets of sparse expressions are small, so the ``Q_FF`` solves are gathered into padded
-batches per size bucket (2, 4, 6, 8, 11, 16, 23, 32, N) and factored together by one
-batched ``cholesky_ex``: a batch of 10,000 frames costs a few batched factorisations of
-blocks of 2 to 32 per iteration instead of 10,000 factorisations of size ``N``.
+The Hessian of eq (9) on 68 landmarks has a condition number of about 2.5e5
+(``docs/method.md``, "What is hard"): first-order methods crawl there, exact solves on the
+free set do not care. The free sets of sparse expressions are small, so the ``Q_FF`` solves
+are gathered into padded batches per size bucket (2, 4, 6, 8, 11, 16, 23, 32, N) and
+factored together by one batched ``cholesky_ex``: a batch of 10,000 frames costs a few
+batched factorisations of blocks of 2 to 32 per iteration instead of 10,000 factorisations
+of size ``N``.
 
 The solve is differentiable by implicit differentiation on the final active set: with ``F`` the
 free variables, ``w_F = -Q_FF^{-1} (q_F + Q_FA w_A)``, so ``dL/dq = -v`` with
@@ -22,10 +23,12 @@ free variables, ``w_F = -Q_FF^{-1} (q_F + Q_FA w_A)``, so ``dL/dq = -v`` with
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 
-__all__ = ["solve_box_qp", "kkt_residual"]
+__all__ = ["kkt_residual", "minimize_box_lbfgs", "solve_box_qp"]
 
 _BUCKETS = (2, 4, 6, 8, 11, 16, 23, 32)
 
@@ -106,6 +109,11 @@ def kkt_residual(
 
     Zero exactly at a solution of the box QP (the KKT conditions: ``g_i = 0`` for free
     variables, ``g_i >= 0`` at a lower bound, ``g_i <= 0`` at an upper bound).
+
+    Example:
+        >>> Q, q = torch.eye(2), torch.tensor([[-0.5, 1.0]])
+        >>> kkt_residual(Q, q, torch.tensor([[0.5, 0.0]]), 0.0, 1.0)
+        tensor([0.])
     """
     g = _matvec(Q, w, shift) + q
     lo, hi = _bounds(lower, upper, w)
@@ -325,3 +333,97 @@ def solve_box_qp(
         init = torch.broadcast_to(init.detach().to(q), q.shape)
     w = _BoxQP.apply(Q, q, shift, lo.contiguous(), hi.contiguous(), init, max_iter, tol, warm_iters)
     return w[0] if squeeze else w
+
+
+def minimize_box_lbfgs(
+    objective: Callable[[Tensor], Tensor],
+    init: Tensor,
+    lower: float | None = 0.0,
+    upper: float | None = 1.0,
+    *,
+    max_iter: int = 10000,
+) -> Tensor:
+    """Minimise a smooth ``objective`` of a batch of points on a box, with
+    ``torch.optim.LBFGS`` and clamping into the box after every step.
+
+    Args:
+        objective: ``(B, N) -> (B,)``, the rows independent (their sum is minimised at once).
+        init: ``(B, N)`` starting points (clamped into the box first).
+        lower, upper: the box (``None``: unbounded).
+        max_iter: LBFGS iterations in all; it stops early once the projected gradient
+            vanishes.
+
+    Returns:
+        ``(B, N)`` detached minimiser, dtype and device of ``init``.
+
+    Example:
+        >>> target = torch.tensor([[0.3, 2.0, -1.0]], dtype=torch.float64)
+        >>> minimize_box_lbfgs(lambda w: (w - target).square().sum(-1), torch.zeros(1, 3))
+        tensor([[0.3000, 1.0000, 0.0000]])
+
+    The batch items are independent, so the sum of their objectives is minimised at once.
+    Each step: the weights that sit at a bound with the gradient pushing them out are held
+    (their gradient is zeroed, so LBFGS's directions leave them alone); LBFGS minimises over
+    the others; the result is clamped into the box, backtracking towards the previous point
+    if clamping made the objective worse. Plain "step, then clamp" stalls on this
+    ill-conditioned problem: the step keeps pushing weights into a bound.
+    """
+    lo = -float("inf") if lower is None else float(lower)
+    hi = float("inf") if upper is None else float(upper)
+
+    def project(x):
+        return x.clamp(min=lo, max=hi)
+
+    w = project(init.detach().clone())
+    N = w.shape[-1]
+    inner = min(max_iter, 4 * N)
+
+    def value_and_grad(x):
+        x = x.detach().requires_grad_(True)
+        f = objective(x)
+        (g,) = torch.autograd.grad(f.sum(), x)
+        return f.detach(), g
+
+    f, g = value_and_grad(w)
+    used = 0
+    while used < max_iter:
+        pg = w - (w - g).clamp(min=lo, max=hi)
+        if pg.abs().max() <= 1e-10 * max(1.0, g.abs().max().item()):
+            break
+        held = ((w <= lo) & (g > 0)) | ((w >= hi) & (g < 0))
+        x = w.clone().requires_grad_(True)
+        opt = torch.optim.LBFGS(
+            [x],
+            lr=1.0,
+            max_iter=inner,
+            history_size=max(10, N),
+            line_search_fn="strong_wolfe",
+            tolerance_grad=1e-14,
+            tolerance_change=1e-18,
+        )
+
+        def closure(opt=opt, x=x, held=held):
+            opt.zero_grad()
+            val = objective(x).sum()
+            val.backward()
+            x.grad[held] = 0.0
+            return val
+
+        opt.step(closure)
+        used += opt.state[opt._params[0]].get("n_iter", inner)
+        step = x.detach() - w
+        t = torch.ones(w.shape[0], 1, dtype=w.dtype, device=w.device)
+        for _ in range(40):  # backtrack rows whose clamped point is worse
+            cand = project(w + t * step)
+            fc = objective(cand).detach()
+            worse = fc > f
+            if not worse.any():
+                break
+            t[worse] *= 0.5
+        better = fc <= f
+        w = torch.where(better.unsqueeze(-1), cand, w)
+        f_new, g = value_and_grad(w)
+        if torch.allclose(f_new, f, rtol=1e-15, atol=0) and not (better & (fc < f)).any():
+            break
+        f = f_new
+    return w

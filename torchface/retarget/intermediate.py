@@ -301,7 +301,7 @@ class IntermediateSpace:
             residual = (self.target_rig(first) - sketch_rig_frame).norm(dim=-1)
             n = residual.numel()
             vertices = torch.argsort(residual)[: n - int(trim * n)].sort().values
-        res = optimize_expression(self.target_rig, sketch_rig_frame, vertices=vertices,
+        res = optimize_expression(self.target_rig, sketch_rig_frame, vertex_ids=vertices,
                                   gammas=gammas, lam=lam, lower=lower, upper=upper)
         expr = self.to_target_frame(res.best_mesh.detach().cpu().numpy())
         mesh_vertices = self.to_target_mesh(expr)
@@ -388,7 +388,7 @@ def optimize_sketch(
 
     Example:
         >>> rig = load_rig("../shared/data/ict-facekit/ict_face.npz")    # doctest: +SKIP
-        >>> res = optimize_sketch(rig, neutral_mesh, sketch_mesh, landmarks=ids)
+        >>> res = optimize_sketch(rig, neutral_mesh, sketch_mesh, landmarks=ids)  # doctest: +SKIP
         >>> res.best_gamma, res.dominant(3), res.mesh.export("optimized.obj")  # doctest: +SKIP
     """
     space = IntermediateSpace(rig, target_neutral, landmarks=landmarks, progress=progress,
