@@ -251,3 +251,14 @@ def test_local_engine_never_imports_ray(tmp_path):
     rows = _summary(tmp_path / "out")
     (row,) = rows.values()
     assert row["status"] == "failed" and "bad.mp4" in row["reason"]
+
+
+def test_ray_address_nobody_answers(tmp_path, capsys, ict_face_path):
+    pytest.importorskip("ray", reason='Ray not installed (pip install "torchface[ray]")')
+    (tmp_path / "a.npz").write_bytes(b"")
+    t0 = time.perf_counter()
+    code, _, err = _batch(capsys, tmp_path / "a.npz", "--rig", ict_face_path, "--out",
+                          tmp_path / "o", "--address", "127.0.0.1:1")
+    assert code == 2 and "cannot join the Ray cluster at 127.0.0.1:1" in err, err
+    assert err.count("\n") == 1 and time.perf_counter() - t0 < 30
+    assert not (tmp_path / "o" / "batch.lock").exists()

@@ -314,6 +314,8 @@ def run_ray(tasks: list[dict], workers: int | None = None, address: str | None =
 
     started = False
     if not ray.is_initialized():
+        if address:
+            _check_reachable(address)
         try:
             if address:
                 ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
@@ -343,6 +345,21 @@ def run_ray(tasks: list[dict], workers: int | None = None, address: str | None =
     finally:
         if started:
             ray.shutdown()
+
+
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """Fail in seconds on a ``host:port`` nobody answers at: Ray itself retries for minutes."""
+    import socket
+
+    hostport = address.split("://", 1)[-1]
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        return  # "auto", or a form Ray resolves itself
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise EngineError(f"cannot join the Ray cluster at {address}: nothing answers there "
+                          f"({exc.strerror or exc}); is `ray start --head` running?") from None
 
 
 # --------------------------------------------------------------------------- the batch
