@@ -302,7 +302,15 @@ class _Stream:
     def __init__(self, source, scheme=None, tracker=None, fps=None):
         self.frame_source = None
         self.tracker = tracker
+        self.lazy = None
         track = None
+        if hasattr(source, "iter_points"):  # torchface.video.landmark_stream: frame by frame
+            self.lazy = source.as_scheme(scheme)
+            self.fps = float(fps or source.fps)
+            self.image_size = tuple(int(s) for s in source.image_size)
+            self.length = len(source)
+            self.native = self.scheme = self.lazy.scheme
+            return
         if hasattr(source, "landmarks") and hasattr(source, "scheme"):
             track = source
         elif isinstance(source, (str, os.PathLike)) and Path(source).suffix.lower() in \
@@ -367,6 +375,9 @@ class _Stream:
 
     def points(self, start: int = 0) -> Iterator[tuple]:
         """``(index, time_s, points (P, D) float32 | None)`` from frame ``start`` on."""
+        if self.lazy is not None:
+            yield from self.lazy.iter_points(start, self.fps)
+            return
         if self.frame_source is None:
             for i in range(start, self.length):
                 p = self.track_landmarks[i] if self.track_valid[i] else None
@@ -432,7 +443,7 @@ def track_iter(
     Yields:
         :class:`TrackChunk` of consecutive frames, ``start`` first.
     """
-    from tqdm.auto import tqdm
+    from torchface.video.progress import Progress
 
     if smooth < 0:
         raise ValueError(f"smooth must be >= 0, got {smooth}")
@@ -451,8 +462,7 @@ def track_iter(
     dim = 3 if scheme == "mediapipe468" else 2
     dtype = rig.dtype
 
-    bar = tqdm(total=stream.length or None, initial=start, desc="tracking", unit="frame",
-               disable=None if progress is None else not progress, leave=False)
+    bar = Progress(stream.length, "tracking", initial=start, enabled=progress)
     first = max(0, int(start) - margin)
     items = stream.points(0 if neutral is None else first)
 
@@ -664,7 +674,8 @@ def track(
         calibration_frames: how many leading frames the neutral is estimated from.
         chunk_size: frames per solver batch.
         tracker: a landmark tracker for image sources (default ``FaceTracker()``).
-        progress: show a progress bar (``None``: only on a terminal).
+        progress: ``None``: a progress bar on a terminal, plain lines on a non-terminal
+            stderr (:class:`torchface.video.progress.Progress`); ``False``: silent.
 
     Returns:
         :class:`TrackResult`.
