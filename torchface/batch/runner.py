@@ -314,6 +314,8 @@ def run_ray(tasks: list[dict], workers: int | None = None, address: str | None =
 
     started = False
     if not ray.is_initialized():
+        if address:
+            _check_reachable(address)
         try:
             if address:
                 ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
@@ -345,7 +347,30 @@ def run_ray(tasks: list[dict], workers: int | None = None, address: str | None =
             ray.shutdown()
 
 
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """Fail in seconds on a ``host:port`` nobody answers at: Ray itself retries for minutes."""
+    import socket
+
+    hostport = address.split("://", 1)[-1]
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        return  # "auto", or a form Ray resolves itself
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise EngineError(f"cannot join the Ray cluster at {address}: nothing answers there "
+                          f"({exc.strerror or exc}); is `ray start --head` running?") from None
+
+
 # --------------------------------------------------------------------------- the batch
+def _cpus() -> int:
+    """CPUs this process may use (a container's or ``taskset``'s limit, not the machine's)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def write_summary(path, results: Iterable[dict]) -> None:
     """Write ``summary.csv``: one row a clip, :data:`SUMMARY_COLUMNS`."""
     import csv
@@ -426,7 +451,7 @@ def _run_batch(tasks, out, engine, workers, address, retry_failed, progress, log
             f"({engine})")
     if todo:
         if engine == "local":
-            n = workers or os.cpu_count() or 1
+            n = workers or _cpus()
             stream = run_local(todo, n)
         else:
             stream = run_ray(todo, workers, address)
