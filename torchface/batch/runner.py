@@ -320,7 +320,10 @@ def run_ray(tasks: list[dict], workers: int | None = None, address: str | None =
             if address:
                 ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
             else:
-                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
+                # "local": always a new Ray of our own, never a cluster some other process
+                # left running on this machine (that one is --address auto)
+                ray.init(address="local", num_cpus=workers, include_dashboard=False,
+                         log_to_driver=False,
                          logging_level=logging.WARNING)
         except Exception as exc:  # noqa: BLE001 - Ray raises many kinds here
             where = f"join the Ray cluster at {address}" if address else "start a local Ray"
