@@ -35,7 +35,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "20%% faster, a little less accurate)")
     parser.add_argument("--focal", type=float, default=None,
                         help="focal length in pixels (default max(W, H))")
-    parser.add_argument("--scheme", choices=("ibug68", "mediapipe468"), default=None,
+    parser.add_argument("--fov", type=float, default=None, metavar="DEG",
+                        help="horizontal field of view in degrees (instead of --focal; "
+                             "default: the landmark file's intrinsics, else estimated)")
+    parser.add_argument("--no-focal-estimate", action="store_true",
+                        help="with no --focal/--fov, assume max(W, H) instead of estimating")
+    parser.add_argument("--neutral-frames", default=None, metavar="A:B",
+                        help="frames A..B-1 show the neutral face")
+    parser.add_argument("--neutral", default=None, metavar="FILE",
+                        help="the person's neutral from an earlier run (its track_state.npz)")
+    parser.add_argument("--model", choices=("auto", "478", "468"), default="auto",
+                        help="landmark network for videos/images (default: 478 points where "
+                             "installed, else 468)")
+    parser.add_argument("--fit", choices=("joint", "alternate"), default="joint",
+                        help="pose and weights fitted to the image together (default) or the "
+                             "older fixed alternation")
+    parser.add_argument("--no-refit", action="store_true",
+                        help="plain eq (9): keep the L1 penalty's shrinkage")
+    parser.add_argument("--scheme", choices=("ibug68", "mediapipe468", "mediapipe478"),
+                        default=None,
                         help="landmark scheme to fit (default: the source's / automatic)")
     parser.add_argument("--no-preview", action="store_true", help="skip preview.mp4")
     parser.add_argument("--resume", action="store_true",
@@ -47,7 +65,43 @@ def _settings(args) -> dict:
     return {"smooth": float(args.smooth), "lam": -1.0 if args.lam is None else float(args.lam),
             "gamma": float(args.gamma), "solver": args.solver,
             "focal": -1.0 if args.focal is None else float(args.focal),
-            "iterations": int(args.iterations)}
+            "iterations": int(args.iterations),
+            "fov": -1.0 if getattr(args, "fov", None) is None else float(args.fov),
+            "fit": getattr(args, "fit", "joint"), "refit": not getattr(args, "no_refit", False)}
+
+
+def _neutral_options(args, rig) -> dict:
+    """``neutral_frames`` / ``neutral`` / ``tracker`` of track_iter from the options."""
+    from pathlib import Path
+
+    import numpy as np
+    import torch
+
+    from torchface.cli import CommandError
+
+    out = {}
+    if args.neutral_frames:
+        try:
+            a, b = (int(v) for v in args.neutral_frames.split(":"))
+        except ValueError:
+            raise CommandError(f"--neutral-frames must be A:B (two frame numbers), got "
+                               f"{args.neutral_frames!r}") from None
+        if not 0 <= a < b:
+            raise CommandError(f"--neutral-frames A:B needs 0 <= A < B, got {a}:{b}")
+        out["neutral_frames"] = (a, b)
+    if args.neutral:
+        path = Path(args.neutral)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                out["neutral"] = torch.from_numpy(z["neutral"]).to(rig.dtype)
+        except (OSError, KeyError, ValueError) as exc:
+            raise CommandError(f"--neutral {path}: not a track_state.npz with a 'neutral' "
+                               f"array ({exc})") from None
+    if args.model != "auto" and not str(args.source).lower().endswith((".npz", ".csv")):
+        from torchface.video import FaceTracker
+
+        out["tracker"] = FaceTracker(model=args.model)
+    return out
 
 
 def run(args) -> int:
@@ -93,6 +147,14 @@ def run(args) -> int:
         if args.resume:
             print(f"torchface track: nothing to resume in {out}; starting afresh", file=sys.stderr)
         writer = WeightsCSVWriter(csv_path, rig.names)
+    if args.focal is not None and args.fov is not None:
+        raise CommandError("give --focal or --fov, not both")
+    try:
+        extra = _neutral_options(args, rig)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    if neutral is not None:
+        extra.pop("neutral", None)
     keep_landmarks = not args.no_preview
     acc = {"frames": [], "landmarks": [], "fitted": []}
     info: dict = {}
@@ -102,8 +164,10 @@ def run(args) -> int:
                                 neutral_frame=args.neutral_frame, solver=args.solver,
                                 lam=args.lam, gamma=args.gamma, focal=args.focal,
                                 scheme=args.scheme, chunk_size=args.chunk, start=start,
-                                iterations=args.iterations,
-                                neutral=neutral, progress=None, info=info):
+                                iterations=args.iterations, fov=args.fov, fit=args.fit,
+                                refit=not args.no_refit,
+                                estimate_focal=not args.no_focal_estimate,
+                                **{"neutral": neutral, **extra}, progress=None, info=info):
             if n_rows == 0 and not (args.resume and state_path.exists()):
                 sol = info["solver"]
                 np.savez(state_path, neutral=sol.lifter.neutral.cpu().numpy(),

@@ -38,7 +38,7 @@ def iter_landmarks(source, *, tracker=None, models_dir=None, start: int = 0,
 
 def detect_landmarks(source, *, tracker=None, models_dir=None, progress: bool | None = None,
                      start: int = 0, stop: int | None = None) -> LandmarkTrack:
-    """468 face-mesh landmarks of every frame of a video, image or folder of images.
+    """Face-mesh landmarks (478 or 468 points) of every frame of a video, image or folder.
 
     Args:
         source: a path or array (see :func:`~torchface.video.open_frames`).
@@ -49,8 +49,9 @@ def detect_landmarks(source, *, tracker=None, models_dir=None, progress: bool | 
         start, stop: frame range.
 
     Returns:
-        :class:`~torchface.video.LandmarkTrack` with scheme ``"mediapipe468"``:
-        ``landmarks (T, 468, 3)`` float32 pixels (zeros where no face), ``valid (T,)``,
+        :class:`~torchface.video.LandmarkTrack` with the tracker's scheme (``"mediapipe478"``
+        or ``"mediapipe468"``): ``landmarks (T, P, 3)`` float32 pixels (zeros where no face),
+        ``valid (T,)``,
         ``scores (T,)``, ``times (T,)``, the source's ``fps`` and ``image_size``.
 
     Raises:
@@ -59,7 +60,10 @@ def detect_landmarks(source, *, tracker=None, models_dir=None, progress: bool | 
     """
     from tqdm.auto import tqdm
 
+    from torchface.video.detector import FaceTracker
+
     frames = open_frames(source)
+    tracker = tracker if tracker is not None else FaceTracker(models_dir)
     total = max(0, (len(frames) if stop is None else min(len(frames), stop)) - start)
     landmarks, valid, scores, times = [], [], [], []
     bar = tqdm(iter_landmarks(frames, tracker=tracker, models_dir=models_dir, start=start,
@@ -70,8 +74,10 @@ def detect_landmarks(source, *, tracker=None, models_dir=None, progress: bool | 
         times.append(time_s)
         valid.append(face is not None)
         scores.append(face.score if face is not None else 0.0)
-        landmarks.append(face.landmarks if face is not None else np.zeros((468, 3), np.float32))
+        landmarks.append(face.landmarks if face is not None
+                         else np.zeros((getattr(tracker, "num_landmarks", 468), 3), np.float32))
     if not landmarks:
         raise ValueError(f"no frames in {frames!r} from frame {start}")
-    return LandmarkTrack(np.stack(landmarks), "mediapipe468", frames.fps, frames.size,
+    return LandmarkTrack(np.stack(landmarks), getattr(tracker, "scheme", "mediapipe468"),
+                         frames.fps, frames.size,
                          np.array(valid), np.array(scores), np.array(times))

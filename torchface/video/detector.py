@@ -10,6 +10,11 @@ Two TFLite models (see :mod:`torchface.video.models`), read with
   suppression merges the overlapping boxes.
 * **Face mesh** (:class:`FaceMeshModel`): a 192 x 192 RGB crop in ``[0, 1]`` -> 468 x
   ``(x, y, z)`` in crop pixels and a face-presence logit.
+* **FaceLandmarker's landmark network** (:class:`FaceLandmarkerModel`, optional): a 256 x 256
+  RGB crop in ``[0, 1]`` -> 478 x ``(x, y, z)`` (the 468 mesh points in the same order, then
+  5 + 5 iris points) and a face-presence logit. Its eyelids close on a blink (lid gap down to
+  10-25 % of the open gap on rendered faces) where the 468 model's stay more than half open,
+  so it is the default where it is installed.
 
 :class:`FaceTracker` chains them the way MediaPipe's face-mesh graph does: detect, crop a square
 1.5 x the face box, rotated so the eye line is level; on the next frame crop around the previous
@@ -36,6 +41,7 @@ __all__ = [
     "BlazeFace",
     "FaceDetection",
     "FaceMesh",
+    "FaceLandmarkerModel",
     "FaceMeshModel",
     "FaceTracker",
     "Roi",
@@ -317,6 +323,71 @@ class FaceMeshModel:
     __call__ = run
 
 
+class FaceLandmarkerModel(FaceMeshModel):
+    """MediaPipe FaceLandmarker's landmark network: 478 landmarks and a face score.
+
+    Same crop and output conventions as :class:`FaceMeshModel`, a 256 x 256 input.
+
+    Args:
+        models_dir: model cache folder.
+
+    Raises:
+        ModelNotInstalledError: not installed (run ``torchface models install``).
+    """
+
+    input_size = 256
+    num_landmarks = 478
+
+    def __init__(self, models_dir=None):
+        self.net = _load_net(model_path("landmarker", models_dir))
+        names = list(self.net.getUnconnectedOutLayersNames())
+        # two outputs are scalars (face presence, a second flag): pick them by name
+        self._names = names
+        self._presence = names.index("Identity_1") if "Identity_1" in names else None
+
+    def run(self, image: np.ndarray, roi: Roi) -> tuple:
+        n = self.input_size
+        crop = self.crop(_check_image(image), roi)
+        blob = cv2.dnn.blobFromImage(crop, 1 / 255.0, (n, n), (0, 0, 0), swapRB=True)
+        self.net.setInput(blob)
+        outs = [np.asarray(o).reshape(-1) for o in self.net.forward(self._names)]
+        raw = next((o for o in outs if o.size == self.num_landmarks * 3), None)
+        if raw is None or self._presence is None:
+            raise RuntimeError(f"landmark network outputs {[o.size for o in outs]}: is this "
+                               "face_landmarks_detector.tflite?")
+        logit = outs[self._presence]
+        pts = raw.reshape(self.num_landmarks, 3).astype(np.float64)
+        m = roi.crop_to_image(n)
+        xy = pts[:, :2] @ m[:, :2].T + m[:, 2]
+        z = pts[:, 2] * (roi.size / n)
+        score = float(1 / (1 + math.exp(-float(np.clip(logit[0], -100, 100)))))
+        return np.concatenate([xy, z[:, None]], 1).astype(np.float32), score
+
+    __call__ = run
+
+
+def landmark_model(models_dir=None, model: str = "auto") -> FaceMeshModel:
+    """The landmark network to track with.
+
+    Args:
+        models_dir: model cache folder.
+        model: ``"478"`` (:class:`FaceLandmarkerModel`), ``"468"`` (:class:`FaceMeshModel`)
+            or ``"auto"``: the 478 one where installed, else the 468 one.
+
+    Raises:
+        ValueError: an unknown ``model``.
+        ModelNotInstalledError: the model asked for is not installed.
+    """
+    from torchface.video.models import landmarker_installed
+
+    model = str(model)
+    if model not in ("auto", "478", "468"):
+        raise ValueError(f"unknown landmark model {model!r}; expected 'auto', '478' or '468'")
+    if model == "478" or (model == "auto" and landmarker_installed(models_dir)):
+        return FaceLandmarkerModel(models_dir)
+    return FaceMeshModel(models_dir)
+
+
 # ----------------------------------------------------------------------------- tracker
 
 
@@ -325,7 +396,8 @@ class FaceMesh:
     """The face found in one frame.
 
     Attributes:
-        landmarks: ``(468, 3)`` float32, image pixels (``z`` relative depth, same scale).
+        landmarks: ``(P, 3)`` float32 (P = 468 or 478, see :attr:`FaceTracker.num_landmarks`),
+            image pixels (``z`` relative depth, same scale).
         score: face-mesh confidence in ``[0, 1]``.
         roi: the crop the landmarks came from.
         detected: ``True`` when the detector ran on this frame (``False``: tracked).
@@ -356,6 +428,11 @@ class FaceTracker:
             (faces too small or too large for the short-range detector); a face counts only if
             the face mesh scores it above ``min_tracking_score``.
         num_threads: OpenCV threads (default: leave OpenCV's setting).
+        model: landmark network, ``"auto"`` (478 points where installed, else 468), ``"478"``
+            or ``"468"`` (:func:`landmark_model`).
+
+    Attributes:
+        num_landmarks: 468 or 478; scheme: ``"mediapipe468"`` or ``"mediapipe478"``.
 
     Raises:
         ModelNotInstalledError: the models are not installed (run ``torchface models install``).
@@ -376,11 +453,14 @@ class FaceTracker:
         static: bool = False,
         haar_fallback: bool = False,
         num_threads: int | None = None,
+        model: str = "auto",
     ):
         if num_threads is not None:
             cv2.setNumThreads(int(num_threads))
         self.detector = BlazeFace(models_dir, min_score=min_detection_score)
-        self.mesh = FaceMeshModel(models_dir)
+        self.mesh = landmark_model(models_dir, model)
+        self.num_landmarks = self.mesh.num_landmarks
+        self.scheme = f"mediapipe{self.num_landmarks}"
         self.min_tracking_score = float(min_tracking_score)
         self.static = bool(static)
         self._haar = None

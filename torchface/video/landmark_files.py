@@ -1,13 +1,16 @@
 """Landmark tracks on disk: our ``.npz`` and OpenFace 2.0 ``.csv``.
 
-``.npz`` keys: ``landmarks`` ``(T, K, 2|3)`` float (pixels), ``scheme`` (``"ibug68"`` or
-``"mediapipe468"``), ``fps``, ``image_size`` ``(W, H)``, optional ``valid`` ``(T,)`` bool,
-``scores`` ``(T,)`` and ``times`` ``(T,)`` seconds.
+``.npz`` keys: ``landmarks`` ``(T, K, 2|3)`` float (pixels), ``scheme`` (``"ibug68"``,
+``"mediapipe468"`` or ``"mediapipe478"``), ``fps``, ``image_size`` ``(W, H)``, optional
+``valid`` ``(T,)`` bool, ``scores`` ``(T,)``, ``times`` ``(T,)`` seconds and the camera's
+intrinsics, ``camera`` ``(3, 3)`` pixels (or just ``focal``, pixels): tracking uses them
+instead of guessing or estimating the focal length.
 
 OpenFace 2.0 CSV (``FeatureExtraction`` output): columns ``frame``, ``timestamp``,
 ``confidence``, ``success``, ``x_0..x_67``, ``y_0..y_67`` (2D landmarks, pixels; the other
 columns are ignored; OpenFace pads names with a space, which is stripped). The same layout with
-468 columns (``x_0..x_467``, optional ``z_*``) reads as ``mediapipe468``; that is also what
+468 or 478 columns (``x_0..x_477``, optional ``z_*``) reads as ``mediapipe468`` /
+``mediapipe478``; that is also what
 :func:`write_landmarks` writes for ``.csv``.
 """
 
@@ -20,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from torchface.video.schemes import SCHEMES, mediapipe_to_ibug68
+from torchface.video.schemes import SCHEMES, convert_scheme
 
 __all__ = ["LandmarkTrack", "is_landmark_file", "read_landmarks", "write_landmarks"]
 
@@ -33,13 +36,15 @@ class LandmarkTrack:
         landmarks: ``(T, K, 2|3)`` float, image pixels (``x`` right, ``y`` down; ``z`` relative
             depth in the same scale for the 468 scheme). Frames with ``valid`` False hold
             anything (zeros or NaN).
-        scheme: ``"ibug68"`` (K = 68) or ``"mediapipe468"`` (K = 468).
+        scheme: ``"ibug68"`` (K = 68), ``"mediapipe468"`` (K = 468) or ``"mediapipe478"``.
         fps: frames per second.
         image_size: ``(W, H)`` of the frames in pixels, or ``None`` when the file does not say
             (OpenFace CSV).
         valid: ``(T,)`` bool, a face was found in the frame.
         scores: ``(T,)`` detector confidence, or ``None``.
         times: ``(T,)`` seconds, or ``None`` (then ``index / fps``).
+        camera: ``(3, 3)`` pinhole intrinsics in pixels of the camera that filmed it, or
+            ``None`` (unknown).
 
     Raises:
         ValueError: wrong shapes, an unknown scheme, a K that does not match the scheme.
@@ -52,6 +57,7 @@ class LandmarkTrack:
     valid: np.ndarray
     scores: np.ndarray | None = None
     times: np.ndarray | None = None
+    camera: np.ndarray | None = None
 
     def __post_init__(self):
         self.landmarks = np.asarray(self.landmarks)
@@ -84,6 +90,11 @@ class LandmarkTrack:
                 if v.shape != (lm.shape[0],):
                     raise ValueError(f"{name} must be ({lm.shape[0]},), got {v.shape}")
                 setattr(self, name, v)
+        if self.camera is not None:
+            cam = np.asarray(self.camera, np.float64)
+            if cam.shape != (3, 3) or not np.isfinite(cam).all() or cam[0, 0] <= 0:
+                raise ValueError(f"camera must be (3, 3) intrinsics with fx > 0, got {cam}")
+            self.camera = cam
 
     def __len__(self) -> int:
         return self.landmarks.shape[0]
@@ -100,8 +111,9 @@ class LandmarkTrack:
         """The same track in the 68-point iBUG scheme (see ``mediapipe_to_ibug68``)."""
         if self.scheme == "ibug68":
             return self
-        return LandmarkTrack(mediapipe_to_ibug68(self.landmarks), "ibug68", self.fps,
-                             self.image_size, self.valid, self.scores, self.times)
+        return LandmarkTrack(convert_scheme(self.landmarks, self.scheme, "ibug68"), "ibug68",
+                             self.fps, self.image_size, self.valid, self.scores, self.times,
+                             self.camera)
 
 
 def _scalar(v):
@@ -133,7 +145,15 @@ def _read_npz(path: Path, fps, image_size) -> LandmarkTrack:
             valid = np.isfinite(lm).all(axis=(1, 2)) & (np.abs(lm).sum(axis=(1, 2)) > 0)
         else:
             valid = np.ones(len(lm), bool)
-        extra = {k: np.asarray(data[k]) for k in ("scores", "times") if k in data.files}
+        extra = {k: np.asarray(data[k]) for k in ("scores", "times", "camera")
+                 if k in data.files}
+        if "camera" not in extra and "focal" in data.files:
+            if image_size is None:
+                raise ValueError("a focal length without image_size (needed for the "
+                                 "principal point)")
+            f = float(_scalar(data["focal"]))
+            extra["camera"] = np.array([[f, 0, image_size[0] / 2], [0, f, image_size[1] / 2],
+                                        [0, 0, 1]])
     return LandmarkTrack(lm, scheme, fps, image_size, valid, **extra)
 
 
@@ -149,11 +169,11 @@ def _read_csv(path: Path, fps, image_size) -> LandmarkTrack:
     k = 0
     while f"x_{k}" in col and f"y_{k}" in col:
         k += 1
-    scheme = {68: "ibug68", 468: "mediapipe468"}.get(k)
+    scheme = {68: "ibug68", 468: "mediapipe468", 478: "mediapipe478"}.get(k)
     if scheme is None:
         raise ValueError(
             f"landmark file {path} has {k} landmark columns x_0.., y_0..; expected 68 "
-            "(OpenFace 2.0 / iBUG) or 468 (MediaPipe)"
+            "(OpenFace 2.0 / iBUG), 468 or 478 (MediaPipe)"
         )
     if not rows:
         raise ValueError(f"landmark file {path} has no frames")
@@ -224,7 +244,8 @@ def write_landmarks(path, track: LandmarkTrack) -> Path:
     suffix = path.suffix.lower()
     path.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".npz":
-        extra = {k: getattr(track, k) for k in ("scores", "times") if getattr(track, k) is not None}
+        extra = {k: getattr(track, k) for k in ("scores", "times", "camera")
+                 if getattr(track, k) is not None}
         size = np.asarray(track.image_size if track.image_size is not None else (0, 0), np.int64)
         np.savez_compressed(path, landmarks=track.landmarks, scheme=np.str_(track.scheme),
                             fps=np.float64(track.fps), image_size=size, valid=track.valid,

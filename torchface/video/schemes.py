@@ -1,15 +1,20 @@
 """Landmark schemes and their correspondence to rig vertices.
 
-Two schemes:
+Three schemes:
 
 * ``"ibug68"``: the 68 iBUG / Multi-PIE points (dlib, OpenFace, FAN); 0-16 jaw line, 17-26
   brows, 27-35 nose, 36-47 eyes, 48-67 lips. A rig maps them through
   ``rig.landmarks["ibug68"]``.
 * ``"mediapipe468"``: MediaPipe's face mesh. :data:`MEDIAPIPE_TO_IBUG68` names the mesh point
   that stands for each iBUG point (:func:`mediapipe_to_ibug68`).
+* ``"mediapipe478"``: MediaPipe FaceLandmarker's 478 points, the 468 of the face mesh in the
+  same order and the two irises (468-472 right, 473-477 left: centre, then four around). The
+  irises follow the gaze, not the rig's shapes, so no rig vertex is given to them.
 
 :func:`scheme_vertices` answers, for a rig and a scheme, which points of the scheme are used and
 which rig vertex each one moves. For ``mediapipe468`` the answer is (first that applies):
+
+(the same for ``mediapipe478``, with its own model and ``rig.landmarks["mediapipe478"]``)
 
 1. the rig's own ``rig.landmarks["mediapipe468"]`` (468 vertex ids), if it has them;
 2. ``method="render"``: the face-mesh model itself places its points on the rig. The rig's
@@ -39,17 +44,27 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "EYE_CORNERS",
     "IBUG68_GROUPS",
     "MEDIAPIPE_TO_IBUG68",
     "SCHEMES",
     "default_cache_dir",
     "mediapipe_correspondence",
+    "convert_scheme",
     "mediapipe_to_ibug68",
     "scheme_vertices",
 ]
 
 #: number of points of each landmark scheme
-SCHEMES = {"ibug68": 68, "mediapipe468": 468}
+SCHEMES = {"ibug68": 68, "mediapipe468": 468, "mediapipe478": 478}
+#: outer eye corners of each scheme (subject's right, subject's left): the inter-ocular
+#: distance and the crop rotation
+EYE_CORNERS = {"ibug68": (36, 45), "mediapipe468": (33, 263), "mediapipe478": (33, 263)}
+#: the landmark network that gives each MediaPipe scheme (:func:`torchface.video.detector.
+#: landmark_model`)
+SCHEME_MODEL = {"mediapipe468": "468", "mediapipe478": "478"}
+#: how many leading points of a MediaPipe scheme sit on the face (the rest are irises)
+FACE_POINTS = 468
 
 #: for iBUG point i, the MediaPipe face-mesh point that stands for it. Eye corners (36/39,
 #: 42/45), mouth corners (48/54), lip middles (51/57/62/66), nose tip (30) and chin (8) are
@@ -79,24 +94,54 @@ def mediapipe_to_ibug68(points):
     """The 68 iBUG points of MediaPipe face-mesh landmarks (see :data:`MEDIAPIPE_TO_IBUG68`).
 
     Args:
-        points: ``(..., 468, D)`` ndarray or tensor (any ``D``, e.g. 2 or 3).
+        points: ``(..., 468, D)`` or ``(..., 478, D)`` ndarray or tensor (any ``D``).
 
     Returns:
         ``(..., 68, D)``, same type, dtype and device.
 
     Raises:
-        ValueError: the point axis is not 468 long.
+        ValueError: the point axis is not 468 or 478 long.
 
     Example:
         >>> mediapipe_to_ibug68(np.zeros((10, 468, 3))).shape
         (10, 68, 3)
     """
     shape = tuple(points.shape)
-    if len(shape) < 2 or shape[-2] != 468:
-        raise ValueError(f"points must be (..., 468, D) face-mesh landmarks, got {shape}")
+    if len(shape) < 2 or shape[-2] not in (468, 478):
+        raise ValueError(f"points must be (..., 468 or 478, D) face-mesh landmarks, got "
+                         f"{shape}")
     if isinstance(points, Tensor):
         return points[..., torch.as_tensor(MEDIAPIPE_TO_IBUG68, device=points.device), :]
     return np.asarray(points)[..., MEDIAPIPE_TO_IBUG68, :]
+
+
+def convert_scheme(points, source: str, target: str):
+    """Landmarks of one scheme as another: ``mediapipe478 -> mediapipe468`` (its first 468
+    points), either MediaPipe scheme ``-> ibug68`` (:func:`mediapipe_to_ibug68`), or as is.
+
+    Args:
+        points: ``(..., P, D)`` ndarray or tensor of scheme ``source``.
+        source, target: scheme names (:data:`SCHEMES`).
+
+    Returns:
+        ``(..., P', D)``, same type.
+
+    Raises:
+        ValueError: an unknown scheme, a wrong point count, or no such conversion.
+    """
+    for s in (source, target):
+        if s not in SCHEMES:
+            raise ValueError(f"unknown landmark scheme {s!r}; expected one of {sorted(SCHEMES)}")
+    if points.shape[-2] != SCHEMES[source]:
+        raise ValueError(f"{source} landmarks must be (..., {SCHEMES[source]}, D), got "
+                         f"{tuple(points.shape)}")
+    if source == target:
+        return points
+    if target == "ibug68" and source.startswith("mediapipe"):
+        return mediapipe_to_ibug68(points)
+    if source == "mediapipe478" and target == "mediapipe468":
+        return points[..., :FACE_POINTS, :]
+    raise ValueError(f"cannot use {source} landmarks as {target}")
 
 
 def default_cache_dir() -> Path:
@@ -207,8 +252,9 @@ def render_neutral(rig, *, image_size: int = 512, supersample: int = 2):
     return bgr, to_pixels, visible.numpy(), 0.42 * image_size
 
 
-def mediapipe_correspondence(rig, models_dir=None, *, cache: bool = True) -> dict:
-    """Place MediaPipe's 468 face-mesh points on a rig by running the model on its render.
+def mediapipe_correspondence(rig, models_dir=None, *, cache: bool = True,
+                             scheme: str = "mediapipe468") -> dict:
+    """Place MediaPipe's face-mesh points on a rig by running the model on its render.
 
     See the module docstring (``method="render"``) for the procedure.
 
@@ -216,6 +262,8 @@ def mediapipe_correspondence(rig, models_dir=None, *, cache: bool = True) -> dic
         rig: a :class:`~torchface.core.rig.BlendshapeRig` with triangles (``rig.faces``).
         models_dir: model cache folder.
         cache: use and fill the memory and disk caches.
+        scheme: ``"mediapipe468"`` (the face mesh) or ``"mediapipe478"`` (FaceLandmarker's
+            network; its iris points get no vertex).
 
     Returns:
         dict with ``point_ids`` ``(K',)`` and ``vertex_ids`` ``(K',)`` int64 ndarrays,
@@ -228,14 +276,18 @@ def mediapipe_correspondence(rig, models_dir=None, *, cache: bool = True) -> dic
         ModelNotInstalledError: the models are missing.
         RuntimeError: the model does not see a face in the render.
     """
-    from torchface.video.detector import EYE_CORNERS, FaceMeshModel, Roi
+    from torchface.video.detector import Roi, landmark_model
     from torchface.video.models import model_sha256
 
+    if scheme not in SCHEME_MODEL:
+        raise ValueError(f"no face-mesh model for scheme {scheme!r}; expected one of "
+                         f"{sorted(SCHEME_MODEL)}")
     if rig.faces.numel() == 0:
-        raise ValueError("the rig has no triangles: cannot render it to place the 468 "
-                         "face-mesh points (use method='ibug68')")
-    key = _rig_key(rig, model_sha256("mesh", models_dir))
-    disk = default_cache_dir() / f"mediapipe468_{key}.npz"
+        raise ValueError(f"the rig has no triangles: cannot render it to place the {scheme} "
+                         "points (use method='ibug68')")
+    file = "mesh" if scheme == "mediapipe468" else "landmarker"
+    key = _rig_key(rig, model_sha256(file, models_dir))
+    disk = default_cache_dir() / f"{scheme}_{key}.npz"
     if cache and key in _MEMORY_CACHE:
         return _MEMORY_CACHE[key]
     if cache and disk.is_file():
@@ -250,7 +302,8 @@ def mediapipe_correspondence(rig, models_dir=None, *, cache: bool = True) -> dic
             pass
 
     image, to_pixels, visible, face_px = render_neutral(rig)
-    model = FaceMeshModel(models_dir)
+    model = landmark_model(models_dir, SCHEME_MODEL[scheme])
+    a, b = EYE_CORNERS[scheme]
     ibug = _full_ibug68(rig)
     if ibug is not None:
         pts = to_pixels(rig.neutral.detach().cpu().double().numpy()[ibug.cpu().numpy()])[:, :2]
@@ -260,8 +313,7 @@ def mediapipe_correspondence(rig, models_dir=None, *, cache: bool = True) -> dic
         roi = Roi(center=(s / 2, s / 2), size=face_px * 1.6, angle=0.0)
     for _ in range(3):  # refine the crop from the model's own points, as tracking does
         landmarks, score = model.run(image, roi)
-        roi = Roi.from_points(landmarks[:, :2], landmarks[EYE_CORNERS[0], :2],
-                              landmarks[EYE_CORNERS[1], :2])
+        roi = Roi.from_points(landmarks[:FACE_POINTS, :2], landmarks[a, :2], landmarks[b, :2])
     if score < 0.5:
         raise RuntimeError(
             f"the face-mesh model does not see a face in the render of this rig (score "
@@ -274,6 +326,7 @@ def mediapipe_correspondence(rig, models_dir=None, *, cache: bool = True) -> dic
     tree = cKDTree(to_pixels(neutral[vis_ids])[:, :2])
     dist, nearest = tree.query(landmarks[:, :2].astype(np.float64))
     keep = dist <= 0.03 * face_px
+    keep[FACE_POINTS:] = False  # the irises move with the gaze, not with the rig's shapes
     result = {
         "key": key,
         "point_ids": np.flatnonzero(keep).astype(np.int64),
@@ -299,8 +352,8 @@ def scheme_vertices(rig, scheme: str, *, method: str = "auto", models_dir=None) 
 
     Args:
         rig: a :class:`~torchface.core.rig.BlendshapeRig`.
-        scheme: ``"ibug68"`` or ``"mediapipe468"``.
-        method: for ``mediapipe468`` without the rig's own ``mediapipe468`` landmarks:
+        scheme: ``"ibug68"``, ``"mediapipe468"`` or ``"mediapipe478"``.
+        method: for the MediaPipe schemes without the rig's own landmarks of that scheme:
             ``"render"`` (run the face mesh on a render of the rig, cached), ``"ibug68"`` (the
             68 points of :data:`MEDIAPIPE_TO_IBUG68` on the rig's ``ibug68`` vertices) or
             ``"auto"`` (render when possible, else ibug68); ignored for ``ibug68``.
@@ -326,19 +379,24 @@ def scheme_vertices(rig, scheme: str, *, method: str = "auto", models_dir=None) 
     if scheme == "ibug68":
         ids = _need_ibug68(rig).to(device)
         return torch.arange(68, device=device), ids.long()
-    own = (getattr(rig, "landmarks", None) or {}).get("mediapipe468")
+    lms = getattr(rig, "landmarks", None) or {}
+    own = lms.get(scheme)
+    if own is None and scheme == "mediapipe478":
+        own = lms.get("mediapipe468")  # the 478 points start with the 468 of the mesh
     if own is not None:
-        if own.numel() != 468:
-            raise ValueError(f"the rig's 'mediapipe468' landmarks have {own.numel()} entries, "
-                             "expected 468")
-        return torch.arange(468, device=device), own.to(device).long()
+        if own.numel() != FACE_POINTS:
+            raise ValueError(f"the rig's {scheme!r} landmarks have {own.numel()} entries, "
+                             f"expected {FACE_POINTS}")
+        return torch.arange(FACE_POINTS, device=device), own.to(device).long()
     if method == "auto":
-        from torchface.video.models import models_installed
+        from torchface.video.models import landmarker_installed, models_installed
 
-        method = "render" if rig.faces.numel() and models_installed(models_dir) else "ibug68"
+        have = models_installed(models_dir) and (
+            scheme == "mediapipe468" or landmarker_installed(models_dir))
+        method = "render" if rig.faces.numel() and have else "ibug68"
         if method == "ibug68":
             warnings.warn(
-                "mediapipe468 on this rig uses only the 68 iBUG-equivalent points ("
+                f"{scheme} on this rig uses only the 68 iBUG-equivalent points ("
                 + ("the rig has no triangles" if not rig.faces.numel()
                    else "models not installed: run `torchface models install`") + ")",
                 stacklevel=2,
@@ -346,6 +404,6 @@ def scheme_vertices(rig, scheme: str, *, method: str = "auto", models_dir=None) 
     if method == "ibug68":
         ids = _need_ibug68(rig).to(device).long()
         return torch.as_tensor(MEDIAPIPE_TO_IBUG68, device=device), ids
-    corr = mediapipe_correspondence(rig, models_dir)
+    corr = mediapipe_correspondence(rig, models_dir, scheme=scheme)
     return (torch.as_tensor(corr["point_ids"], device=device),
             torch.as_tensor(corr["vertex_ids"], device=device))

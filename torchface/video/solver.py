@@ -1,0 +1,369 @@
+r"""Head pose and blendshape weights for batches of frames of one sequence.
+
+Two fits of the same model, the person's landmarks ``X(w) = N_p + D w`` (``N_p`` the person's
+neutral at the landmark vertices, ``D`` the rig's deltas there) seen through a pinhole camera:
+
+* ``fit="joint"`` (default): the reprojection error is minimised over head pose and weights
+  together. Each iteration is one Levenberg-Marquardt step of the pose on the current face,
+  then the exact box-QP of eq (9) on the image residual linearised in the weights (the
+  projection's Jacobian times the deltas, the residual scaled by each point's depth so it is
+  in rig units and ``lambda`` keeps its meaning); it stops when no frame's weights move by
+  more than ``tol`` (or after ``max_iter``). All frames of a batch at once, each warm-started
+  from the previous batch's last frame where given.
+* ``fit="alternate"``: the earlier fixed alternation: pose on the current face, lift the
+  landmarks to 3D at the face's depth (:class:`~torchface.video.lift.Lifter`), eq (9) on that
+  3D sketch, ``iterations`` times.
+
+Against the L1 penalty's shrinkage, ``refit=True`` re-solves each frame's weights on
+the support the penalty chose with a penalty a tenth as large; ``refit=False`` is the plain
+eq (9).
+
+Points whose image position is NaN are missing: they take no part in that frame's pose or fit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from torchface.video.lift import (
+    Lifter,
+    axis_angle_to_matrix,
+    camera_matrix,
+    estimate_neutral,
+    project,
+    solve_pose,
+)
+from torchface.video.schemes import SCHEMES
+
+__all__ = ["SequenceSolver", "correspondence"]
+
+FITS = ("joint", "alternate")
+
+
+def correspondence(rig, scheme: str):
+    """``(point_ids, vertex_ids)`` LongTensors of a scheme on a rig
+    (:func:`torchface.video.scheme_vertices`)."""
+    from torchface.video.schemes import scheme_vertices
+
+    if scheme not in SCHEMES:
+        raise ValueError(f"unknown landmark scheme {scheme!r}; expected one of {sorted(SCHEMES)}")
+    pts, verts = scheme_vertices(rig, scheme)
+    return (torch.as_tensor(np.asarray(pts.cpu()), dtype=torch.long),
+            torch.as_tensor(np.asarray(verts.cpu()), dtype=torch.long))
+
+
+class SequenceSolver:
+    r"""Pose and eq (9) for batches of frames of one sequence (see the module docstring).
+
+    Args:
+        rig: the :class:`~torchface.core.rig.BlendshapeRig`.
+        scheme: ``"ibug68"``, ``"mediapipe468"`` or ``"mediapipe478"``.
+        image_size: ``(W, H)``.
+        focal: focal length in pixels (default ``max(W, H)``), or ``camera``.
+        camera: ``(3, 3)`` intrinsics (overrides ``focal``).
+        lam, gamma, lower, upper, solver: eq (9) (:func:`~torchface.core.fit.fit_weights`).
+        iterations: pose/expression alternations per frame (``fit="alternate"``).
+        fit: ``"joint"`` or ``"alternate"``.
+        refit: re-fit the weights on their support with a tenth of the penalty.
+        max_iter, tol: the joint fit's iteration cap and weight-change tolerance.
+
+    Raises:
+        ValueError: an unknown scheme or fit, a rig without the scheme's landmarks.
+    """
+
+    def __init__(self, rig, scheme: str, image_size, *, focal=None, camera=None, lam=None,
+                 gamma=0.0, lower=0.0, upper=1.0, solver="exact", iterations: int = 3,
+                 fit: str = "joint", refit: bool = False, max_iter: int = 12,
+                 tol: float = 2e-3) -> None:
+        from torchface.core.fit import default_lambda
+
+        if fit not in FITS:
+            raise ValueError(f"unknown fit {fit!r}; expected one of {FITS}")
+        self.rig = rig
+        self.scheme = scheme
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.point_ids, self.vertex_ids = correspondence(rig, scheme)
+        if self.point_ids.numel() < 6:
+            raise ValueError(f"only {self.point_ids.numel()} {scheme} landmarks have a rig "
+                             "vertex; at least 6 are needed")
+        if camera is not None:
+            self.camera = torch.as_tensor(np.asarray(camera), dtype=rig.dtype).reshape(3, 3)
+        else:
+            self.camera = camera_matrix(self.image_size, focal, dtype=rig.dtype)
+        self.lifter = Lifter(rig, self.vertex_ids.to(rig.device), self.camera)
+        K = self.point_ids.numel()
+        self.lam = default_lambda(K) if lam is None else float(lam)
+        self.gamma = float(gamma)
+        self.lower, self.upper = lower, upper
+        self.solver = solver
+        self.iterations = max(1, int(iterations))
+        self.fit_mode = fit
+        self.refit = bool(refit)
+        self.max_iter = int(max_iter)
+        self.tol = float(tol)
+        self.uses_z = scheme.startswith("mediapipe")
+        D = self.lifter.deltas
+        self._s2 = float(D.double().pow(2).sum() / (K * D.shape[0]))
+        width = float(rig.neutral[:, 0].max() - rig.neutral[:, 0].min())
+        # a frontal face filling 40 % of the frame: the pose shown before any face was seen
+        self.rest_pose = torch.tensor(
+            [0, 0, 0, 0, 0, -float(self.camera[0, 0]) * width / (0.4 * self.image_size[0])],
+            dtype=rig.dtype)
+
+    def set_camera(self, camera: Tensor) -> None:
+        """Use ``(3, 3)`` intrinsics from now on."""
+        self.camera = torch.as_tensor(camera, dtype=self.rig.dtype).reshape(3, 3)
+        self.lifter.camera = self.camera.to(self.lifter.rig_neutral)
+
+    # ---------------------------------------------------------------------------- pieces
+    def split(self, points: Tensor):
+        """``(B, P, D)`` scheme points -> ``uv (B, K, 2)``, ``z (B, K) | None``,
+        ``mask (B, K)`` bool (finite points), with NaN points zeroed."""
+        pts = points[:, self.point_ids].to(self.rig.dtype)
+        mask = torch.isfinite(pts[..., :2]).all(-1)
+        pts = torch.nan_to_num(pts)
+        uv = pts[..., :2]
+        z = pts[..., 2] if (self.uses_z and pts.shape[-1] > 2) else None
+        return uv, z, mask
+
+    def _fit3d(self, sketch: Tensor, init=None, lam=None, upper=None) -> Tensor:
+        from torchface.core.fit import fit_weights
+
+        # LBFGS needs autograd even where the caller runs under no_grad
+        with torch.enable_grad() if self.solver == "lbfgs" else torch.no_grad():
+            w = fit_weights(self.rig, sketch.detach(), lam=self.lam if lam is None else lam,
+                            gamma=self.gamma, lower=self.lower,
+                            upper=self.upper if upper is None else upper,
+                            vertices=self.vertex_ids, solver=self.solver, init=init)
+        return w.detach()
+
+    def _pose(self, uv, mask, weights=None, init=None, iterations=None):
+        L = self.lifter
+        X = L.shape(weights).expand(uv.shape[0], -1, -1)
+        w = L.rigidity[None] * mask.to(uv.dtype)
+        if iterations is None:
+            iterations = L.pose_iterations if init is None else 2
+        return solve_pose(X, uv, self.camera, weights=w, init=init, iterations=iterations)
+
+    def _weight_qp(self, uv, mask, pose, w0, lam, upper):
+        """The box-QP of the weights on the image residual linearised at ``(pose, w0)``."""
+        from torchface.core.solvers import solve_box_qp
+
+        L = self.lifter
+        cam = self.camera.to(uv)
+        f = cam[0, 0]
+        x = (uv[..., 0] - cam[0, 2]) / f
+        y = -(uv[..., 1] - cam[1, 2]) / f
+        R = axis_angle_to_matrix(pose[:, :3])
+        X = L.shape(w0)
+        P = X @ R.transpose(-1, -2) + pose[:, None, 3:]
+        d = (-P[..., 2]).clamp_min(1e-9)
+        px, py = P[..., 0] / d, P[..., 1] / d
+        # d proj / d P, times the depth (the residual in rig units at the point's depth)
+        RD = torch.einsum("bij,nkj->bkin", R, L.deltas.to(uv))  # (B, K, 3, N)
+        Jx = RD[:, :, 0] + px[..., None] * RD[:, :, 2]
+        Jy = RD[:, :, 1] + py[..., None] * RD[:, :, 2]
+        m = mask.to(uv.dtype)[..., None]
+        A = torch.cat([Jx * m, Jy * m], 1)  # (B, 2K, N)
+        e = torch.cat([(px - x) * d * m[..., 0], (py - y) * d * m[..., 0]], 1)  # (B, 2K)
+        b = e - (A @ w0[..., None]).squeeze(-1)
+        n = mask.sum(-1).clamp_min(1).to(uv.dtype)[:, None, None]
+        # 1.5: two of three coordinates are seen; keeps lambda on the scale of a 3D sketch
+        scale = 1.5 / (n * self._s2)
+        Q = 2 * scale * (A.transpose(-1, -2) @ A)
+        q = 2 * scale[..., 0] * (A.transpose(-1, -2) @ b[..., None]).squeeze(-1) + lam
+        if self.gamma:
+            Q = Q + 2 * lam * self.gamma * torch.eye(Q.shape[-1], dtype=Q.dtype,
+                                                     device=Q.device)
+        return solve_box_qp(Q, q, self.lower, upper, init=w0)
+
+    def _solve_joint(self, uv, mask, init=None):
+        B = uv.shape[0]
+        N = self.rig.num_shapes
+        dtype = uv.dtype
+        if init is None:
+            pose = self._pose(uv, mask)
+            w = torch.zeros(B, N, dtype=dtype)
+        else:
+            pose, w = init
+            pose = self._pose(uv, mask, w, init=pose)
+        upper = self.upper
+        for it in range(self.max_iter):
+            w_new = self._weight_qp(uv, mask, pose, w, self.lam, upper)
+            pose = self._pose(uv, mask, w_new, init=pose, iterations=2)
+            delta = float((w_new - w).abs().max()) if B else 0.0
+            w = w_new
+            if it and delta < self.tol:
+                break
+        if self.refit:
+            # the penalty picked the support; its shrinkage of the weights is undone
+            hi = self.upper if self.upper is not None else float("inf")
+            support = torch.where(w > 1e-3, torch.full_like(w, hi), torch.zeros_like(w))
+            for _ in range(2):
+                w = self._weight_qp(uv, mask, pose, w, 0.1 * self.lam, support)
+                pose = self._pose(uv, mask, w, init=pose, iterations=2)
+        return pose, w
+
+    def _solve_alternate(self, uv, z, mask):
+        L = self.lifter
+        pose = self._pose(uv, mask)
+        w = None
+        for it in range(self.iterations):
+            if it:
+                pose = self._pose(uv, mask, w, init=pose)
+            sketch = L.sketch(uv, pose, w, z)
+            # a missing point sits on the current face: it pulls no weight anywhere
+            if not bool(mask.all()):
+                sketch = torch.where(mask[..., None], sketch,
+                                     L.rig_neutral + L.shape(w) - L.neutral)
+            w = self._fit3d(sketch, init=w)
+        return pose, w
+
+    # ---------------------------------------------------------------------------- public
+    def solve(self, points: Tensor, init=None) -> dict:
+        """Per-frame pose and weights of ``points (B, P, D)`` (frames with a face only).
+
+        Args:
+            points: scheme landmarks, pixels (NaN: a missing point).
+            init: ``(pose (B, 6), weights (B, N))`` to start the joint fit from (e.g. the
+                previous frame's, repeated), or ``None``.
+
+        Returns:
+            dict of ``pose (B, 6)``, ``weights (B, N)``, ``rms (B,)`` (eq 10 between the
+            fitted landmark vertices and the landmarks lifted at the fitted pose, rig units)
+            and ``residual (B,)`` (mean reprojection error of the points seen, pixels).
+        """
+        uv, z, mask = self.split(points)
+        L = self.lifter
+        with torch.no_grad():
+            if self.fit_mode == "joint":
+                pose, w = self._solve_joint(uv, mask, init)
+            else:
+                pose, w = self._solve_alternate(uv, z, mask)
+            sketch = L.sketch(uv, pose, w, z)
+            fitted = L.rig_neutral + torch.einsum("bn,nkc->bkc", w.to(L.deltas), L.deltas)
+            m = mask.to(uv.dtype)
+            n = m.sum(-1).clamp_min(1)
+            rms = (((fitted - sketch).pow(2).sum(-1) * m).sum(-1) / n).sqrt()
+            proj = project(L.shape(w), pose, self.camera)
+            residual = ((proj - uv).norm(dim=-1) * m).sum(-1) / n
+        return {"pose": pose, "weights": w, "rms": rms, "residual": residual}
+
+    def neutral_from(self, points: Tensor, rounds: int = 2, quantile: float = 0.25):
+        """Estimate the person's neutral from frames ``points (T, P, D)`` (all with a face).
+
+        Each round fits pose and weights, lifts the landmarks to 3D at the fitted face's
+        depth, and sets the neutral to the per-coordinate median over the least expressive
+        ``quantile`` of the frames. The first round fits against the rig's neutral, so what
+        the person's face and the detector's static bias differ by is kept in the neutral (not
+        read as expression); later rounds fit against that neutral and take what expression
+        is still fitted *out* of the lifted landmarks (``lifted - D w``), so frames that are
+        not quite at rest do not pull the neutral towards a grimace.
+
+        Returns:
+            ``(neutral (K, 3), frames (k,) indices used, activation float)``: the mean sum of
+            the weights of the least expressive frames fitted against the rig's own neutral
+            (first round); large when no frame of the clip looks neutral.
+        """
+        L = self.lifter
+        uv, z, mask = self.split(points)
+        L.set_neutral(L.rig_neutral)
+        used, act = None, None
+        for r in range(max(1, rounds)):
+            sol = self.solve(points)
+            lifted = L.lift(uv, sol["pose"], sol["weights"], z)
+            if r:
+                # against a neutral of the clip's own: what is still fitted is expression
+                expr = torch.einsum("bn,nkc->bkc", sol["weights"].to(L.deltas), L.deltas)
+                lifted = lifted - expr
+            bare = torch.where(mask[..., None], lifted, torch.full_like(lifted, np.nan))
+            activation = sol["weights"].sum(-1)
+            k = max(1, int(round(quantile * bare.shape[0])))
+            used = torch.argsort(activation, stable=True)[:k]
+            act = float(activation[used].mean()) if act is None else act
+            est = bare[used].nanmedian(0).values
+            L.set_neutral(torch.where(torch.isfinite(est), est, L.neutral))
+        return L.neutral, used, act
+
+    def rigid_residual(self, points: Tensor, rounds: int = 2) -> float:
+        """How well one rigid face explains frames ``points (T, P, D)``: the rigidity-weighted
+        mean reprojection error (pixels) of the neutral lifted from the frames themselves
+        (median over frames), posed per frame. Only the right camera lets one shape fit a
+        head seen turning and nearing; expression weights are left out, so they cannot
+        absorb the perspective. The solver's neutral is left at that estimate."""
+        L = self.lifter
+        uv, z, mask = self.split(points)
+        L.set_neutral(L.rig_neutral)
+        pose = self._pose(uv, mask)
+        for _ in range(max(1, rounds)):
+            lifted = L.lift(uv, pose, None, z)
+            lifted = torch.where(mask[..., None], lifted, torch.full_like(lifted, np.nan))
+            est = lifted.nanmedian(0).values
+            L.set_neutral(torch.where(torch.isfinite(est), est, L.rig_neutral))
+            pose = self._pose(uv, mask, init=pose, iterations=4)
+        proj = project(L.shape(None), pose, self.camera)
+        w = L.rigidity[None] * mask.to(uv.dtype)
+        return float(((proj - uv).norm(dim=-1) * w).sum() / w.sum().clamp_min(1e-12))
+
+    def calibrate(self, points: Tensor, valid: Tensor, neutral_frame: int | None = None,
+                  first_index: int = 0, *, neutral_frames=None) -> Tensor:
+        """Estimate the person's neutral landmarks and use them from now on.
+
+        Args:
+            points: ``(T, P, D)`` landmarks of the calibration frames.
+            valid: ``(T,)`` bool.
+            neutral_frame: absolute index of one neutral frame, or ``None``.
+            first_index: absolute index of ``points[0]``.
+            neutral_frames: ``(a, b)`` absolute frame range ``a <= i < b`` showing the neutral
+                face (its robust estimate, :meth:`neutral_from`, over those frames only).
+
+        Returns:
+            ``(K, 3)`` the neutral (rig frame, rig units).
+
+        Raises:
+            ValueError: no face in the calibration frames, or none in ``neutral_frame(s)``.
+        """
+        L = self.lifter
+        self.neutral_activation = float("nan")
+        self.neutral_frames = None
+        if neutral_frame is not None:
+            k = int(neutral_frame) - first_index
+            if not (0 <= k < points.shape[0]) or not bool(valid[k]):
+                raise ValueError(f"neutral frame {neutral_frame} has no face")
+            uv, z, mask = self.split(points[k:k + 1])
+            L.set_neutral(L.rig_neutral)
+            pose = self._pose(uv, mask)
+            lifted = L.lift(uv, pose, None, z)[0]
+            L.set_neutral(torch.where(mask[0, :, None], lifted, L.rig_neutral))
+            return L.neutral
+        sel = valid.clone()
+        if neutral_frames is not None:
+            a, b = (int(v) - first_index for v in neutral_frames)
+            rng = torch.zeros_like(sel)
+            rng[max(a, 0):max(b, 0)] = True
+            sel &= rng
+            if not bool(sel.any()):
+                raise ValueError(f"no face in the neutral frames {neutral_frames[0]}:"
+                                 f"{neutral_frames[1]}")
+        idx = sel.nonzero().flatten()
+        if idx.numel() == 0:
+            raise ValueError("no face found in the calibration frames")
+        if self.fit_mode == "alternate":
+            uv, z, _ = self.split(points[idx])
+            L.set_neutral(L.rig_neutral)
+            for _ in range(2):
+                sol = self.solve(points[idx])
+                lifted = L.lift(uv, sol["pose"], sol["weights"], z)
+                L.set_neutral(estimate_neutral(lifted, sol["weights"].sum(-1)))
+            return L.neutral
+        quantile = 0.5 if neutral_frames is not None else 0.25
+        _, used, act = self.neutral_from(points[idx], quantile=quantile)
+        self.neutral_frames = idx[used] + first_index
+        self.neutral_activation = act
+        return L.neutral
+
+    def project_fitted(self, pose: Tensor, weights: Tensor) -> Tensor:
+        """``(B, K, 2)`` pixels of the fitted face's landmark vertices."""
+        return project(self.lifter.shape(weights), pose, self.camera)
