@@ -55,8 +55,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "20%% faster, a little less accurate)")
     parser.add_argument("--focal", type=number(float, min=0, min_open=True, max=1e7,
                                                why="pixels"),
-                        default=None, help="focal length in pixels (default max(W, H))")
-    parser.add_argument("--scheme", choices=("ibug68", "mediapipe468"), default=None,
+                        default=None, help="focal length in pixels (default: the landmark "
+                                           "file's intrinsics, else estimated)")
+    parser.add_argument("--fov", type=number(float, min=1, max=179, why="degrees"),
+                        default=None, metavar="DEG",
+                        help="horizontal field of view in degrees (instead of --focal; "
+                             "default: the landmark file's intrinsics, else estimated)")
+    parser.add_argument("--no-focal-estimate", action="store_true",
+                        help="with no --focal/--fov, assume max(W, H) instead of estimating")
+    parser.add_argument("--neutral-frames", default=None, metavar="A:B",
+                        help="frames A..B-1 show the neutral face")
+    parser.add_argument("--neutral", default=None, metavar="FILE",
+                        help="the person's neutral from an earlier run (its track_state.npz)")
+    parser.add_argument("--model", choices=("auto", "478", "468"), default="auto",
+                        help="landmark network for videos/images (default: 478 points where "
+                             "installed, else 468)")
+    parser.add_argument("--fit", choices=("joint", "alternate"), default="joint",
+                        help="pose and weights fitted to the image together (default) or the "
+                             "older fixed alternation")
+    parser.add_argument("--no-refit", action="store_true",
+                        help="plain eq (9): keep the L1 penalty's shrinkage")
+    parser.add_argument("--scheme", choices=("ibug68", "mediapipe468", "mediapipe478"),
+                        default=None,
                         help="landmark scheme to fit (default: the source's / automatic)")
     parser.add_argument("--units", choices=("m", "cm", "mm"), default=None,
                         help="the rig's length units, where its files do not say")
@@ -91,7 +111,39 @@ def _settings(args) -> dict:
     return {"smooth": float(args.smooth), "lam": -1.0 if args.lam is None else float(args.lam),
             "gamma": float(args.gamma), "solver": args.solver,
             "focal": -1.0 if args.focal is None else float(args.focal),
-            "iterations": int(args.iterations)}
+            "iterations": int(args.iterations),
+            "fov": -1.0 if getattr(args, "fov", None) is None else float(args.fov),
+            "fit": getattr(args, "fit", "joint"), "refit": not getattr(args, "no_refit", False)}
+
+
+def _neutral_options(args, rig) -> dict:
+    """``neutral_frames`` / ``neutral`` of track_iter from the options."""
+    from pathlib import Path
+
+    import numpy as np
+    import torch
+
+    from torchface.cli import CommandError
+
+    out = {}
+    if args.neutral_frames:
+        try:
+            a, b = (int(v) for v in args.neutral_frames.split(":"))
+        except ValueError:
+            raise CommandError(f"--neutral-frames must be A:B (two frame numbers), got "
+                               f"{args.neutral_frames!r}") from None
+        if not 0 <= a < b:
+            raise CommandError(f"--neutral-frames A:B needs 0 <= A < B, got {a}:{b}")
+        out["neutral_frames"] = (a, b)
+    if args.neutral:
+        path = Path(args.neutral)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                out["neutral"] = torch.from_numpy(z["neutral"]).to(rig.dtype)
+        except (OSError, KeyError, ValueError) as exc:
+            raise CommandError(f"--neutral {path}: not a track_state.npz with a 'neutral' "
+                               f"array ({exc})") from None
+    return out
 
 
 def _envelope(blocks, T: int, points: int):
@@ -171,8 +223,8 @@ def run(args) -> int:
     if not is_landmark_file(args.source):
         from torchface.video.faces import SelectedFaceTracker, largest_face_tracker
 
-        face_tracker = largest_face_tracker() if faces == "largest" else \
-            SelectedFaceTracker(faces)
+        face_tracker = largest_face_tracker(model=getattr(args, "model", "auto")) \
+            if faces == "largest" else SelectedFaceTracker(faces)
     track_clip(args, tracker=face_tracker)
     seen = getattr(face_tracker, "max_faces", 0)
     if seen > 1:
@@ -304,6 +356,14 @@ def _run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> di
     if took_over:
         print(f"torchface track: note: took over the lock of a run that is gone "
               f"({describe_holder(took_over)})", file=sys.stderr)
+    if args.focal is not None and args.fov is not None:
+        raise CommandError("give --focal or --fov, not both")
+    try:
+        extra = _neutral_options(args, rig)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    if neutral is not None:
+        extra.pop("neutral", None)
     keep_landmarks = not args.no_preview
     acc = {"frames": [], "landmarks": [], "fitted": []}
     info: dict = {}
@@ -316,12 +376,14 @@ def _run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> di
         tracker = ScoreRecorder(tracker)
     try:
         for chunk in track_iter(src, rig, smooth=args.smooth,
-                                     neutral_frame=args.neutral_frame, solver=args.solver,
-                                     lam=args.lam, gamma=args.gamma, focal=args.focal,
-                                     scheme=args.scheme, chunk_size=args.chunk, start=start,
-                                     iterations=args.iterations,
-                                     tracker=tracker,
-                                     neutral=neutral, progress=None, info=info):
+                                neutral_frame=args.neutral_frame, solver=args.solver,
+                                lam=args.lam, gamma=args.gamma, focal=args.focal,
+                                scheme=args.scheme, chunk_size=args.chunk, start=start,
+                                iterations=args.iterations, fov=args.fov, fit=args.fit,
+                                refit=not args.no_refit,
+                                estimate_focal=not args.no_focal_estimate,
+                                tracker=tracker,
+                                **{"neutral": neutral, **extra}, progress=None, info=info):
             if n_rows == 0 and neutral is None:
                 sol = info["solver"]
                 with atomic_path(state_path) as tmp:
