@@ -141,3 +141,59 @@ def test_bad_input(ict, ict_rig, case):
         no_lm._landmark_names = []
         IntermediateSpace(no_lm, mesh, landmarks=target.landmarks)
     assert torch.isfinite(case[3].weights).all()
+
+
+@pytest.fixture(scope="module")
+def same_topology_space(ict, ict_rig):
+    target = _target(ict, 2, subdivisions=0, num_vertices=10**6)
+    return target, IntermediateSpace(ict_rig, (target.neutral, target.faces))
+
+
+@pytest.mark.slow
+def test_a_clean_single_shape_sketch_never_comes_back_zero(ict_rig, same_topology_space):
+    # the trim leaves out residual outliers, never the motion: an eye blink moves few
+    # vertices, and all of them must stay in the fit
+    target, space = same_topology_space
+    wrong = []
+    for i in range(ict_rig.num_shapes):
+        w = np.zeros(ict_rig.num_shapes)
+        w[i] = 1.0
+        sketch = target.sketch(ict_rig.deltas, w, noise=0.0, twist=0.0, twist_fraction=0.0)
+        res = space.fit(sketch, gamma=0.0)
+        if float(res.weights[i]) < 0.5 or int(res.weights.argmax()) != i:
+            wrong.append((ict_rig.names[i], res.dominant(2)))
+    assert not wrong
+
+
+def test_trim_leaves_out_spikes_not_motion(ict_rig, same_topology_space):
+    from torchface.retarget.intermediate import trim_outliers
+
+    target, space = same_topology_space
+    rig = space.target_rig
+    w = torch.zeros(rig.num_shapes, dtype=rig.dtype)
+    w[rig.index("eyeBlink_L")] = 1.0
+    sketch = rig(w).clone()
+    moving = (rig.deltas[rig.index("eyeBlink_L")].norm(dim=-1) > 1e-3).nonzero().flatten()
+    spikes = torch.randperm(rig.num_vertices, generator=torch.Generator().manual_seed(0))[:50]
+    sketch[spikes] += 0.5
+    kept = trim_outliers(rig, sketch, 0.1)
+    assert kept is not None and len(kept) == rig.num_vertices - 50
+    assert not np.isin(spikes.numpy(), kept.numpy()).any()
+    moving = np.setdiff1d(moving.numpy(), spikes.numpy())
+    assert len(moving) > 2000 and np.isin(moving, kept.numpy()).all()
+    assert trim_outliers(rig, rig(w), 0.0) is None
+    with pytest.raises(ValueError, match="trim must be in"):
+        trim_outliers(rig, sketch, 1.0)
+
+
+def test_fit_on_the_targets_own_vertices(ict_rig, case):
+    target, w, sketch, res = case
+    own = res.space.target_mesh_rig()
+    assert own.num_vertices == len(target.neutral) and torch.equal(own.faces,
+                                                                  torch.as_tensor(target.faces))
+    assert own.names == ict_rig.names
+    f1_t, mae_t = _scores(w, res.space.fit(sketch, fit_on="target").weights.double().numpy())
+    f1_p, mae_p = _scores(w, res.space.fit(sketch, fit_on="template").weights.double().numpy())
+    assert f1_t >= 0.9 and mae_t <= 0.05 and f1_p >= 0.9
+    with pytest.raises(ValueError, match="fit_on must be"):
+        res.space.fit(sketch, fit_on="both")

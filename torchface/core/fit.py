@@ -51,6 +51,17 @@ def _resolve_lambda(lam, rig, vertices) -> float:
     return default_lambda(n)
 
 
+def _auto_lambda(lam, rig, sketch, vertices, lower, upper):
+    """``lam="auto"``: :func:`torchface.core.lam.auto_lambda` (chosen from the sketch's noise)."""
+    if isinstance(lam, str):
+        if lam != "auto":
+            raise ValueError(f"lam must be a number, None or 'auto', got {lam!r}")
+        from torchface.core.lam import auto_lambda
+
+        return auto_lambda(rig, sketch, vertices=vertices, lower=lower, upper=upper)
+    return lam
+
+
 def _check_bounds(lower, upper):
     if lower is not None and upper is not None and float(lower) > float(upper):
         raise ValueError(f"lower bound {lower} exceeds upper bound {upper}")
@@ -104,7 +115,9 @@ def fit_weights(
             those vertices ``(..., K, 3)`` (a full ``(..., V, 3)`` sketch is accepted too).
             Rig units. Any leading batch shape (frames).
         lam: ``lambda``; ``None`` (default): :func:`default_lambda` of the number of vertices
-            fitted. ``lam=0, lower=None, upper=None`` is the plain least squares of eq (5).
+            fitted; ``"auto"``: chosen from the sketch's noise as well
+            (:func:`torchface.core.lam.auto_lambda`). ``lam=0, lower=None, upper=None`` is the
+            plain least squares of eq (5).
         gamma: ``gamma`` of eq (8), a float.
         lower, upper: the box (``None`` for no bound). Default ``[0, 1]``: no cancelling
             negative combinations, nothing past the AU peak.
@@ -129,6 +142,7 @@ def fit_weights(
         >>> w = fit_weights(rig, sketch)                  # (V, 3) -> (53,)      # doctest: +SKIP
     """
     _check_bounds(lower, upper)
+    lam = _auto_lambda(lam, rig, sketch, vertices, lower, upper)
     lam = _resolve_lambda(lam, rig, vertices)
     if lam < 0 or gamma < 0:
         raise ValueError(f"lam and gamma must be >= 0, got lam={lam}, gamma={gamma}")
@@ -303,6 +317,7 @@ def sweep_gamma(
         :class:`SweepResult`.
     """
     _check_bounds(lower, upper)
+    lam = _auto_lambda(lam, rig, sketch, vertices, lower, upper)
     lam = _resolve_lambda(lam, rig, vertices)
     sk = select_sketch(rig, sketch, vertices)
     dtype = torch.promote_types(rig.dtype, sk.dtype)

@@ -51,6 +51,7 @@ __all__ = [
     "IntermediateSpace",
     "SketchResult",
     "optimize_sketch",
+    "trim_outliers",
 ]
 
 
@@ -243,6 +244,29 @@ class IntermediateSpace:
             return _np(template_vertices)
         return self.map.apply(_np(template_vertices))
 
+    def target_mesh_rig(self) -> BlendshapeRig:
+        """The transferred shapes sampled on the target's own vertices: a rig with the
+        target's topology (``V_target`` vertices, its faces), in the rig's frame and units
+        (float64). Each target vertex moves as the registered template's surface moves at its
+        correspondence (:attr:`map`, offsets kept rigid). Made once, on first use."""
+        if getattr(self, "_target_mesh_rig", None) is None:
+            if self.map is None:
+                self._target_mesh_rig = self.target_rig
+            else:
+                tr = self.target_rig
+                moved = self.to_target_frame(
+                    (tr.neutral.unsqueeze(0) + tr.deltas).detach().cpu().numpy()
+                )
+                rest = self.to_target_frame(tr.neutral.detach().cpu().numpy())
+                d = self.map.apply(moved, offsets=False) - self.map.apply(rest, offsets=False)
+                d = (d @ self.rotation) / self.scale
+                self._target_mesh_rig = BlendshapeRig(
+                    torch.as_tensor(self.to_template_frame(self.target_vertices)),
+                    torch.as_tensor(d), torch.as_tensor(self.target_faces), tr.names, {},
+                    tr.units,
+                )
+        return self._target_mesh_rig
+
     # -- the per-sketch part -------------------------------------------------------------------
     def fit(
         self,
@@ -254,6 +278,7 @@ class IntermediateSpace:
         lower: float | None = 0.0,
         upper: float | None = 1.0,
         trim: float = 0.1,
+        fit_on: str = "auto",
     ) -> SketchResult:
         """Algorithm 1 for one target sketch, in the intermediate space.
 
@@ -264,17 +289,25 @@ class IntermediateSpace:
             lam: ``lambda`` of eq (9) (default :data:`INTERMEDIATE_LAMBDA`).
             gamma: a fixed gamma (overrides ``gammas``).
             lower, upper: the weights' box.
-            trim: fraction of template vertices left out of the fit: those the sketch
-                disagrees with most after a first fit (gamma 0), where the registration's
-                residual sliding (lips, lids) or the sketch's own spikes would otherwise pull
-                in helper shapes. Algorithm 1 then runs on the rest as on a simplified mesh,
-                with e_rms measured on the whole template. 0 fits every vertex.
+            trim: the largest fraction of template vertices left out of the fit as outliers
+                of the residual (:func:`trim_outliers`: what no combination of shapes
+                explains, such as the registration's residual sliding at the lips and lids or
+                the sketch's own spikes, which would otherwise pull in helper shapes; a vertex
+                that moves with the shapes is never left out). Algorithm 1 then runs on the
+                rest as on a simplified mesh, with e_rms measured on the whole template; if
+                that leaves every weight at 0 the whole template is fitted. 0 fits every
+                vertex.
+            fit_on: where eq (9) is solved. ``"target"``: on the target's own vertices, with
+                the transferred shapes sampled there (:meth:`target_mesh_rig`), so the sketch
+                is used as it was drawn, never interpolated; ``"template"``: on the template,
+                the sketch carried in (the paper's layout; on a target coarser than the
+                template that interpolation smooths the sketch and blurs which shapes moved);
+                ``"auto"`` (default): ``"target"`` when the target was registered,
+                ``"template"`` when it shares the rig's topology.
 
         Returns:
             :class:`SketchResult`.
         """
-        from torchface.core.algorithm import optimize_expression
-        from torchface.core.fit import fit_weights
 
         t0 = time.perf_counter()
         if hasattr(target_sketch, "vertices") or isinstance(target_sketch, (str, Path)) or (
@@ -288,23 +321,30 @@ class IntermediateSpace:
         if len(sk) == 0:
             raise ValueError("the target sketch is empty")
         tsk = self.template_sketch(sk)
-        sketch_rig_frame = torch.as_tensor(self.to_template_frame(tsk))
         if gamma is not None:
             gammas = [float(gamma)]
-        lam = INTERMEDIATE_LAMBDA if lam is None else float(lam)
-        if not 0.0 <= trim < 1.0:
-            raise ValueError(f"trim must be in [0, 1), got {trim}")
-        vertices = None
-        if trim > 0:
-            first = fit_weights(self.target_rig, sketch_rig_frame, lam=lam, gamma=0.0,
-                                lower=lower, upper=upper)
-            residual = (self.target_rig(first) - sketch_rig_frame).norm(dim=-1)
-            n = residual.numel()
-            vertices = torch.argsort(residual)[: n - int(trim * n)].sort().values
-        res = optimize_expression(self.target_rig, sketch_rig_frame, vertices=vertices,
-                                  gammas=gammas, lam=lam, lower=lower, upper=upper)
-        expr = self.to_target_frame(res.best_mesh.detach().cpu().numpy())
-        mesh_vertices = self.to_target_mesh(expr)
+        if fit_on not in ("auto", "target", "template"):
+            raise ValueError(f"fit_on must be 'auto', 'target' or 'template', got {fit_on!r}")
+        if fit_on == "auto":
+            fit_on = "target" if self.map is not None else "template"
+        if fit_on == "target":
+            rig = self.target_mesh_rig()
+            sketch_rig_frame = torch.as_tensor(self.to_template_frame(sk))
+            default = TARGET_LAMBDA
+        else:
+            rig = self.target_rig
+            sketch_rig_frame = torch.as_tensor(self.to_template_frame(tsk))
+            default = INTERMEDIATE_LAMBDA
+        lam = default if lam is None else (lam if lam == "auto" else float(lam))
+        res = _fit_trimmed(rig, sketch_rig_frame, trim, gammas=gammas, lam=lam, lower=lower,
+                           upper=upper)
+        if fit_on == "target":
+            mesh_vertices = self.to_target_frame(res.best_mesh.detach().cpu().numpy())
+            expr = self.to_target_frame(self.target_rig(res.best_weights.to(
+                self.target_rig.dtype)).detach().cpu().numpy())
+        else:
+            expr = self.to_target_frame(res.best_mesh.detach().cpu().numpy())
+            mesh_vertices = self.to_target_mesh(expr)
         mesh_rms = float(np.sqrt(((mesh_vertices - sk) ** 2).sum(-1).mean()))
         import trimesh
 
@@ -324,6 +364,97 @@ class IntermediateSpace:
             seconds=time.perf_counter() - t0,
             space=self,
         )
+
+
+#: ``lambda`` of eq (9) when fitting on the target's own vertices (``fit_on="target"``): its
+#: own noise only, no registration residual on top of it (``benchmarks/rigs.py``)
+TARGET_LAMBDA = 0.003
+
+
+def _fit_trimmed(rig, sketch, trim, *, gammas, lam, lower, upper):
+    """Algorithm 1 on ``rig`` without the sketch's residual outliers (:func:`trim_outliers`),
+    unless leaving them out costs what the shapes explain."""
+    from torchface.core.algorithm import optimize_expression
+
+    vertices = trim_outliers(rig, sketch, trim, lower=lower, upper=upper)
+    res = optimize_expression(rig, sketch, vertices=vertices, gammas=gammas, lam=lam,
+                              lower=lower, upper=upper)
+    if vertices is not None:
+        # the trim must never cost what the shapes explain: where leaving the outliers out
+        # makes the whole mesh's e_rms worse by more than TRIM_TOLERANCE (it left out vertices
+        # that move, e.g. a squint whose transferred shape differs from the sketch's), or
+        # empties the fit, the whole mesh decides
+        full = optimize_expression(rig, sketch, gammas=gammas, lam=lam, lower=lower,
+                                   upper=upper)
+        if float(res.rms.min()) > TRIM_TOLERANCE * float(full.rms.min()) or float(
+            res.best_weights.max()
+        ) < _ZERO <= float(full.best_weights.max()):
+            res = full
+    return res
+
+
+#: a weight below this counts as "not used" (the F1 threshold of the benchmarks)
+_ZERO = 0.05
+
+#: a trimmed fit is kept while its e_rms on the whole template is at most this times the
+#: untrimmed fit's
+TRIM_TOLERANCE = 1.1
+
+
+def trim_outliers(rig: BlendshapeRig, sketch: Tensor, trim: float, *, lower=0.0, upper=1.0,
+                  k: float = 4.0):
+    r"""The vertices to fit once a sketch's outliers are left out, or ``None`` (all).
+
+    Outliers are vertices whose *residual* is far out of line after a first fit that explains
+    the motion: eq (9) without the penalty (``lambda = 0``, the weights' box kept), so a
+    vertex that moves as the shapes move is never an outlier however far it moves; only what
+    no combination of shapes explains (a sketch's spikes, the registration's sliding at the
+    lips and lids) is. A vertex is an outlier when its residual exceeds
+    ``median + k * 1.4826 * MAD`` of the residuals (a robust k-sigma); at most ``trim`` of
+    the vertices (the largest residuals) are left out.
+
+    Args:
+        rig: the rig the sketch is fitted with (``V`` vertices).
+        sketch: ``(V, 3)`` in the rig's frame and units.
+        trim: the largest fraction of vertices that may be left out, in ``[0, 1)``.
+        lower, upper: the weights' box of the first fit; k: the robust threshold.
+
+    Returns:
+        ``(K,)`` int64 sorted vertex ids (on the sketch's device), or ``None`` when nothing is
+        left out.
+
+    Raises:
+        ValueError: ``trim`` outside ``[0, 1)``.
+    """
+    from torchface.core.fit import fit_weights
+
+    if not 0.0 <= trim < 1.0:
+        raise ValueError(f"trim must be in [0, 1), got {trim}")
+    if trim == 0:
+        return None
+    n = sketch.shape[-2]
+    cap = int(trim * n)
+    # round-off residuals of a clean sketch are no outliers: a floor of 1e-6 of the motion
+    floor = 1e-6 * float((sketch - rig.neutral).norm(dim=-1).max())
+    keep = None
+    for _ in range(2):  # refit without the first pass's outliers: spikes bend the first fit
+        first = fit_weights(rig, sketch, lam=0.0, gamma=0.0, lower=lower, upper=upper,
+                            vertices=keep)
+        residual = (rig(first) - sketch).norm(dim=-1)
+        base = residual if keep is None else residual[keep]
+        med = base.median()
+        mad = (base - med).abs().median()
+        thr = max(float(med + k * 1.4826 * mad), floor)
+        out = residual > thr
+        if int(out.sum()) > cap:
+            out = torch.zeros_like(out)
+            out[torch.argsort(residual, descending=True)[:cap]] = True
+        if not bool(out.any()):
+            return None
+        keep = torch.nonzero(~out).flatten()
+    if not bool(out.any()):
+        return None
+    return torch.nonzero(~out).flatten()
 
 
 def _rig64(rig: BlendshapeRig) -> BlendshapeRig:
@@ -347,6 +478,7 @@ def optimize_sketch(
     lower: float | None = 0.0,
     upper: float | None = 1.0,
     trim: float = 0.1,
+    fit_on: str = "auto",
     progress: bool | None = None,
     **register_kwargs,
 ) -> SketchResult:
@@ -370,7 +502,9 @@ def optimize_sketch(
         lam: ``lambda`` of eq (9) (default :data:`INTERMEDIATE_LAMBDA`).
         gamma: a fixed gamma instead of the sweep.
         lower, upper: the weights' box (default ``[0, 1]``).
-        trim: fraction of template vertices left out of the fit (see
+        trim: the largest fraction of vertices left out of the fit as residual outliers
+            (see :meth:`IntermediateSpace.fit`).
+        fit_on: ``"auto"``, ``"target"`` (the target's own vertices) or ``"template"`` (see
             :meth:`IntermediateSpace.fit`).
         progress: progress bars (``None``: only on a terminal).
         **register_kwargs: passed on to :func:`~torchface.retarget.registration.register`.
@@ -394,4 +528,4 @@ def optimize_sketch(
     space = IntermediateSpace(rig, target_neutral, landmarks=landmarks, progress=progress,
                               **register_kwargs)
     return space.fit(target_sketch, gammas=gammas, lam=lam, gamma=gamma, lower=lower,
-                     upper=upper, trim=trim)
+                     upper=upper, trim=trim, fit_on=fit_on)
