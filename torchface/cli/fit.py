@@ -29,9 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="vertices to fit: 'all' (default), 'landmarks' (the rig's ibug68 set), the name of "
              "another landmark set of the rig, or an index FILE (a simplified mesh)",
     )
-    parser.add_argument("--lam", type=float, default=None,
-                        help="lambda of eq (9) (default: chosen by the number of vertices fitted, "
-                             "torchface.core.fit.default_lambda)")
+    parser.add_argument("--lam", type=_lam_arg, default=None,
+                        help="lambda of eq (9), or 'auto' (chosen from the sketch's noise, "
+                             "torchface.core.lam) (default: chosen by the number of vertices "
+                             "fitted, torchface.core.fit.default_lambda)")
     g = parser.add_mutually_exclusive_group()
     g.add_argument("--gamma", type=float, default=None, help="fix gamma (no sweep)")
     g.add_argument("--gammas", default="0:100:1",
@@ -58,6 +59,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also give the weights in ARKit or FACS AU names (result.json "
                              "'weights_arkit' / 'weights_facs'; the table uses them)")
     parser.add_argument("--out", required=True, help="output folder")
+
+
+def _lam_arg(text: str):
+    """``--lam``: a number or ``auto``."""
+    return "auto" if text.strip().lower() == "auto" else float(text)
 
 
 def parse_gammas(text: str) -> list[float]:
@@ -227,7 +233,7 @@ def run(args) -> int:
     from torchface.io.rigs import load_rig
 
     lam = DEFAULT_LAMBDA if args.lam is None else args.lam
-    if lam is not None and lam < 0:
+    if lam is not None and lam != "auto" and lam < 0:
         raise CommandError(f"--lam must be >= 0, got {lam}")
     if args.gamma is not None and args.gamma < 0:
         raise CommandError(f"--gamma must be >= 0, got {args.gamma}")
@@ -279,7 +285,7 @@ def run(args) -> int:
         mesh_v, mesh_f = res.mesh.vertices, res.mesh.faces
         result = {
             "names": names, "weights": weights, "best_gamma": best_gamma, "gammas": res_gammas,
-            "rms": rms, "units": "the target mesh's", "lam": None if lam is None else float(lam),
+            "rms": rms, "units": "the target mesh's", "lam": getattr(res, "lam", None),
             "path": "intermediate", "landmarks": None if landmarks is None else len(landmarks),
         }
         if getattr(res, "mesh_rms", None) is not None:

@@ -82,6 +82,8 @@ class SketchResult:
             frame and units); template_sketch: ``(V, 3)`` the sketch carried into the
             template (target frame).
         seconds: wall time of the per-sketch work (carry in, Algorithm 1, map back).
+        lam: the ``lambda`` used (resolved from ``None`` / ``"auto"``); fit_on: where eq (9)
+            was solved (``"target"`` or ``"template"``).
     """
 
     weights: Tensor
@@ -96,6 +98,8 @@ class SketchResult:
     template_sketch: np.ndarray
     seconds: float = 0.0
     space: IntermediateSpace | None = field(default=None, repr=False)
+    lam: float | None = None
+    fit_on: str = "template"
 
     def dominant(self, k: int = 5) -> list[tuple[str, float]]:
         """The ``k`` largest weights as ``(name, weight)`` pairs."""
@@ -286,7 +290,9 @@ class IntermediateSpace:
             target_sketch: the sketched expression on the target's mesh (``trimesh``,
                 ``(vertices, faces)``, a path, or ``(V_target, 3)`` vertices).
             gammas: gamma values swept (default 0..100).
-            lam: ``lambda`` of eq (9) (default :data:`INTERMEDIATE_LAMBDA`).
+            lam: ``lambda`` of eq (9), or ``"auto"`` (from the noise); default
+                :data:`TARGET_LAMBDA` on the target's vertices, :data:`INTERMEDIATE_LAMBDA` on
+                the template.
             gamma: a fixed gamma (overrides ``gammas``).
             lower, upper: the weights' box.
             trim: the largest fraction of template vertices left out of the fit as outliers
@@ -363,12 +369,16 @@ class IntermediateSpace:
             template_sketch=tsk,
             seconds=time.perf_counter() - t0,
             space=self,
+            lam=None if res.lam is None else float(res.lam),
+            fit_on=fit_on,
         )
 
 
-#: ``lambda`` of eq (9) when fitting on the target's own vertices (``fit_on="target"``): its
-#: own noise only, no registration residual on top of it (``benchmarks/rigs.py``)
-TARGET_LAMBDA = 0.003
+#: ``lambda`` of eq (9) when fitting on the target's own vertices (``fit_on="target"``):
+#: chosen from the residual (:func:`torchface.core.lam.auto_lambda`), which there carries the
+#: sketch's noise and the transferred shapes' error; on coarse targets it beat any fixed value
+#: (``benchmarks/rigs.py``)
+TARGET_LAMBDA = "auto"
 
 
 def _fit_trimmed(rig, sketch, trim, *, gammas, lam, lower, upper):
