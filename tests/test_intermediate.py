@@ -197,3 +197,20 @@ def test_fit_on_the_targets_own_vertices(ict_rig, case):
     assert f1_t >= 0.9 and mae_t <= 0.05 and f1_p >= 0.9
     with pytest.raises(ValueError, match="fit_on must be"):
         res.space.fit(sketch, fit_on="both")
+
+
+@pytest.mark.slow
+def test_coarse_target_of_another_topology(ict, ict_rig):
+    # ~1,200 vertices (a decimated new identity, mm, moved): fit on the target's own vertices
+    target = _target(ict, 100, subdivisions=0, num_vertices=1200)
+    assert len(target.neutral) <= 1300
+    space = IntermediateSpace(ict_rig, target.trimesh(), landmarks=target.landmarks)
+    D = ict_rig.deltas.double().numpy()
+    scores = []
+    for s in range(10):
+        w = random_weights(ict_rig.num_shapes, seed=s)
+        res = space.fit(target.sketch(D, w, seed=s), gammas=range(0, 101, 10))
+        assert res.fit_on == "target" and res.lam > 0
+        scores.append(_scores(w, res.weights.double().numpy()))
+    f1, mae = np.mean(scores, axis=0)
+    assert f1 >= 0.8 and mae <= 0.03, (f1, mae)

@@ -43,3 +43,20 @@ def test_auto_recovers_shapes_better_at_half_a_percent_noise(ict_rig):
     assert sw.lam == pytest.approx(auto_lambda(ict_rig, S[0]))
     with pytest.raises(ValueError, match="'auto'"):
         fit_weights(ict_rig, S[0], lam="big")
+
+
+def test_cli_fit_lam_auto(ict_rig, tmp_path, capsys):
+    import json
+
+    from torchface.cli import main
+    from torchface.io.obj import write_obj
+    from torchface.io.rigs import save_rig
+
+    p = save_rig(ict_rig, tmp_path / "r.npz")
+    _, S = known_au_sketches(ict_rig, 1, seed=4, noise=0.19)
+    write_obj(tmp_path / "s.obj", S[0], ict_rig.faces)
+    assert main(["fit", "--rig", str(p), "--sketch", str(tmp_path / "s.obj"), "--lam", "auto",
+                 "--gamma", "0", "--out", str(tmp_path / "o")]) == 0
+    res = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert res["lam"] > 3 * default_lambda(ict_rig.num_vertices)
+    assert "lambda 0.00" in capsys.readouterr().out
