@@ -170,7 +170,8 @@ class IntermediateSpace:
                     f"landmarks are needed: the target neutral has {len(tv)} vertices and "
                     f"{len(tf)} triangles, the rig {len(rv)} and {len(rf)} (other topology), "
                     f"so it must be registered; give the target vertex indices of the rig's "
-                    f"{landmark_set!r} landmarks"
+                    f"{landmark_set!r} landmarks (landmarks=[...]; in the CLI --landmarks "
+                    "FILE)"
                 )
             # same mesh: correspondences are the identity, only the frame may differ
             self.registration = None
@@ -482,6 +483,7 @@ def optimize_sketch(
     target_sketch,
     *,
     landmarks=None,
+    landmark_set: str = "ibug68",
     gammas: Iterable[float] | Tensor = range(0, 101),
     lam: float | None = None,
     gamma: float | None = None,
@@ -508,6 +510,8 @@ def optimize_sketch(
         landmarks: ``(K,)`` target vertex indices matching ``rig.landmarks["ibug68"]`` one
             for one (68 for iBUG), as an annotator or a detector gives them. ``None``: the
             target must have the rig's topology and registration is skipped.
+        landmark_set: the rig's landmark set that ``landmarks`` follow (default ``"ibug68"``;
+            any set added with ``rig.add_landmarks(name, ids)``, 5 points or more).
         gammas: gamma values swept (default 0..100, the paper's).
         lam: ``lambda`` of eq (9) (default :data:`INTERMEDIATE_LAMBDA`).
         gamma: a fixed gamma instead of the sweep.
@@ -535,7 +539,7 @@ def optimize_sketch(
         >>> res = optimize_sketch(rig, neutral_mesh, sketch_mesh, landmarks=ids)
         >>> res.best_gamma, res.dominant(3), res.mesh.export("optimized.obj")  # doctest: +SKIP
     """
-    space = IntermediateSpace(rig, target_neutral, landmarks=landmarks, progress=progress,
-                              **register_kwargs)
+    space = IntermediateSpace(rig, target_neutral, landmarks=landmarks,
+                              landmark_set=landmark_set, progress=progress, **register_kwargs)
     return space.fit(target_sketch, gammas=gammas, lam=lam, gamma=gamma, lower=lower,
                      upper=upper, trim=trim, fit_on=fit_on)
