@@ -55,6 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the rig's length units, where its files do not say")
     parser.add_argument("--mesh", default=None,
                         help="glTF rig: the mesh whose morph targets are the shapes")
+    parser.add_argument("--landmark-set", default="ibug68",
+                        help="with --neutral: the rig's landmark set the --landmarks FILE "
+                             "follows (default ibug68; any set of 5+ points the rig has)")
     parser.add_argument("--names", choices=("arkit", "facs"), default=None,
                         help="also give the weights in ARKit or FACS AU names (result.json "
                              "'weights_arkit' / 'weights_facs'; the table uses them)")
@@ -276,7 +279,8 @@ def run(args) -> int:
                     f"{neutral_v.shape[0]} vertices"
                 )
         res = optimize_sketch(rig, target_neutral, target_sketch, landmarks=landmarks,
-                              gammas=gammas, lam=lam, gamma=args.gamma)
+                              gammas=gammas, lam=lam, gamma=args.gamma,
+                              landmark_set=args.landmark_set)
         names = list(res.names)
         weights = [float(x) for x in torch.as_tensor(res.weights).double().flatten()]
         res_gammas = [float(x) for x in torch.as_tensor(res.gammas).double().flatten()]
