@@ -42,11 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="vertices to fit: 'all' (default), 'landmarks' (the rig's ibug68 set), the name of "
              "another landmark set of the rig, or an index FILE (a simplified mesh)",
     )
-    parser.add_argument("--lam", type=number(float, min=0, max=MAX_REG,
-                                             why="far past the point where every weight is 0"),
-                        default=None,
-                        help="lambda of eq (9) (default: chosen by the number of vertices fitted, "
-                             "torchface.core.fit.default_lambda)")
+    parser.add_argument("--lam", type=_lam_arg, default=None,
+                        help="lambda of eq (9), or 'auto' (chosen from the sketch's noise, "
+                             "torchface.core.lam) (default: chosen by the number of vertices "
+                             "fitted, torchface.core.fit.default_lambda)")
     g = parser.add_mutually_exclusive_group()
     g.add_argument("--gamma", type=number(float, min=0, max=MAX_REG,
                                           why="far past the point where every weight is 0"),
@@ -75,10 +74,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the rig's length units, where its files do not say")
     parser.add_argument("--mesh", default=None,
                         help="glTF rig: the mesh whose morph targets are the shapes")
+    parser.add_argument("--landmark-set", default="ibug68",
+                        help="with --neutral: the rig's landmark set the --landmarks FILE "
+                             "follows (default ibug68; any set of 5+ points the rig has)")
     parser.add_argument("--names", choices=("arkit", "facs"), default=None,
                         help="also give the weights in ARKit or FACS AU names (result.json "
                              "'weights_arkit' / 'weights_facs'; the table uses them)")
     parser.add_argument("--out", required=True, help="output folder")
+
+
+def _lam_arg(text: str):
+    """``--lam``: a number in ``[0, MAX_REG]`` or ``auto``."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    return number(float, min=0, max=MAX_REG,
+                  why="far past the point where every weight is 0")(text)
 
 
 def parse_gammas(text: str) -> list[float]:
@@ -338,7 +348,8 @@ def _fit(args, out, lam, gammas, atomic_path) -> int:
                     f"{neutral_v.shape[0]} vertices"
                 )
         res = optimize_sketch(rig, target_neutral, target_sketch, landmarks=landmarks,
-                              gammas=gammas, lam=lam, gamma=args.gamma)
+                              gammas=gammas, lam=lam, gamma=args.gamma,
+                              landmark_set=args.landmark_set)
         names = list(res.names)
         weights = [float(x) for x in torch.as_tensor(res.weights).double().flatten()]
         res_gammas = [float(x) for x in torch.as_tensor(res.gammas).double().flatten()]
@@ -347,7 +358,7 @@ def _fit(args, out, lam, gammas, atomic_path) -> int:
         mesh_v, mesh_f = res.mesh.vertices, res.mesh.faces
         result = {
             "names": names, "weights": weights, "best_gamma": best_gamma, "gammas": res_gammas,
-            "rms": rms, "units": "the target mesh's", "lam": None if lam is None else float(lam),
+            "rms": rms, "units": "the target mesh's", "lam": getattr(res, "lam", None),
             "path": "intermediate", "landmarks": None if landmarks is None else len(landmarks),
         }
         if getattr(res, "mesh_rms", None) is not None:

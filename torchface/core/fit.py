@@ -206,6 +206,15 @@ def system(rig: BlendshapeRig, vertex_ids=None) -> RegressionSystem:
     return rig.cached("system", key, build)
 
 
+def _auto_lambda(lam, rig, sketch, vertex_ids, lower, upper):
+    """``lam="auto"``: :func:`torchface.core.lam.auto_lambda` (chosen from the sketch's noise)."""
+    if isinstance(lam, str):
+        if lam != "auto":
+            raise ValueError(f"lam must be a number, None or 'auto', got {lam!r}")
+        from torchface.core.lam import auto_lambda
+
+        return auto_lambda(rig, sketch, vertex_ids=vertex_ids, lower=lower, upper=upper)
+    return lam
 
 
 # -- the numbers at the door ---------------------------------------------------------------------
@@ -272,7 +281,9 @@ def fit_weights(
             of those vertices ``(..., K, 3)`` (a full ``(..., V, 3)`` sketch is accepted too).
             Rig units. Any leading batch shape (frames), an empty one included.
         lam: ``lambda``; ``None`` (default): :func:`default_lambda` of the number of vertices
-            fitted. ``lam=0, lower=None, upper=None`` is the plain least squares of eq (5).
+            fitted; ``"auto"``: chosen from the sketch's noise as well
+            (:func:`torchface.core.lam.auto_lambda`). ``lam=0, lower=None, upper=None`` is the
+            plain least squares of eq (5).
         gamma: ``gamma`` of eq (8), a float.
         lower, upper: the box (``None`` for no bound). Default ``[0, 1]``: no cancelling
             negative combinations, nothing past the AU peak.
@@ -305,9 +316,10 @@ def fit_weights(
         >>> fit_weights(rig, torch.zeros(0, 50, 3)).shape   # no frames: no weights
         torch.Size([0, 4])
     """
-    _check_settings(lam, gamma, lower, upper)
+    _check_settings(None if isinstance(lam, str) else lam, gamma, lower, upper)
     if solver not in ("exact", "lbfgs"):
         raise ValueError(f"solver must be 'exact' or 'lbfgs', got {solver!r}")
+    lam = _auto_lambda(lam, rig, sketch, vertex_ids, lower, upper)
     lam = _resolve_lambda(lam, rig, vertex_ids)
     gamma = float(gamma)
     rig, flat, batch = _flat_sketch(rig, sketch, vertex_ids)
@@ -416,9 +428,10 @@ def sweep_gamma(
         >>> res.weights.shape, res.best_index, res.best_gamma
         (torch.Size([3, 4]), 0, 0.0)
     """
-    _check_settings(lam, None, lower, upper)
+    _check_settings(None if isinstance(lam, str) else lam, None, lower, upper)
     if solver not in ("exact", "lbfgs"):
         raise ValueError(f"solver must be 'exact' or 'lbfgs', got {solver!r}")
+    lam = _auto_lambda(lam, rig, sketch, vertex_ids, lower, upper)
     lam = _resolve_lambda(lam, rig, vertex_ids)
     r, flat, batch = _flat_sketch(rig, sketch, vertex_ids)
     g = _gamma_values(gammas, flat.dtype, flat.device)
