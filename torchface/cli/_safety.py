@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import hashlib
 import json
 import math
@@ -178,7 +179,11 @@ class OutputLock:
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
+            except OSError as exc:
+                if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                    os.close(fd)
+                    raise CommandError(f"{self.path}: cannot lock the output folder "
+                                       f"({exc.strerror}); use a local folder for --out") from None
                 holder = _read_holder(fd)
                 os.close(fd)
                 if holder.get("host") == socket.gethostname() and isinstance(
