@@ -112,6 +112,14 @@ def _envelope(blocks, T: int, points: int):
     return t, w, f
 
 
+def _plot_memory():
+    """Agg draws a long track's min/max envelope (a dense zig-zag) with memory that grows with
+    the area it covers; drawing the path in chunks keeps it flat."""
+    import matplotlib
+
+    return matplotlib.rc_context({"agg.path.chunksize": 500})
+
+
 def _open_source(args, source):
     """A landmark file as a stream (memory independent of its length), else the path."""
     from torchface.cli import CommandError
@@ -322,7 +330,7 @@ def _export_streamed(out, rig, csv_path, T, fps, yfov):
         write_animation_glb_stream(
             tmp, rig, lambda: ((d["time_s"], d["weights"], d["pose"]) for d in rows(csv_path)),
             fps=fps, yfov=yfov)
-    with atomic_path(out / "curves.png") as tmp:
+    with atomic_path(out / "curves.png") as tmp, _plot_memory():
         write_curves_png(tmp, w, rig.names, t, f)
     wrote_ll = arkit_mapping(rig.names) is not None
     if wrote_ll:
@@ -349,7 +357,7 @@ def _export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc):
         write_animation_glb(tmp, rig, data["weights"], pose=data["pose"], fps=fps,
                             times=data["time_s"], yfov=yfov)
     t, w, f = _envelope(iter([data]), T, CURVE_POINTS)
-    with atomic_path(out / "curves.png") as tmp:
+    with atomic_path(out / "curves.png") as tmp, _plot_memory():
         write_curves_png(tmp, w, rig.names, t, f)
     with atomic_path(out / "live_link.csv") as tmp:
         wrote_ll = write_live_link_csv(tmp, rig.names, data["time_s"], data["weights"],

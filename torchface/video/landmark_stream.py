@@ -167,7 +167,10 @@ def _npz_blocks(path: Path, extra: dict, start: int) -> Iterator[tuple[int, np.n
     shape, dtype, offset = extra["shape"], extra["dtype"], extra["offset"]
     frame_bytes = int(np.prod(shape[1:])) * dtype.itemsize
     with zipfile.ZipFile(path) as zf, zf.open(extra["member"]) as f:
-        f.seek(offset + start * frame_bytes)
+        # skip to `start` in small reads (zipfile's own forward seek reads 16 MB at a time)
+        skip = offset + start * frame_bytes
+        while skip > 0:
+            skip -= len(f.read(min(skip, 1 << 20)) or b"\0" * skip)
         i = start
         while i < shape[0]:
             n = min(_BLOCK, shape[0] - i)
