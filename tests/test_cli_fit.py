@@ -56,7 +56,7 @@ def test_fit_full_mesh_fixed_gamma(ict_face_path, sketch_obj, tmp_path, capsys):
     assert rc == 0
     result = json.loads((out / "result.json").read_text())
     assert result["gammas"] == [5.0] and result["best_gamma"] == 5.0
-    assert result["num_fitted_vertices"] is None and result["lam"] == 0.001
+    assert result["num_fitted_vertices"] == 9409 and result["lam"] == 0.001  # the full face
     weights = dict(zip(result["names"], result["weights"], strict=True))
     assert abs(weights["jawOpen"] - 0.7) < 0.05 and abs(weights["mouthSmile_L"] - 0.5) < 0.05
     assert result["rms"][0] < 0.095  # the noise: 0.05 cm per coordinate, 0.087 cm in 3D

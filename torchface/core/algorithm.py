@@ -97,7 +97,9 @@ class ExpressionResult(ResultMixin):
             "lam": self.lam,
             "rebuild": self.rebuild,
             "alpha": self.alpha,
-            "num_fitted_vertices": None if self.vertex_ids is None else self.vertex_ids.numel(),
+            # the full mesh is fitted when no subset is given
+            "num_fitted_vertices": int(self.best_mesh.shape[-2]) if self.vertex_ids is None
+            else self.vertex_ids.numel(),
         }
         if self.anchor_residual is not None:
             out["anchor_residual"] = self.anchor_residual
