@@ -86,3 +86,37 @@ def test_video_to_avatar_real_video(feat_media, tmp_path, capsys):
     # the person breaks into a broad smile from about frame 15: the lip corner pullers follow
     w = data["weights"][:, [data["names"].index("AU12L"), data["names"].index("AU12R")]]
     assert w[-4:].mean() > 0.3 > w[:8].mean()
+
+
+def test_check_avatar_export(tmp_path, capsys):
+    """A tracked avatar loads back as the guide for Blender and Unreal says."""
+    import numpy as np
+
+    from torchface.builtin import load_builtin_rig
+    from torchface.cli import main
+    from torchface.synthetic import synthesize_landmarks
+    from torchface.video import write_landmarks
+
+    rig = load_builtin_rig()
+    T = 30
+    w = np.zeros((T, rig.num_shapes))
+    w[:, rig.index("AU12L")] = np.linspace(0, 0.9, T)
+    pose = np.tile([0.0, 0.1, 0.0, 0.0, 0.0, -45.0], (T, 1))
+    lt = synthesize_landmarks(rig, w, pose, image_size=(320, 240), noise_px=0.3, seed=2)
+    out = tmp_path / "o"
+    assert main(["track", str(write_landmarks(tmp_path / "lm.npz", lt)), "--out", str(out),
+                 "--no-preview"]) == 0
+    capsys.readouterr()
+    text = _run("check_avatar_export.py", [str(out)], capsys)
+    assert f"{rig.num_shapes} morph targets (AU1L" in text
+    assert "channels rotation, translation, weights, 30 frames" in text
+    assert "live_link.csv: 30 frames" in text and text.rstrip().endswith("ok")
+    (out / "animation.glb").unlink()
+    with pytest.raises(SystemExit) as e:
+        old = sys.argv
+        sys.argv = ["check_avatar_export.py", str(out)]
+        try:
+            runpy.run_path(str(EX / "check_avatar_export.py"), run_name="__main__")
+        finally:
+            sys.argv = old
+    assert e.value.code == 1

@@ -13,7 +13,9 @@ Writes into OUT: weights.csv (frame,time_s,face_found,rx,ry,rz,tx,ty,tz, then on
 shape; written as frames finish), live_link.csv (Live Link Face layout, for ARKit-named rigs),
 animation.glb (glTF 2.0: mesh, morph targets, weights and head-pose animation), preview.mp4
 (video with landmarks and the fitted face beside the animated rig), curves.png (main weights),
-track_state.npz (the calibration, for --resume).
+track_state.npz (the calibration, for --resume), confidence.csv (per frame: face-mesh
+score, reprojection error). --faces all: one folder per face and faces.csv; --live: a
+camera, stream or file in real time, tracked causally (see docs/video-guide.md).
 """
 
 
