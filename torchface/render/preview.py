@@ -365,8 +365,10 @@ class PreviewRenderer:
             self._paint_features(face_img, cmask, depth, local[self.landmarks],
                                  vt.numpy()[self.landmarks], gaze)
         if alpha < 1.0:
-            m = cmask[..., None].astype(np.float32) * float(alpha)
-            crop[:] = (crop * (1.0 - m) + face_img * m + 0.5).astype(np.uint8)
+            import cv2
+
+            blend = cv2.addWeighted(face_img, float(alpha), crop, 1.0 - float(alpha), 0.0)
+            np.copyto(crop, blend, where=cmask[..., None])
         mask[y0:y1, x0:x1] = cmask
         return out, mask
 
