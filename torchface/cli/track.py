@@ -84,6 +84,11 @@ def run(args) -> int:
 
         return run_all_faces(args, run)
     face_tracker = None
+    if faces != "largest" and is_landmark_file(args.source):
+        from torchface.cli import CommandError
+
+        raise CommandError(f"{args.source}: --faces {faces} needs a video or images (a "
+                           "landmark file holds one face)")
     if not is_landmark_file(args.source):
         from torchface.video.faces import SelectedFaceTracker, largest_face_tracker
 
