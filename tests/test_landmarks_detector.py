@@ -176,6 +176,10 @@ def test_mediapipe468_correspondence(rig_name, models_dir, request, tmp_path, mo
     """The face mesh run on a render of the rig's neutral places its 468 points on the rig:
     the points of the 68 iBUG equivalents land near the rig's own iBUG vertices."""
     monkeypatch.setenv("TORCHFACE_HOME", str(tmp_path))  # a fresh disk cache
+    from torchface.video import schemes
+
+    # and a fresh memory cache: tests run before this one may have tracked the same rig
+    monkeypatch.setattr(schemes, "_MEMORY_CACHE", {})
     if rig_name == "ict":
         rig = request.getfixturevalue("ict_rig")
     else:
@@ -203,8 +207,6 @@ def test_mediapipe468_correspondence(rig_name, models_dir, request, tmp_path, mo
     # the disk cache is filled, and a second call is served from it
     cached = list((tmp_path / "cache").glob("mediapipe468_*.npz"))
     assert len(cached) == 1
-    from torchface.video import schemes
-
     schemes._MEMORY_CACHE.clear()
     again = mediapipe_correspondence(rig, models_dir)
     np.testing.assert_array_equal(again["vertex_ids"], verts)
