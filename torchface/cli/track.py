@@ -16,9 +16,11 @@ shape; written as frames finish), live_link.csv (Live Link Face layout, for ARKi
 animation.glb (glTF 2.0: mesh, morph targets, weights and head-pose animation), preview.mp4
 (video with landmarks and the fitted face beside the animated rig), curves.png (main weights),
 track_state.npz (the calibration, for --resume), run.json (what identifies the run: source and
-rig content hashes, the options). OUT is locked while a run writes into it; an earlier run's
-outputs in OUT are removed first (--resume keeps the rows of the same run and refuses another
-source, rig or options).
+rig content hashes, the options), confidence.csv (per frame: face-mesh score, reprojection
+error). OUT is locked while a run writes into it; an earlier run's outputs in OUT are removed
+first (--resume keeps the rows of the same run and refuses another source, rig or options).
+--faces all: one folder per face and faces.csv; --live: a camera, stream or file in real time,
+tracked causally (see docs/video-guide.md).
 """
 
 #: everything a run writes into OUT (removed before a fresh run, so none is left over)
@@ -228,6 +230,11 @@ def run(args) -> int:
 
         return run_all_faces(args, run)
     face_tracker = None
+    if faces != "largest" and is_landmark_file(args.source):
+        from torchface.cli import CommandError
+
+        raise CommandError(f"{args.source}: --faces {faces} needs a video or images (a "
+                           "landmark file holds one face)")
     if not is_landmark_file(args.source):
         from torchface.video.faces import SelectedFaceTracker, largest_face_tracker
 
