@@ -167,27 +167,37 @@ def _one_thread() -> None:
     cv2.setNumThreads(1)
 
 
-def _rig(spec):
-    key = tuple(file_key(spec))
+def _rig(args):
+    """The clip's rig, loaded as ``torchface track`` loads it, kept while its file and the
+    loading options stay the same."""
+    units, mesh = getattr(args, "units", None), getattr(args, "mesh", None)
+    key = (tuple(file_key(args.rig)), units, tuple(file_key(mesh)) if mesh else None)
     rig = _RIGS.get(key)
     if rig is None:
         from torchface.io.rigs import load_rig
 
         _RIGS.clear()  # a new version of the rig file replaces the old one
-        rig = _RIGS[key] = load_rig(spec)
+        extra = {k: v for k, v in (("units", units), ("mesh", mesh)) if v is not None}
+        rig = _RIGS[key] = load_rig(args.rig, **extra)
     return rig
 
 
-def _tracker(source: str):
-    p = Path(source)
-    if p.suffix.lower() in _LANDMARK_SUFFIXES and p.is_file():
-        return None
-    if not _TRACKER:
-        from torchface.video.detector import FaceTracker
+def _tracker(args):
+    """The face tracker ``torchface track`` would make for this clip (``None`` for a landmark
+    file), reset: no clip starts from another clip's face."""
+    from torchface.video.faces import SelectedFaceTracker, largest_face_tracker, parse_faces
+    from torchface.video.landmark_files import is_landmark_file
 
-        _TRACKER.append(FaceTracker())
+    if is_landmark_file(args.source) and Path(args.source).is_file():
+        return None
+    faces = parse_faces(getattr(args, "faces", "largest"))
+    if faces != "largest":
+        return SelectedFaceTracker(faces)  # a face id: rare, a fresh tracker each clip
+    if not _TRACKER:
+        _TRACKER.append(largest_face_tracker())
     tracker = _TRACKER[0]
-    tracker.reset()  # a new clip starts without the last clip's face
+    tracker.reset()
+    tracker.max_faces = 0
     return tracker
 
 
@@ -229,16 +239,16 @@ def run_clip(task: dict) -> dict:
     log = io.StringIO()
     try:
         with redirect_stdout(log), redirect_stderr(log):
-            rig = _rig(args.rig)
+            rig = _rig(args)
             try:
-                r = track_clip(args, rig=rig, tracker=_tracker(args.source))
+                r = track_clip(args, rig=rig, tracker=_tracker(args))
             except Exception:
                 if not args.resume:
                     raise
                 # a partial folder that cannot be resumed (other settings, a torn state file)
                 # is tracked afresh
                 args.resume = False
-                r = track_clip(args, rig=rig, tracker=_tracker(args.source))
+                r = track_clip(args, rig=rig, tracker=_tracker(args))
         if r["faces"] == 0:
             result = _result(task, "failed", f"no face found in any of the {r['frames']} frames",
                              r["frames"], 0, time.perf_counter() - t0)

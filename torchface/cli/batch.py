@@ -20,8 +20,10 @@ as Ray tasks on a local Ray or, with --address, on a cluster (pip install "torch
 The track options below apply to every clip; a manifest column of the same name overrides them.
 """
 
-#: track's options that batch sets itself (per clip) or replaces with its own
-_OWN = {"source", "out", "rig", "no_preview", "resume", "help"}
+#: track's options that batch sets itself (per clip) or replaces with its own; and those that
+#: make another command of track (a live camera, one run per face), not a clip's weights
+_OWN = {"source", "out", "rig", "no_preview", "resume", "help", "live", "latency",
+        "max_frames"}
 #: batch's own options: a track option spelt the same is not passed through
 _BATCH_OPTIONS = {"-h", "--help", "--rig", "--out", "--engine", "--address", "--workers",
                   "--no-preview", "--retry-failed"}
@@ -84,7 +86,8 @@ def _tasks(args, out, rig) -> list[dict]:
     clips = collect_clips(args.inputs, exclude=out)
     parser = _track_parser()
     by_dest = {a.dest: a for a in parser._actions if a.option_strings and a.dest != "help"}
-    allowed = sorted(d for d in by_dest if d not in ("out", "resume"))
+    refused = {"out", "resume", "live", "latency", "max_frames"}
+    allowed = sorted(d for d in by_dest if d not in refused)
     shared = [a.dest for a in _passthrough(parser)]
     tasks = []
     for clip in clips:
@@ -92,7 +95,7 @@ def _tasks(args, out, rig) -> list[dict]:
         flags = {"no_preview": bool(args.no_preview)}
         for col, text in clip.options.items():
             action = by_dest.get(col)
-            if action is None or col in ("out", "resume"):
+            if action is None or col in refused:
                 raise CommandError(f"{clip.origin}: column {col!r} is not a per-clip track "
                                    f"option (one of: {', '.join(allowed)})")
             if action.nargs == 0:
@@ -110,6 +113,9 @@ def _tasks(args, out, rig) -> list[dict]:
                 setattr(ns, dest, getattr(args, dest))
         for dest, value in flags.items():
             setattr(ns, dest, value)
+        if str(getattr(ns, "faces", "largest")).strip().lower() == "all":
+            raise CommandError(f"{clip.origin}: --faces all is not for batch (it makes one "
+                               "output folder per face); use largest or a face id")
         if ns.rig != "builtin":
             ns.rig = str(Path(ns.rig).expanduser().absolute())
         settings = {k: v for k, v in vars(ns).items()
