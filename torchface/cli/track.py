@@ -177,7 +177,6 @@ def run(args) -> int:
     seen = getattr(face_tracker, "max_faces", 0)
     if seen > 1:
         import sys
-
         which = "the largest" if faces == "largest" else f"face {faces}"
         print(f"torchface track: note: up to {seen} faces in a frame; tracked {which} "
               "(--faces all tracks each)", file=sys.stderr)
@@ -199,11 +198,10 @@ def track_clip(args, *, rig=None, tracker=None) -> dict:
     Raises:
         CommandError, ValueError, FileNotFoundError: a user error (one line).
     """
-    import sys
     from pathlib import Path
 
     from torchface.cli import CommandError
-    from torchface.cli._safety import OutputLock, check_output_files, describe_holder, prepare_out
+    from torchface.cli._safety import OutputLock, check_output_files, prepare_out
     from torchface.io.rigs import load_rig
 
     source = Path(args.source)
@@ -225,11 +223,8 @@ def track_clip(args, *, rig=None, tracker=None) -> dict:
             _rmdir_quietly(out)
         raise
     try:
-        if lock.took_over:
-            print(f"torchface track: note: took over the lock of a run that is gone "
-                  f"({describe_holder(lock.took_over)})", file=sys.stderr)
         check_output_files(out, OUTPUTS)
-        return _run_locked(args, rig, source, src, out, tracker)
+        return _run_locked(args, rig, source, src, out, tracker, lock.took_over)
     finally:
         lock.release()
         if created:
@@ -243,7 +238,7 @@ def _rmdir_quietly(path) -> None:
         path.rmdir()
 
 
-def _run_locked(args, rig, source, src, out, tracker=None) -> dict:
+def _run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> dict:
     import json
     import sys
 
@@ -254,6 +249,7 @@ def _run_locked(args, rig, source, src, out, tracker=None) -> dict:
     from torchface.cli._safety import (
         MANIFEST_NAME,
         atomic_path,
+        describe_holder,
         manifest_mismatch,
         read_manifest,
         remove_outputs,
@@ -305,11 +301,19 @@ def _run_locked(args, rig, source, src, out, tracker=None) -> dict:
         remove_outputs(out, OUTPUTS)
         write_text_atomic(out / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
         writer = WeightsCSVWriter(csv_path, rig.names)
+    if took_over:
+        print(f"torchface track: note: took over the lock of a run that is gone "
+              f"({describe_holder(took_over)})", file=sys.stderr)
     keep_landmarks = not args.no_preview
     acc = {"frames": [], "landmarks": [], "fitted": []}
     info: dict = {}
     n_rows = 0
     ok = False
+    conf = None  # confidence.csv
+    if tracker is not None and not hasattr(tracker, "scores"):
+        from torchface.export.confidence import ScoreRecorder
+
+        tracker = ScoreRecorder(tracker)
     try:
         for chunk in track_iter(src, rig, smooth=args.smooth,
                                      neutral_frame=args.neutral_frame, solver=args.solver,
@@ -328,6 +332,18 @@ def _run_locked(args, rig, source, src, out, tracker=None) -> dict:
                              **{k: np.asarray(v) for k, v in settings.items()})
             writer.write(chunk.frames, chunk.times, chunk.face_found, chunk.pose,
                          chunk.weights)
+            if conf is None:
+                from torchface.export.confidence import ConfidenceCSVWriter
+                from torchface.video.tracker import EYE_CORNERS
+
+                conf = ConfidenceCSVWriter(out / "confidence.csv", EYE_CORNERS[info["scheme"]],
+                                           resume=bool(args.resume and start > 0))
+                # the tracker saw every frame in order from the first one the stream read
+                first_read = 0 if neutral is None else max(0, start - info["margin"])
+            rec = getattr(tracker, "scores", None)
+            conf.write(chunk, None if rec is None else
+                       (lambda f, rec=rec, o=first_read: rec[f - o] if 0 <= f - o < len(rec)
+                        else None))
             n_rows += len(chunk)
             if keep_landmarks:
                 acc["frames"].append(chunk.frames.numpy())
@@ -339,6 +355,8 @@ def _run_locked(args, rig, source, src, out, tracker=None) -> dict:
         if not ok and n_rows == 0 and not resuming:
             # a run that tracked nothing leaves nothing behind
             remove_outputs(out, OUTPUTS)
+        if conf is not None:
+            conf.close()
     if not info:
         raise CommandError("nothing was tracked")
     T = writer.next_frame
@@ -390,7 +408,7 @@ def _export_streamed(out, rig, csv_path, T, fps, yfov):
     """glb, curves.png and live_link.csv from weights.csv block by block: memory independent
     of the track's length."""
     from torchface.cli._safety import atomic_path
-    from torchface.export.csv import arkit_mapping, iter_weights_csv, write_live_link_csv
+    from torchface.export.csv import has_live_link, iter_weights_csv, write_live_link_csv
     from torchface.export.gltf_stream import write_animation_glb_stream
     from torchface.export.video import write_curves_png
 
@@ -409,7 +427,7 @@ def _export_streamed(out, rig, csv_path, T, fps, yfov):
             fps=fps, yfov=yfov)
     with atomic_path(out / "curves.png") as tmp:
         write_curves_png(tmp, w, rig.names, t, f)
-    wrote_ll = arkit_mapping(rig.names) is not None
+    wrote_ll = has_live_link(rig.names)
     if wrote_ll:
         with atomic_path(out / "live_link.csv") as tmp:
             for i, d in enumerate(rows(csv_path)):
