@@ -117,7 +117,7 @@ def main() -> int:
                     if engine == "ray":
                         import logging
 
-                        ray.init(num_cpus=workers, include_dashboard=False,
+                        ray.init(address="local", num_cpus=workers, include_dashboard=False,
                                  log_to_driver=False, logging_level=logging.WARNING)
                     try:
                         r = one_batch(clips_dir, a.rig, engine, workers, tmp)

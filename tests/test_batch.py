@@ -140,7 +140,7 @@ def test_batch_ray(tmp_path, capsys, clips, ict_face_path):
     d, refs = clips
     out = tmp_path / "out"
     args = [d, "--rig", ict_face_path, "--out", out, "--no-preview", "--engine", "ray"]
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         code, stdout, err = _batch(capsys, *args)
         assert code == 1, err
