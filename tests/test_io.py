@@ -272,9 +272,11 @@ def test_cli_loads_partial_kits_and_refuses_scrambled_sketches(ict_rig, ict_mini
                                                                capsys):
     from torchface.cli import main
 
-    with pytest.warns(UserWarning, match="partial kit"):
-        assert main(["info", str(ict_mini_path)]) == 0
-    assert "shapes:    3" in capsys.readouterr().out
+    # the command turns the loader's warning into one "warning:" line
+    assert main(["info", str(ict_mini_path)]) == 0
+    got = capsys.readouterr()
+    assert "shapes:    3" in got.out
+    assert "torchface info: warning:" in got.err and "a partial kit" in got.err
     p = save_rig(ict_rig.select_shapes(["jawOpen", "eyeBlink_L"]), tmp_path / "r.npz")
     v = (ict_rig.neutral + 0.7 * ict_rig.deltas[ict_rig.index("jawOpen")]).numpy()
     perm = np.random.default_rng(1).permutation(len(v))
