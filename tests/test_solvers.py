@@ -102,3 +102,23 @@ def test_bad_inputs():
         solve_box_qp(Q, q[:, :3])
     with pytest.raises(ValueError, match="lower bound exceeds"):
         solve_box_qp(Q, q, 1.0, 0.0)
+
+
+
+def test_a_shape_that_moves_nothing_seen_rests_at_zero():
+    # shapes the fit cannot see (they move only in depth in an image fit, or no fitted vertex):
+    # zero rows and columns in Q, only the penalty lambda in q. A free-set block of them alone
+    # is all zeros; the solve must not fail or give NaN, and the weights rest at 0
+    g = torch.Generator().manual_seed(3)
+    A = torch.randn(12, 5, generator=g, dtype=torch.float64)
+    A[:, [1, 3]] = 0.0
+    lam = 0.01
+    Q = 2 * A.T @ A
+    q = -2 * A.T @ torch.randn(12, generator=g, dtype=torch.float64) + lam
+    w = solve_box_qp(Q.expand(3, 5, 5), q.expand(3, 5), 0.0, 1.0)
+    assert torch.isfinite(w).all() and (w[:, [1, 3]] == 0).all()
+    ref = solve_box_qp(Q[[0, 2, 4]][:, [0, 2, 4]], q[[0, 2, 4]], 0.0, 1.0)
+    torch.testing.assert_close(w[:, [0, 2, 4]], ref.expand(3, 3))
+    zero = solve_box_qp(torch.zeros(2, 4, 4, dtype=torch.float64),
+                        torch.full((2, 4), lam, dtype=torch.float64), 0.0, 1.0)
+    assert torch.equal(zero, torch.zeros(2, 4, dtype=torch.float64))

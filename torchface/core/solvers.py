@@ -56,16 +56,22 @@ def _spd_solve(A: Tensor, b: Tensor) -> Tensor:
 
     A block that is not numerically positive definite (eq 5 on a rig with two identical
     shapes, say) is retried with a tiny ridge, which picks a minimum-norm-like answer along the
-    flat direction instead of returning NaN.
+    flat direction instead of returning NaN; one that is still singular (a shape that moves
+    nothing the fit sees: a zero row and column) takes the pseudo-inverse's minimum-norm answer.
     """
     L, info = torch.linalg.cholesky_ex(A)
     x = torch.cholesky_solve(b.unsqueeze(-1), L).squeeze(-1)
     bad = info != 0
     if bad.any():
-        Ab = A[bad]
+        Ab, bb = A[bad], b[bad]
         ridge = 1e-12 * torch.diagonal(Ab, dim1=-2, dim2=-1).abs().amax(-1).clamp_min(1e-300)
         eye = torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
-        x[bad] = torch.linalg.solve(Ab + ridge[:, None, None] * eye, b[bad])
+        xb, info_b = torch.linalg.solve_ex(Ab + ridge[:, None, None] * eye, bb)
+        still = (info_b != 0) | ~torch.isfinite(xb).all(-1)
+        if still.any():
+            xb[still] = (torch.linalg.pinv(Ab[still], hermitian=True)
+                         @ bb[still].unsqueeze(-1)).squeeze(-1)
+        x[bad] = xb
     return x
 
 
