@@ -365,8 +365,14 @@ def main() -> None:
                     help="landmark network (default: 478 where installed)")
     ap.add_argument("--workdir", default=None, help="keep the rendered clips here")
     ap.add_argument("--out", default=None, help="append the table rows to this markdown file")
+    ap.add_argument("--real", default=None, metavar="MP4",
+                    help="instead: the real-clip check on WolfgangLanger_Pexels.mp4")
+    ap.add_argument("--still", default=None, help="with --real: write frames + avatar PNG")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.real:
+        print(json.dumps(real_clip(args.real, args.still, **json.loads(args.track_kw))))
+        return
     kw = json.loads(args.track_kw)
     label = args.label or (f"`{args.track_kw}`" if kw else "defaults")
     if args.workdir:
@@ -380,6 +386,41 @@ def main() -> None:
     if args.out:
         with open(args.out, "a") as f:
             f.write("\n".join(lines) + "\n")
+
+
+
+def real_clip(path, still=None, **track_kw):
+    """The real-video check: eyeBlink while the eyes are shut (crying, frames 20-60) and
+    mouthSmile in the crying (frames 20-100) against the laugh (300-450) of py-feat's
+    ``WolfgangLanger_Pexels.mp4``; optionally a still (frames beside the avatar) as PNG."""
+    import cv2
+
+    from torchface.video.tracker import track
+
+    rig = load_rig(DATA / "ict_face.npz")
+    res = track(str(path), rig, **track_kw)
+    W = res.weights.double().numpy()
+    i = {n: k for k, n in enumerate(rig.names)}
+    blink = W[20:60][:, [i["eyeBlink_L"], i["eyeBlink_R"]]].mean()
+    smile = [i["mouthSmile_L"], i["mouthSmile_R"]]
+    cry, laugh = W[20:100][:, smile].mean(), W[300:450][:, smile].mean()
+    out = {"blink_eyes_shut": float(blink), "smile_crying": float(cry),
+           "smile_laugh": float(laugh), "focal": float(res.camera[0, 0]),
+           "scheme": res.scheme, "at_upper_bound": float((W >= 0.999).any(1).mean()),
+           "neutral_activation": res.info.neutral_activation}
+    if still is not None:
+        cap = cv2.VideoCapture(str(path))
+        tiles = []
+        for k in (40, 200, 360):
+            cap.set(cv2.CAP_PROP_POS_FRAMES, k)
+            _, frame = cap.read()
+            h = frame.shape[0]
+            verts = rig.neutral + torch.einsum("n,nvc->vc", res.weights[k].float(), rig.deltas)
+            face = render_mesh(verts, rig.faces, image_size=(h, h))
+            tiles.append(np.concatenate([frame, face.numpy()[..., ::-1]], 1))
+            cv2.putText(tiles[-1], f"frame {k}", (8, 24), 0, 0.7, (0, 255, 0), 2)
+        cv2.imwrite(str(still), np.concatenate(tiles, 0))
+    return out
 
 
 if __name__ == "__main__":

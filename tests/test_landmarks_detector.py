@@ -38,7 +38,8 @@ def _iod(lm):
 def _sane_face(lm, size):
     """Geometry every upright face has (image y down, the subject's right on the image left)."""
     w, h = size
-    assert lm.shape == (468, 3) and lm.dtype == np.float32 and np.isfinite(lm).all()
+    assert lm.shape in ((468, 3), (478, 3)) and lm.dtype == np.float32
+    assert np.isfinite(lm).all()
     assert (lm[:, 0] > -0.1 * w).all() and (lm[:, 0] < 1.1 * w).all()
     ib = lm[MEDIAPIPE_TO_IBUG68]
     right_eye, left_eye = ib[36:42, :2].mean(0), ib[42:48, :2].mean(0)
@@ -91,7 +92,7 @@ def test_face_then_no_face(feat_media, models_dir):
     same frames); the tracker must let go of the face, not keep inventing it."""
     track = detect_landmarks(feat_media / "face_noface.mov", models_dir=models_dir,
                              progress=False)
-    assert len(track) == 169 and track.scheme == "mediapipe468"
+    assert len(track) == 169 and track.scheme in ("mediapipe468", "mediapipe478")
     assert track.valid[:70].all()
     assert not track.valid[75:].any()
     assert (track.landmarks[~track.valid] == 0).all()
@@ -222,7 +223,8 @@ def test_detect_landmarks_folder_roundtrip(feat_media, models_dir, tmp_path):
         cv2.imwrite(str(folder / f"frame{i}.png"), img)
     track = detect_landmarks(folder, models_dir=models_dir, progress=False)
     assert len(track) == 10 and track.valid.all() and track.image_size == (640, 360)
-    assert track.landmarks.shape == (10, 468, 3) and (track.scores > 0.5).all()
+    assert track.landmarks.shape[0] == 10 and track.landmarks.shape[2] == 3
+    assert (track.scores > 0.5).all()
     # the same frames straight from the video give the same points (png is lossless)
     direct = detect_landmarks(video, models_dir=models_dir, progress=False, stop=10)
     np.testing.assert_allclose(track.landmarks, direct.landmarks, atol=1e-3)

@@ -213,3 +213,68 @@ def test_whittaker_zero_lag():
     assert smoothing_margin(0) == 8 and smoothing_margin(2.0) > smoothing_margin(1.0)
     with pytest.raises(ValueError):
         whittaker_smooth(ramp, -1.0)
+
+
+# ------------------------------------------------------------------------- issue 10 pieces
+@pytest.fixture(scope="module")
+def short(synthetic):
+    from torchface.video import LandmarkTrack
+
+    W, pose, _, lt = synthetic
+    n = 90
+    return W[:n], pose[:n], LandmarkTrack(lt.landmarks[:n], "ibug68", lt.fps, lt.image_size,
+                                          lt.valid[:n])
+
+
+def test_joint_fit_beats_alternation(ict_rig, short):
+    W, _, lt = short
+    joint = track(lt, ict_rig, estimate_focal=False)
+    alt = track(lt, ict_rig, fit="alternate", estimate_focal=False)
+    assert _mae(ict_rig, joint, W) < _mae(ict_rig, alt, W), (_mae(ict_rig, joint, W),
+                                                              _mae(ict_rig, alt, W))
+    assert joint.info.focal_source == "default" and float(joint.camera[0, 0]) == 1280.0
+
+
+def test_missing_points_are_not_missing_frames(ict_rig, short):
+    from torchface.video import LandmarkTrack
+
+    W, _, lt = short
+    lm = lt.landmarks.copy()
+    lm[::2, 0:8] = np.nan  # half the jaw line gone in every other frame
+    holed = LandmarkTrack(lm, "ibug68", lt.fps, lt.image_size, lt.valid)
+    full = track(lt, ict_rig, estimate_focal=False)
+    res = track(holed, ict_rig, estimate_focal=False)
+    assert bool(res.face_found.all()) and torch.isfinite(res.weights).all()
+    assert _mae(ict_rig, res, W) < _mae(ict_rig, full, W) + 0.01
+
+
+def test_focal_given_estimated_or_from_file(ict_rig, synthetic):
+    from torchface.video import LandmarkTrack
+    from torchface.video.tracker import focal_from_fov
+
+    _, _, _, lt = synthetic
+    est = track(lt, ict_rig)  # the truth is 1280 px (max(W, H) of the 1280 x 720 frames)
+    assert est.info.focal_source == "estimated"
+    assert 0.75 * 1280 < float(est.camera[0, 0]) < 1.33 * 1280, float(est.camera[0, 0])
+    f = focal_from_fov(60.0, lt.image_size)
+    assert abs(f - 640 / np.tan(np.radians(30))) < 1e-6
+    res = track(LandmarkTrack(lt.landmarks[:30], "ibug68", 30, lt.image_size, lt.valid[:30]),
+                ict_rig, fov=60.0)
+    assert res.info.focal_source == "given" and abs(float(res.camera[0, 0]) - f) < 1e-3
+    cam = np.array([[1000.0, 0, 640], [0, 1000, 360], [0, 0, 1]])
+    filed = LandmarkTrack(lt.landmarks[:30], "ibug68", 30, lt.image_size, lt.valid[:30],
+                          camera=cam)
+    r2 = track(filed, ict_rig)
+    assert r2.info.focal_source == "file" and float(r2.camera[0, 0]) == 1000.0
+    with pytest.raises(ValueError, match="focal or fov"):
+        track(filed, ict_rig, focal=900, fov=60)
+
+
+def test_neutral_frames_range(ict_rig, short):
+    W, _, lt = short
+    res = track(lt, ict_rig, neutral_frames=(0, 20), estimate_focal=False)
+    assert _mae(ict_rig, res, W) <= 0.1
+    nf = res.info.neutral_frames
+    assert nf is not None and int(nf.min()) >= 0 and int(nf.max()) < 20
+    with pytest.raises(ValueError, match="neutral_frames"):
+        track(lt, ict_rig, neutral_frames=(20, 5))

@@ -461,6 +461,11 @@ class FaceTracker:
         self.mesh = landmark_model(models_dir, model)
         self.num_landmarks = self.mesh.num_landmarks
         self.scheme = f"mediapipe{self.num_landmarks}"
+        # on a fresh detector box the 478 network is less reliable than the 468 mesh (it
+        # passes a non-face of face_noface.mov the mesh scores 0.05, and misses small faces
+        # of multi_face.jpg): the mesh confirms a new face and refines its crop first
+        self._confirm = (FaceMeshModel(models_dir)
+                         if isinstance(self.mesh, FaceLandmarkerModel) else None)
         self.min_tracking_score = float(min_tracking_score)
         self.static = bool(static)
         self._haar = None
@@ -475,6 +480,11 @@ class FaceTracker:
         self._previous = None
 
     def _from_roi(self, image, roi, detected, box=None) -> FaceMesh | None:
+        if detected and self._confirm is not None:
+            lm, score = self._confirm.run(image, roi)
+            if score < self.min_tracking_score:
+                return None
+            roi = Roi.from_points(lm[:, :2], lm[EYE_CORNERS[0], :2], lm[EYE_CORNERS[1], :2])
         landmarks, score = self.mesh.run(image, roi)
         if score < self.min_tracking_score:
             return None

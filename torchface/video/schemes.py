@@ -208,8 +208,10 @@ def _face_frame(neutral: np.ndarray, ibug: np.ndarray | None):
     return np.stack([x, up, fwd]), centre, height
 
 
-def render_neutral(rig, *, image_size: int = 512, supersample: int = 2):
+def render_neutral(rig, *, image_size: int = 512, supersample: int = 2, vertices=None):
     """A frontal shaded render of the rig's neutral, as the face-mesh model is shown it.
+
+    ``vertices`` ``(V, 3)``: render these instead (an expression), in the neutral's framing.
 
     Returns:
         ``(image_bgr (S, S, 3) uint8, project (callable (P, 3) rig points -> (P, 3) pixels u, v
@@ -221,7 +223,8 @@ def render_neutral(rig, *, image_size: int = 512, supersample: int = 2):
     faces = rig.faces.detach().cpu().long()
     ibug = _full_ibug68(rig)
     rot, centre, height = _face_frame(neutral, None if ibug is None else ibug.cpu().numpy())
-    canon = torch.as_tensor((neutral - centre) @ rot.T)
+    shown = neutral if vertices is None else np.asarray(vertices, np.float64)
+    canon = torch.as_tensor((shown - centre) @ rot.T)
     big = image_size * supersample
     dist = 8.0 * height  # a mild perspective, as a phone at arm's length
     focal = 0.42 * big * dist / height

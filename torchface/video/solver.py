@@ -40,6 +40,7 @@ from torchface.video.schemes import SCHEMES
 __all__ = ["SequenceSolver", "correspondence"]
 
 FITS = ("joint", "alternate")
+BASES = ("rig", "detector", "gain")
 
 
 def correspondence(rig, scheme: str):
@@ -68,6 +69,11 @@ class SequenceSolver:
         fit: ``"joint"`` or ``"alternate"``.
         refit: re-fit the weights on their support with a tenth of the penalty.
         max_iter, tol: the joint fit's iteration cap and weight-change tolerance.
+        basis: ``"rig"`` (the rig's deltas at the landmarks) or ``"detector"`` (the same
+            shapes as the landmark network reports them,
+            :func:`~torchface.video.detector_basis.detector_deltas`; MediaPipe schemes only)
+            or ``"gain"`` (the rig's deltas, each shape scaled by how far the network reports
+            it moving, :func:`~torchface.video.detector_basis.shape_gains`).
 
     Raises:
         ValueError: an unknown scheme or fit, a rig without the scheme's landmarks.
@@ -76,11 +82,13 @@ class SequenceSolver:
     def __init__(self, rig, scheme: str, image_size, *, focal=None, camera=None, lam=None,
                  gamma=0.0, lower=0.0, upper=1.0, solver="exact", iterations: int = 3,
                  fit: str = "joint", refit: bool = False, max_iter: int = 12,
-                 tol: float = 2e-3) -> None:
+                 tol: float = 2e-3, basis: str = "gain", models_dir=None) -> None:
         from torchface.core.fit import default_lambda
 
         if fit not in FITS:
             raise ValueError(f"unknown fit {fit!r}; expected one of {FITS}")
+        if basis not in BASES:
+            raise ValueError(f"unknown basis {basis!r}; expected one of {BASES}")
         self.rig = rig
         self.scheme = scheme
         self.image_size = (int(image_size[0]), int(image_size[1]))
@@ -106,6 +114,21 @@ class SequenceSolver:
         self.uses_z = scheme.startswith("mediapipe")
         D = self.lifter.deltas
         self._s2 = float(D.double().pow(2).sum() / (K * D.shape[0]))
+        self.basis = basis if scheme.startswith("mediapipe") else "rig"
+        if self.basis != "rig":
+            from torchface.video.detector_basis import detector_deltas, shape_gains
+
+            try:
+                Dd = detector_deltas(rig, scheme, self.point_ids, self.vertex_ids,
+                                     models_dir=models_dir).to(D)
+            except (FileNotFoundError, ValueError, RuntimeError) as exc:
+                import warnings
+
+                warnings.warn(f"basis {basis!r} unavailable ({exc}); using the rig's deltas",
+                              stacklevel=3)
+                Dd, self.basis = D, "rig"
+            self.lifter.deltas = Dd if self.basis == "detector" else (
+                D * shape_gains(D, Dd)[:, None, None])
         width = float(rig.neutral[:, 0].max() - rig.neutral[:, 0].min())
         # a frontal face filling 40 % of the frame: the pose shown before any face was seen
         self.rest_pose = torch.tensor(

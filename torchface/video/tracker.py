@@ -59,8 +59,10 @@ __all__ = [
 
 #: landmark count of each scheme (:data:`torchface.video.schemes.SCHEMES`)
 SCHEME_POINTS = SCHEMES
-#: the least expressive calibration frames summing to more weight than this: no neutral face
-NO_NEUTRAL_ACTIVATION = 1.0
+#: the least expressive calibration frames summing to more weight than this (fitted against
+#: the rig's neutral) suggest a clip without a neutral face; another identity alone gives
+#: 2-3.5 on the known-truth track of tests/test_sequence.py
+NO_NEUTRAL_ACTIVATION = 5.0
 #: focal lengths tried, in units of max(W, H)
 FOCAL_GRID = (0.5, 0.65, 0.8, 1.0, 1.25, 1.6, 2.0, 2.6, 3.5)
 
@@ -95,7 +97,8 @@ class SequenceTracker:
     def __init__(self, source, rig, *, smooth=1.0, neutral_frame=None, neutral_frames=None,
                  solver="exact", lam=None, gamma=0.0, focal=None, fov=None, scheme=None,
                  iterations=3, chunk_size=256, calibration_frames=300, start=0, neutral=None,
-                 tracker=None, fit="joint", refit=False, estimate_focal=True) -> None:
+                 tracker=None, fit="joint", refit=False, estimate_focal=True,
+                 basis="gain") -> None:
         if smooth < 0:
             raise ValueError(f"smooth must be >= 0, got {smooth}")
         if chunk_size < 1:
@@ -125,7 +128,7 @@ class SequenceTracker:
             camera, origin = self.stream.camera, "file"
         self.solver = SequenceSolver(rig, scheme, size, focal=focal, camera=camera, lam=lam,
                                      gamma=gamma, solver=solver, iterations=iterations,
-                                     fit=fit, refit=refit)
+                                     fit=fit, refit=refit, basis=basis)
         self._estimate = origin == "default" and bool(estimate_focal) and neutral is None
         self.margin = smoothing_margin(self.smooth)
         self.info = TrackInfo(fps=self.stream.fps, image_size=size, scheme=scheme,
@@ -383,6 +386,7 @@ def track(
     fit: str = "joint",
     refit: bool = False,
     estimate_focal: bool = True,
+    basis: str = "gain",
     neutral=None,
     progress: bool | None = False,
 ) -> TrackResult:
@@ -414,6 +418,11 @@ def track(
         refit: undo the penalty's shrinkage on the support it chose (``False``: plain eq 9).
         estimate_focal: estimate the focal length when none is given (``False``:
             ``max(W, H)``).
+        basis: for MediaPipe schemes, against the network's compression of some motions:
+            ``"gain"`` (default: each shape scaled by how far the network reports it moving on
+            a render of the rig), ``"detector"`` (the motion the network reports, point by
+            point) or ``"rig"`` (the rig's own deltas); see
+            :mod:`torchface.video.detector_basis`.
         neutral: ``(K, 3)`` the person's neutral landmarks from an earlier run (e.g.
             ``TrackResult.neutral`` of a clip of the same person at rest).
         progress: show a progress bar (``None``: only on a terminal).
@@ -435,7 +444,8 @@ def track(
         source, rig, smooth=smooth, neutral_frame=neutral_frame, neutral_frames=neutral_frames,
         solver=solver, lam=lam, gamma=gamma, focal=focal, fov=fov, scheme=scheme,
         iterations=iterations, chunk_size=chunk_size, calibration_frames=calibration_frames,
-        tracker=tracker, fit=fit, refit=refit, estimate_focal=estimate_focal, neutral=neutral,
+        tracker=tracker, fit=fit, refit=refit, estimate_focal=estimate_focal, basis=basis,
+        neutral=neutral,
         progress=progress, info=info))
     sol: SequenceSolver = info["solver"]
     if chunks and not any(bool(c.face_found.any()) for c in chunks):

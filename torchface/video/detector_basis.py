@@ -1,0 +1,148 @@
+r"""A detector-aware basis: the rig's shapes as the landmark network reports them.
+
+A face-mesh network does not report every motion at its true size: on rendered faces with
+known weights its eyelids, brows and lip corners move about half as far as the mesh does. Fitting
+the rig's own deltas to such landmarks reads a full blink as a half one. Here each shape is
+rendered at full weight (frontal, as :func:`~torchface.video.schemes.render_neutral` renders the
+neutral), the network run on the render with the crop it found on the neutral, and the image
+motion of each landmark against the neutral's, mapped back to rig units at the point's depth,
+becomes that shape's delta at the landmark (its depth component stays the rig's). The result is
+cached on disk next to the correspondence (keyed by the rig, the scheme and the model file).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["detector_deltas", "shape_gains"]
+
+_MEMORY: dict = {}
+VERSION = "detector-basis-v1"
+
+
+def detector_deltas(rig, scheme: str, point_ids, vertex_ids, *, models_dir=None,
+                    cache: bool = True) -> Tensor:
+    """``(N, K, 3)`` deltas of the rig's shapes at the landmarks, as the network sees them.
+
+    Args:
+        rig: a :class:`~torchface.core.rig.BlendshapeRig` with triangles.
+        scheme: ``"mediapipe468"`` or ``"mediapipe478"``.
+        point_ids, vertex_ids: ``(K,)`` the correspondence
+            (:func:`~torchface.video.schemes.scheme_vertices`).
+        models_dir: model cache folder; cache: use and fill the memory / disk caches.
+
+    Returns:
+        ``(N, K, 3)`` in rig units, dtype and device of the rig. A shape the network loses the
+        face on keeps the rig's own deltas.
+
+    Raises:
+        ValueError: a scheme without a network, a rig without triangles.
+        ModelNotInstalledError: the network is missing.
+    """
+    import hashlib
+
+    from torchface.video.detector import Roi, landmark_model
+    from torchface.video.models import model_sha256
+    from torchface.video.schemes import (
+        EYE_CORNERS,
+        FACE_POINTS,
+        SCHEME_MODEL,
+        _face_frame,
+        _full_ibug68,
+        default_cache_dir,
+        render_neutral,
+    )
+
+    if scheme not in SCHEME_MODEL:
+        raise ValueError(f"no landmark network for scheme {scheme!r}")
+    if rig.faces.numel() == 0:
+        raise ValueError("the rig has no triangles: it cannot be rendered")
+    pts = np.asarray(torch.as_tensor(point_ids).cpu(), np.int64)
+    verts = np.asarray(torch.as_tensor(vertex_ids).cpu(), np.int64)
+    file = "mesh" if scheme == "mediapipe468" else "landmarker"
+    h = hashlib.sha1(VERSION.encode())
+    for a in (rig.neutral, rig.deltas):
+        h.update(a.detach().cpu().float().contiguous().numpy().tobytes())
+    h.update(pts.tobytes() + verts.tobytes() + model_sha256(file, models_dir).encode())
+    key = h.hexdigest()[:20]
+    disk = default_cache_dir() / f"basis_{scheme}_{key}.npy"
+    rig_d = rig.deltas[:, torch.as_tensor(verts, device=rig.device)]
+    if cache and key in _MEMORY:
+        return _MEMORY[key].to(rig_d)
+    if cache and disk.is_file():
+        try:
+            out = torch.from_numpy(np.load(disk))
+            _MEMORY[key] = out
+            return out.to(rig_d)
+        except (OSError, ValueError):
+            pass
+
+    neutral = rig.neutral.detach().cpu().double().numpy()
+    ibug = _full_ibug68(rig)
+    rot, _, _ = _face_frame(neutral, None if ibug is None else ibug.cpu().numpy())
+    model = landmark_model(models_dir, SCHEME_MODEL[scheme])
+    a, b = EYE_CORNERS[scheme]
+
+    def detect(image, roi, passes):
+        for _ in range(passes):
+            lm, score = model.run(image, roi)
+            roi = Roi.from_points(lm[:FACE_POINTS, :2], lm[a, :2], lm[b, :2])
+        return lm, score, roi
+
+    image, to_pixels, _, face_px = render_neutral(rig)
+    if ibug is not None:
+        p = to_pixels(neutral[ibug.cpu().numpy()])[:, :2]
+        roi = Roi.from_points(p, p[36], p[45])
+    else:
+        s = image.shape[0]
+        roi = Roi(center=(s / 2, s / 2), size=face_px * 1.6, angle=0.0)
+    base, _, roi = detect(image, roi, 3)
+    # pixels per rig unit at each landmark vertex (from the render's own projection)
+    at = neutral[verts]
+    eps = 1e-3
+    p0 = to_pixels(at)
+    px_per_unit = np.linalg.norm(to_pixels(at + eps * rot[0])[:, :2] - p0[:, :2], axis=1) / eps
+    out = rig_d.detach().cpu().double().clone().numpy()
+    canon_rig = out @ rot.T  # (N, K, 3) in the render's frame: right, up, towards the viewer
+    for i in range(rig.num_shapes):
+        shown = neutral + rig.deltas[i].detach().cpu().double().numpy()
+        img, _, _, _ = render_neutral(rig, vertices=shown)
+        lm, score, _ = detect(img, roi, 2)
+        if score < 0.5:
+            continue
+        duv = (lm[pts, :2] - base[pts, :2]).astype(np.float64)
+        canon = canon_rig[i].copy()
+        canon[:, 0] = duv[:, 0] / px_per_unit
+        canon[:, 1] = -duv[:, 1] / px_per_unit
+        out[i] = canon @ rot
+    result = torch.from_numpy(out)
+    if cache:
+        _MEMORY[key] = result
+        try:
+            disk.parent.mkdir(parents=True, exist_ok=True)
+            tmp = disk.with_suffix(".tmp.npy")
+            np.save(tmp, result.numpy())
+            os.replace(tmp, disk)
+        except OSError:
+            pass
+    return result.to(rig_d)
+
+
+def shape_gains(rig_deltas: Tensor, seen: Tensor, lo: float = 0.25, hi: float = 1.0) -> Tensor:
+    """``(N,)`` how far the network reports each shape moving, relative to the rig.
+
+    The least-squares scale of the image-plane motion ``seen (N, K, 3)`` onto the rig's
+    ``rig_deltas (N, K, 3)``, over the points a shape moves most (over 30 % of its largest
+    motion), clamped to ``[lo, hi]``: a scale only, so the rig's directions (and no render
+    noise) stay in the basis.
+    """
+    a, b = rig_deltas[..., :2], seen.to(rig_deltas)[..., :2]
+    n = a.norm(dim=-1)
+    big = (n > 0.3 * n.amax(-1, keepdim=True)) & (n > 0)
+    num = ((a * b).sum(-1) * big).sum(-1)
+    den = ((a * a).sum(-1) * big).sum(-1).clamp_min(1e-12)
+    return (num / den).clamp(lo, hi)
