@@ -148,7 +148,7 @@ def test_streaming_matches_whole_sequence(ict_rig, synthetic):
     assert (w - whole.weights).abs().max() < 2e-3
     # starting later (--resume) yields exactly the remaining frames
     later = list(track_iter(lt, ict_rig, smooth=1.0, chunk_size=32, start=100,
-                            neutral=whole.neutral))
+                            neutral=whole.neutral, focal=float(whole.camera[0, 0])))
     f2 = torch.cat([c.frames for c in later]).numpy()
     np.testing.assert_array_equal(f2, np.arange(100, T))
     assert (torch.cat([c.weights for c in later]) - whole.weights[100:]).abs().max() < 2e-3

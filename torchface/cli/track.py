@@ -143,6 +143,8 @@ def run(args) -> int:
                     f"cannot resume {out}: it was tracked with other settings {old}; run "
                     "again without --resume or with the same options")
             neutral = torch.from_numpy(st["neutral"]).to(rig.dtype)
+            if args.focal is None and args.fov is None and "camera" in st.files:
+                args.focal = float(st["camera"][0, 0])  # the (maybe estimated) camera
     else:
         if args.resume:
             print(f"torchface track: nothing to resume in {out}; starting afresh", file=sys.stderr)
