@@ -371,7 +371,8 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.real:
-        print(json.dumps(real_clip(args.real, args.still, **json.loads(args.track_kw))))
+        print(json.dumps(real_clip(args.real, args.still, args.model,
+                                   **json.loads(args.track_kw))))
         return
     kw = json.loads(args.track_kw)
     label = args.label or (f"`{args.track_kw}`" if kw else "defaults")
@@ -389,16 +390,17 @@ def main() -> None:
 
 
 
-def real_clip(path, still=None, **track_kw):
+def real_clip(path, still=None, model="auto", **track_kw):
     """The real-video check: eyeBlink while the eyes are shut (crying, frames 20-60) and
     mouthSmile in the crying (frames 20-100) against the laugh (300-450) of py-feat's
     ``WolfgangLanger_Pexels.mp4``; optionally a still (frames beside the avatar) as PNG."""
     import cv2
 
+    from torchface.video import FaceTracker
     from torchface.video.tracker import track
 
     rig = load_rig(DATA / "ict_face.npz")
-    res = track(str(path), rig, **track_kw)
+    res = track(str(path), rig, tracker=FaceTracker(model=model), **track_kw)
     W = res.weights.double().numpy()
     i = {n: k for k, n in enumerate(rig.names)}
     blink = W[20:60][:, [i["eyeBlink_L"], i["eyeBlink_R"]]].mean()
