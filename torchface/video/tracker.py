@@ -60,9 +60,11 @@ __all__ = [
 #: landmark count of each scheme (:data:`torchface.video.schemes.SCHEMES`)
 SCHEME_POINTS = SCHEMES
 #: the least expressive calibration frames summing to more weight than this (fitted against
-#: the rig's neutral) suggest a clip without a neutral face; another identity alone gives
-#: 2-3.5 on the known-truth track of tests/test_sequence.py
-NO_NEUTRAL_ACTIVATION = 5.0
+#: the rig's neutral) trigger the no-neutral warning. A weak test: another ICT identity alone
+#: gives 2-3.5 (tests/test_sequence.py), real people 8-11 whether the clip rests or not
+#: (py-feat's single_face.mp4 10.7, WolfgangLanger_Pexels.mp4, which never rests, 8.7), so it
+#: fires only far beyond those; TrackInfo.neutral_activation carries the value
+NO_NEUTRAL_ACTIVATION = 14.0
 #: focal lengths tried, in units of max(W, H)
 FOCAL_GRID = (0.5, 0.65, 0.8, 1.0, 1.25, 1.6, 2.0, 2.6, 3.5)
 
