@@ -357,11 +357,14 @@ def _run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> di
             try:
                 with np.load(state_path, allow_pickle=False) as st:
                     neutral = torch.from_numpy(np.array(st["neutral"])).to(rig.dtype)
+                    camera = np.array(st["camera"]) if "camera" in st.files else None
             except Exception as exc:  # noqa: BLE001 - any damage is the same one line
                 writer.close()
                 raise CommandError(
                     f"cannot resume {out}: {state_path.name} is damaged ({type(exc).__name__}: "
                     f"{exc}); run again without --resume") from None
+            if args.focal is None and args.fov is None and camera is not None:
+                args.focal = float(camera[0, 0])  # the run's (maybe estimated) camera
     else:
         if args.resume:
             print(f"torchface track: nothing to resume in {out}; starting afresh", file=sys.stderr)
