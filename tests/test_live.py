@@ -78,7 +78,8 @@ def test_live_tracking_is_causal(feat_media, models_dir, builtin_rig):
                                                                           strict=True))
     # a talking face moves its jaw; confidence is filled in
     W = np.stack([r.weights for r in a])
-    assert W[:, builtin_rig.index("AU26")].max() > 0.05
+    jaw = [builtin_rig.index(n) for n in ("AU25", "AU26", "AU27")]  # lips part, jaw drops
+    assert W[:, jaw].max() > 0.05 and W[:, jaw].std(0).max() > 0.01
     assert all(0.5 <= r.score <= 1 and np.isfinite(r.residual_px) for r in a)
 
 

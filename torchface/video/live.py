@@ -289,13 +289,11 @@ class LiveTracker:
                 r = sol.solve(pts)
                 w_t, p_t = r["weights"], r["pose"]
             else:
-                # one alternation, warm from the previous frame's pose and expression (the
-                # offline solver alternates several times per frame; across frames the
-                # previous frame is the better start, and it is in the past)
-                uv, z = sol._split(pts)
+                # warm from the previous frame's pose and expression: across frames the
+                # previous frame is the better start, and it is in the past
                 w_prev, p_prev = self._prev
-                p_t = sol.lifter.pose(uv, w_prev, init=p_prev)
-                w_t = sol.fit(sol.lifter.sketch(uv, p_t, w_prev, z), init=w_prev)
+                r = sol.solve(pts, init=(p_prev, w_prev))
+                w_t, p_t = r["weights"], r["pose"]
             self._prev = (w_t, p_t)
         w = w_t[0].double().numpy()
         p = p_t[0].double().numpy()
