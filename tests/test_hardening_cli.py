@@ -449,7 +449,10 @@ def test_resume_refuses_edited_or_damaged(capsys, tmp_path, short_track):
     (out / "preview.mp4").write_bytes(b"old")
     (out / "live_link.csv").write_text("old")
     assert _run(capsys, "track", *args)[0] == 0
-    assert not (out / "preview.mp4").exists() and not (out / "live_link.csv").exists()
+    assert not (out / "preview.mp4").exists()
+    # the built-in rig's FACS units give a Live Link file of their own: the new one, not "old"
+    ll = out / "live_link.csv"
+    assert not ll.exists() or ll.read_text().startswith("Timecode,")
     assert len(read_weights_csv(csv)["frame"]) == 60
 
 

@@ -25,7 +25,8 @@ tracked causally (see docs/video-guide.md).
 
 #: everything a run writes into OUT (removed before a fresh run, so none is left over)
 OUTPUTS = ("weights.csv", "live_link.csv", "animation.glb", "preview.mp4", "curves.png",
-           "track_state.npz", "run.json", "weights_arkit.csv", "weights_facs.csv")
+           "track_state.npz", "run.json", "weights_arkit.csv", "weights_facs.csv",
+           "confidence.csv")
 #: what is rebuilt from weights.csv at the end of every run (removed first on --resume too)
 DERIVED = ("live_link.csv", "animation.glb", "preview.mp4", "curves.png", "weights_arkit.csv",
            "weights_facs.csv")
