@@ -54,8 +54,9 @@ def peak_rss_mb(source: Path, out: Path, *extra: str) -> float:
 
 @pytest.mark.slow
 def test_peak_memory_flat_in_track_length(tmp_path):
-    # --iterations 1 --smooth 0: the same memory path, a third of the compute
-    fast = ("--iterations", "1", "--smooth", "0")
+    # the fixed alternation, one pass, no smoothing: the same memory path at a fraction of the
+    # joint fit's compute
+    fast = ("--fit", "alternate", "--iterations", "1", "--smooth", "0")
     short = peak_rss_mb(make_track(tmp_path / "a.npz", 2_000), tmp_path / "a", *fast)
     long = peak_rss_mb(make_track(tmp_path / "b.npz", 20_000), tmp_path / "b", *fast)
     # before streaming, 18,000 more frames cost ~30 MB (~10 %); now ~1 MB

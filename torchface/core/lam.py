@@ -80,8 +80,7 @@ def auto_lambda(rig, sketch: Tensor, *, vertex_ids=None, lower=0.0, upper=1.0) -
     Returns:
         the lambda (a float).
     """
-    from torchface.core.fit import default_lambda
-    from torchface.core.regression import system
+    from torchface.core.fit import default_lambda, system
 
     n = rig.num_vertices if vertex_ids is None else torch.as_tensor(vertex_ids).numel()
     base = default_lambda(n)
