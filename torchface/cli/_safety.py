@@ -71,6 +71,19 @@ class number:  # noqa: N801 - used like a type in ``add_argument(type=number(...
         return f"number({self.kind.__name__}, {self._range() or 'any finite'})"
 
 
+class number_or(number):  # noqa: N801 - a type like ``number``
+    """:class:`number`, or one of a few words (``number_or("auto", float, min=0)``)."""
+
+    def __init__(self, *words: str, kind=float, **bounds):
+        super().__init__(kind, **bounds)
+        self.words = tuple(w.lower() for w in words)
+        self.__name__ = f"{self.__name__} or {' / '.join(self.words)}"
+
+    def __call__(self, text):
+        word = str(text).strip().lower()
+        return word if word in self.words else super().__call__(text)
+
+
 def image_size(text: str) -> tuple[int, int]:
     """``"640x480"`` (or ``640,480``) -> ``(640, 480)``: an argparse ``type=``."""
     s = str(text).lower().replace(",", "x").replace("*", "x")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from torchface.cli._safety import number
+from torchface.cli._safety import number, number_or
 
 HELP = "fit blendshape weights to a sketched mesh (Algorithm 1: gamma sweep, best e_rms)"
 
@@ -42,7 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="vertices to fit: 'all' (default), 'landmarks' (the rig's ibug68 set), the name of "
              "another landmark set of the rig, or an index FILE (a simplified mesh)",
     )
-    parser.add_argument("--lam", type=_lam_arg, default=None,
+    parser.add_argument("--lam", type=number_or("auto", min=0, max=MAX_REG,
+                                                  why="far past the point where every weight "
+                                                      "is 0"),
+                        default=None,
                         help="lambda of eq (9), or 'auto' (chosen from the sketch's noise, "
                              "torchface.core.lam) (default: chosen by the number of vertices "
                              "fitted, torchface.core.fit.default_lambda)")
@@ -81,14 +84,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also give the weights in ARKit or FACS AU names (result.json "
                              "'weights_arkit' / 'weights_facs'; the table uses them)")
     parser.add_argument("--out", required=True, help="output folder")
-
-
-def _lam_arg(text: str):
-    """``--lam``: a number in ``[0, MAX_REG]`` or ``auto``."""
-    if text.strip().lower() == "auto":
-        return "auto"
-    return number(float, min=0, max=MAX_REG,
-                  why="far past the point where every weight is 0")(text)
 
 
 def parse_gammas(text: str) -> list[float]:
