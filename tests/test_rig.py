@@ -80,3 +80,15 @@ def test_blendshape_shape_errors():
 def test_ict_head_loads(ict_head_path):
     rig = load_rig(ict_head_path)
     assert rig.num_vertices == 26719 and rig.num_shapes == 53 and rig.units == "cm"
+
+
+def test_landmarks_cannot_be_assigned_silently(ict_rig):
+    import copy
+
+    import pytest
+
+    rig = copy.deepcopy(ict_rig)
+    with pytest.raises(TypeError):
+        rig.landmarks["mine"] = torch.arange(5)
+    rig.add_landmarks("mine", torch.arange(5))
+    assert rig.landmarks["mine"].tolist() == [0, 1, 2, 3, 4]

@@ -9,6 +9,7 @@ split of ``lbs`` and ``SMPL``).
 from __future__ import annotations
 
 from collections.abc import Callable, Hashable, Mapping, Sequence
+from types import MappingProxyType
 from typing import TypeVar
 
 import torch
@@ -202,9 +203,12 @@ class BlendshapeRig(nn.Module):
             self._landmark_names.append(name)
 
     @property
-    def landmarks(self) -> dict[str, Tensor]:
-        """Landmark sets: name -> ``(K,)`` int64 vertex indices."""
-        return {k: getattr(self, f"landmarks_{k}") for k in self._landmark_names}
+    def landmarks(self) -> Mapping[str, Tensor]:
+        """Landmark sets: name -> ``(K,)`` int64 vertex indices (read-only: assigning to it
+        would change a copy and silently do nothing, so it raises ``TypeError``; add a set with
+        :meth:`add_landmarks`)."""
+        return MappingProxyType({k: getattr(self, f"landmarks_{k}")
+                                 for k in self._landmark_names})
 
     # -- sizes -----------------------------------------------------------------------------
     @property
