@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from torchface.names import ARKIT_SHAPES
+
 __all__ = [
     "POSE_COLUMNS",
     "WeightsCSVWriter",
@@ -36,20 +38,8 @@ __all__ = [
 POSE_COLUMNS = ("rx", "ry", "rz", "tx", "ty", "tz")
 _LEAD = ("frame", "time_s", "face_found", *POSE_COLUMNS)
 
-#: The 52 ARKit blendshapes in Live Link Face's column order.
-ARKIT_NAMES = (
-    "EyeBlinkLeft", "EyeLookDownLeft", "EyeLookInLeft", "EyeLookOutLeft", "EyeLookUpLeft",
-    "EyeSquintLeft", "EyeWideLeft", "EyeBlinkRight", "EyeLookDownRight", "EyeLookInRight",
-    "EyeLookOutRight", "EyeLookUpRight", "EyeSquintRight", "EyeWideRight", "JawForward",
-    "JawLeft", "JawRight", "JawOpen", "MouthClose", "MouthFunnel", "MouthPucker", "MouthLeft",
-    "MouthRight", "MouthSmileLeft", "MouthSmileRight", "MouthFrownLeft", "MouthFrownRight",
-    "MouthDimpleLeft", "MouthDimpleRight", "MouthStretchLeft", "MouthStretchRight",
-    "MouthRollLower", "MouthRollUpper", "MouthShrugLower", "MouthShrugUpper", "MouthPressLeft",
-    "MouthPressRight", "MouthLowerDownLeft", "MouthLowerDownRight", "MouthUpperUpLeft",
-    "MouthUpperUpRight", "BrowDownLeft", "BrowDownRight", "BrowInnerUp", "BrowOuterUpLeft",
-    "BrowOuterUpRight", "CheekPuff", "CheekSquintLeft", "CheekSquintRight", "NoseSneerLeft",
-    "NoseSneerRight", "TongueOut",
-)
+#: The 52 ARKit blendshapes in Live Link Face's column order (Apple's order, capitalised).
+ARKIT_NAMES = tuple(n[0].upper() + n[1:] for n in ARKIT_SHAPES)
 _LIVE_LINK_EXTRA = ("HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePitch",
                     "LeftEyeRoll", "RightEyeYaw", "RightEyePitch", "RightEyeRoll")
 
