@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from torchface.core.rig import BlendshapeRig
+from torchface.io.npy import npy_header
 from torchface.io.obj import read_obj
 
 __all__ = ["load_rig", "save_rig", "ICT_FACE_VERTICES", "MAX_RIG_BYTES", "UNITS"]
@@ -232,11 +233,7 @@ def _npz_members(p: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
                     "(torchface.io.rigs.MAX_RIG_BYTES)"
                 )
             with z.open(info) as fh:
-                version = np.lib.format.read_magic(fh)
-                if version == (1, 0):
-                    shape, _, dt = np.lib.format.read_array_header_1_0(fh)
-                else:
-                    shape, _, dt = np.lib.format.read_array_header_2_0(fh)
+                shape, _, dt = npy_header(fh)
             nbytes = int(np.prod(shape, dtype=np.float64)) * dt.itemsize
             if nbytes > info.file_size + 4096:
                 raise ValueError(

@@ -137,12 +137,10 @@ def _check_block(path, first: int, block: np.ndarray, valid: np.ndarray, size) -
 # --------------------------------------------------------------------------------------------
 def _npz_header(zf: zipfile.ZipFile, path: Path, name: str):
     info = zf.getinfo(name)
+    from torchface.io.npy import npy_header
+
     with zf.open(info) as f:
-        version = np.lib.format.read_magic(f)
-        if version == (1, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-        else:
-            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+        shape, fortran, dtype = npy_header(f)
         offset = f.tell()
     if dtype.hasobject:
         raise ValueError(f"landmark file {path}: {name} holds Python objects (refused)")
