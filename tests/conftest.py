@@ -114,3 +114,13 @@ def remeshed_case(ict_arrays, ict_rig):
     res = optimize_sketch(ict_rig, target.trimesh(), target.trimesh(sketch),
                           landmarks=target.landmarks)
     return target, w, sketch, res
+
+
+@pytest.fixture(scope="session")
+def models_dir():
+    """The installed face models' folder (``torchface models install``); skips without them."""
+    from torchface.video import models as tfm
+
+    if not tfm.models_installed():
+        pytest.skip("face models not installed: run `python -m torchface models install`")
+    return tfm.default_models_dir()

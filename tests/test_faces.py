@@ -7,15 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from torchface.video import models as tfm
 from torchface.video.faces import box_iou, face_tracks, parse_faces
-
-
-@pytest.fixture(scope="module")
-def models_dir():
-    if not tfm.models_installed():
-        pytest.skip("face models not installed: run `python -m torchface models install`")
-    return tfm.default_models_dir()
 
 
 def test_parse_faces_and_iou():

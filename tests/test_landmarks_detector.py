@@ -19,13 +19,6 @@ from torchface.video.sources import open_frames
 
 
 @pytest.fixture(scope="module")
-def models_dir():
-    if not tfm.models_installed():
-        pytest.skip("face models not installed: run `python -m torchface models install`")
-    return tfm.default_models_dir()
-
-
-@pytest.fixture(scope="module")
 def tracker(models_dir):
     return FaceTracker(models_dir)
 

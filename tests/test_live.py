@@ -9,15 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from torchface.video import models as tfm
 from torchface.video.smoothing import OneEuroFilter, one_euro_filter
-
-
-@pytest.fixture(scope="module")
-def models_dir():
-    if not tfm.models_installed():
-        pytest.skip("face models not installed: run `python -m torchface models install`")
-    return tfm.default_models_dir()
 
 
 @pytest.fixture(scope="module")
