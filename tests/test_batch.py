@@ -238,6 +238,7 @@ def test_ray_absent_is_one_line(tmp_path, capsys, monkeypatch, ict_face_path):
     assert code == 2 and "--engine ray" in err
 
 
+@pytest.mark.slow
 def test_local_engine_never_imports_ray(tmp_path):
     """The driver of a local batch (a clip that fails fast) does not import Ray."""
     (tmp_path / "bad.mp4").write_bytes(b"not a video" * 50)

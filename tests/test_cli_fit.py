@@ -98,6 +98,7 @@ def test_fit_mismatched_sketch_is_a_clear_error(ict_rig, ict_face_path, sketch_o
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_fit_neutral_path(ict_rig, ict_face_path, sketch_obj, tmp_path, capsys):
     """--neutral goes through optimize_sketch (or says it is missing).
 

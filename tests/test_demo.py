@@ -5,10 +5,12 @@ from __future__ import annotations
 import json
 
 import matplotlib.image as mpimg
+import pytest
 
 from torchface.cli import main
 
 
+@pytest.mark.slow
 def test_demo_writes_everything(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--size", "64", "--frames", "30"]) == 0

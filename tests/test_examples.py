@@ -23,6 +23,7 @@ def _run(name, argv, capsys):
     return capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_torch_pipeline(capsys):
     """It reaches its own target: the true rotation and weights, to about 0.01."""
     import re
@@ -61,6 +62,7 @@ def test_sketch_to_expression_ict_folder(ict_mini_path, tmp_path, capsys):
     assert "suggested gamma" in out
 
 
+@pytest.mark.slow
 def test_video_to_avatar_real_video(feat_media, tmp_path, capsys):
     from torchface.video.models import models_installed
 
@@ -88,6 +90,7 @@ def test_video_to_avatar_real_video(feat_media, tmp_path, capsys):
     assert w[-4:].mean() > 0.3 > w[:8].mean()
 
 
+@pytest.mark.slow
 def test_check_avatar_export(tmp_path, capsys):
     """A tracked avatar loads back as the guide for Blender and Unreal says."""
     import numpy as np

@@ -243,6 +243,7 @@ def _limited(limit_bytes):
     return set_limit
 
 
+@pytest.mark.slow
 def test_full_disk_leaves_no_half_file(tmp_path, sketch_obj, short_track):
     """Writes that fail part-way (a file-size limit stands in for a full disk): one line, exit
     2, and no truncated output (each goes through a temporary file and a rename)."""

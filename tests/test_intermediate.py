@@ -40,6 +40,7 @@ def case(remeshed_case):
     return remeshed_case
 
 
+@pytest.mark.slow
 def test_recovers_known_weights_on_another_face_and_mesh(ict_rig, case):
     target, w, sketch, res = case
     assert isinstance(res, SketchResult)
@@ -104,6 +105,7 @@ def test_same_topology_skips_registration(ict, ict_rig):
     assert f1 >= 0.9 and mae <= 0.05
 
 
+@pytest.mark.slow
 def test_remesh_is_linear_and_manifold(ict):
     f, S = remesh(ict["neutral"], ict["faces"], num_vertices=4000, seed=3)
     assert S.shape == (4000, len(ict["neutral"]))

@@ -48,6 +48,7 @@ def _sane_face(lm, size):
     assert 0.1 * iod < dz < 1.0 * iod
 
 
+@pytest.mark.slow
 def test_tracks_wolfgang_subset(feat_media, tracker):
     """Face found in >= 95 % of frames of a real, expressive video (a hand passes over the face);
     a subset of frames keeps it fast: the first 160 tracked, then every 8th from a fresh start."""
@@ -80,6 +81,7 @@ def test_no_face_video(feat_media, tracker):
     assert all(tracker(img) is None for i, _, img in src.frames(0, 60))
 
 
+@pytest.mark.slow
 def test_face_then_no_face(feat_media, models_dir):
     """face_noface.mov: a face for the first 72 frames, then none (MediaPipe itself flags the
     same frames); the tracker must let go of the face, not keep inventing it."""

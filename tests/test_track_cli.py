@@ -32,6 +32,7 @@ def _run(capsys, *argv):
     return code, cap.out, cap.err
 
 
+@pytest.mark.slow
 def test_track_landmark_file_outputs(tmp_path, capsys, ict_rig, ict_face_path, landmark_file):
     pygltflib = pytest.importorskip("pygltflib")
     from torchface.export.csv import read_weights_csv
@@ -73,6 +74,7 @@ def test_track_preview(tmp_path, capsys, ict_rig, ict_face_path):
     assert ok and frame.shape == (240, 320 + 240, 3)
 
 
+@pytest.mark.slow
 def test_track_resume_no_duplicates_or_gaps(tmp_path, capsys, ict_face_path, landmark_file):
     from torchface.export.csv import read_weights_csv
 
@@ -136,6 +138,7 @@ def _need_models():
         pytest.skip("face models not installed (run `torchface models install`)")
 
 
+@pytest.mark.slow
 def test_track_real_video(tmp_path, capsys, feat_media, ict_face_path):
     _need_models()
     from torchface.export.csv import read_weights_csv
@@ -163,6 +166,7 @@ def test_track_video_without_face(tmp_path, capsys, feat_media, ict_face_path):
     assert (data["weights"] == 0).all()
 
 
+@pytest.mark.slow
 def test_track_face_then_no_face(tmp_path, capsys, feat_media, ict_face_path):
     """``face_noface.mov``: the talking man of ``single_face.mp4`` (72 frames), then none."""
     _need_models()
