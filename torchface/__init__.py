@@ -10,7 +10,7 @@ OpenCV or matplotlib until a function that needs them is used).
 
 from __future__ import annotations
 
-import importlib
+from torchface.lazy import lazy_exports
 
 __version__ = "0.1.0"
 
@@ -64,17 +64,4 @@ _EXPORTS = {
     "render_mesh": "torchface.render.raster",
 }
 
-__all__ = sorted(_EXPORTS) + ["__version__"]
-
-
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'torchface' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return __all__
+__all__, __getattr__, __dir__ = lazy_exports("torchface", _EXPORTS, extra=("__version__",))

@@ -15,7 +15,7 @@ Names load lazily, so ``import torchface.video`` does not import OpenCV.
 
 from __future__ import annotations
 
-import importlib
+from torchface.lazy import lazy_exports
 
 _EXPORTS = {
     "BlazeFace": "torchface.video.detector",
@@ -47,17 +47,4 @@ _EXPORTS = {
     "models_installed": "torchface.video.models",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'torchface.video' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return __all__
+__all__, __getattr__, __dir__ = lazy_exports("torchface.video", _EXPORTS)
