@@ -127,10 +127,7 @@ def _read_npz(path: Path, fps, image_size) -> LandmarkTrack:
     except Exception as exc:  # noqa: BLE001 - any unreadable file is one message
         raise ValueError(f"cannot read landmark file {path}: {exc}") from None
     with data:
-        missing = [k for k in ("landmarks", "scheme") if k not in data.files]
-        if missing:
-            raise ValueError(f"landmark file {path} lacks {', '.join(missing)} "
-                             f"(it has {', '.join(data.files) or 'nothing'})")
+        missing_keys(path, data.files)
         lm = np.asarray(data["landmarks"])
         scheme = str(_scalar(data["scheme"]))
         if fps is None:
@@ -157,24 +154,57 @@ def _read_npz(path: Path, fps, image_size) -> LandmarkTrack:
     return LandmarkTrack(lm, scheme, fps, image_size, valid, **extra)
 
 
-def _read_csv(path: Path, fps, image_size) -> LandmarkTrack:
-    with open(path, newline="") as f:
-        reader = csv.reader(f)
-        try:
-            header = [h.strip() for h in next(reader)]
-        except StopIteration:
-            raise ValueError(f"landmark file {path} is empty") from None
-        rows = [r for r in reader if r]
+#: landmark columns ``x_0..`` of the OpenFace CSV layout -> the scheme they hold
+CSV_SCHEMES = {68: "ibug68", 468: "mediapipe468", 478: "mediapipe478"}
+
+
+def missing_keys(path, present) -> None:
+    """Refuse a ``.npz`` landmark file without ``landmarks`` and ``scheme`` (one message)."""
+    missing = [k for k in ("landmarks", "scheme") if k not in present]
+    if missing:
+        raise ValueError(f"landmark file {path} lacks {', '.join(missing)} "
+                         f"(it has {', '.join(sorted(present)) or 'nothing'})")
+
+
+def csv_layout(path, reader) -> tuple[list[str], dict[str, int], str, np.ndarray]:
+    """The header row of an OpenFace-layout CSV read from ``reader`` (a ``csv.reader``):
+    ``(header, column index by name, scheme, ids)`` with ``ids`` ``(K, D)`` the columns of
+    each landmark's ``x, y[, z]`` (``row[ids]`` is one frame's points)."""
+    try:
+        header = [h.strip() for h in next(reader)]
+    except StopIteration:
+        raise ValueError(f"landmark file {path} is empty") from None
+    except (csv.Error, UnicodeDecodeError) as exc:
+        raise ValueError(f"landmark file {path}: not a CSV ({exc})") from None
     col = {h: i for i, h in enumerate(header)}
     k = 0
     while f"x_{k}" in col and f"y_{k}" in col:
         k += 1
-    scheme = {68: "ibug68", 468: "mediapipe468", 478: "mediapipe478"}.get(k)
+    scheme = CSV_SCHEMES.get(k)
     if scheme is None:
         raise ValueError(
             f"landmark file {path} has {k} landmark columns x_0.., y_0..; expected 68 "
             "(OpenFace 2.0 / iBUG), 468 or 478 (MediaPipe)"
         )
+    axes = ["x", "y"] + (["z"] if all(f"z_{i}" in col for i in range(k)) else [])
+    ids = np.array([[col[f"{a}_{i}"] for a in axes] for i in range(k)])
+    return header, col, scheme, ids
+
+
+def fps_from_times(times, default: float | None = 30.0) -> float | None:
+    """``1 / median`` of the steps between timestamps, or ``default`` where that is no
+    positive finite number (fewer than two stamps, stamps that do not increase)."""
+    if times is None or len(times) < 2:
+        return default
+    step = float(np.median(np.diff(times)))
+    return 1.0 / step if np.isfinite(step) and step > 0 else default
+
+
+def _read_csv(path: Path, fps, image_size) -> LandmarkTrack:
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header, col, scheme, ids = csv_layout(path, reader)
+        rows = [r for r in reader if r]
     if not rows:
         raise ValueError(f"landmark file {path} has no frames")
     try:
@@ -184,17 +214,12 @@ def _read_csv(path: Path, fps, image_size) -> LandmarkTrack:
     if table.shape[1] != len(header):
         raise ValueError(f"landmark file {path}: rows have {table.shape[1]} values, the header "
                          f"{len(header)}")
-    axes = ["x", "y"] + (["z"] if all(f"z_{i}" in col for i in range(k)) else [])
-    lm = np.stack([table[:, [col[f"{a}_{i}"] for i in range(k)]] for a in axes], -1)
+    lm = table[:, ids]
     valid = (table[:, col["success"]] > 0.5) if "success" in col else np.ones(len(table), bool)
     times = table[:, col["timestamp"]] if "timestamp" in col else None
     scores = table[:, col["confidence"]] if "confidence" in col else None
     if fps is None:
-        fps = 30.0
-        if times is not None and len(times) > 1:
-            step = np.median(np.diff(times))
-            if step > 0:
-                fps = 1.0 / step
+        fps = fps_from_times(times)
     return LandmarkTrack(lm.astype(np.float32), scheme, fps, image_size, valid, scores, times)
 
 

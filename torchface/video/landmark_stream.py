@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from torchface.video.landmark_files import csv_layout, fps_from_times, missing_keys
 from torchface.video.schemes import SCHEMES
 
 __all__ = ["LandmarkStream", "open_landmark_stream"]
@@ -188,10 +189,7 @@ def _open_npz(path: Path, fps, image_size) -> LandmarkStream:
         raise ValueError(f"cannot read landmark file {path}: {exc}") from None
     with zf:
         names = {n[:-4] if n.endswith(".npy") else n: n for n in zf.namelist()}
-        missing = [k for k in ("landmarks", "scheme") if k not in names]
-        if missing:
-            raise ValueError(f"landmark file {path} lacks {', '.join(missing)} "
-                             f"(it has {', '.join(sorted(names)) or 'nothing'})")
+        missing_keys(path, names)
         try:
             info, shape, fortran, dtype, offset = _npz_header(zf, path, names["landmarks"])
             scheme = str(np.asarray(_small(zf, path, names["scheme"])).reshape(-1)[0])
@@ -257,24 +255,7 @@ def _check_meta(path, fps, image_size):
 # --------------------------------------------------------------------------------------------
 def _csv_columns(path: Path):
     with open(path, newline="") as f:
-        reader = csv.reader(f)
-        try:
-            header = [h.strip() for h in next(reader)]
-        except StopIteration:
-            raise ValueError(f"landmark file {path} is empty") from None
-        except (csv.Error, UnicodeDecodeError) as exc:
-            raise ValueError(f"landmark file {path}: not a CSV ({exc})") from None
-    col = {h: i for i, h in enumerate(header)}
-    k = 0
-    while f"x_{k}" in col and f"y_{k}" in col:
-        k += 1
-    scheme = {68: "ibug68", 468: "mediapipe468"}.get(k)
-    if scheme is None:
-        raise ValueError(f"landmark file {path} has {k} landmark columns x_0.., y_0..; expected "
-                         "68 (OpenFace 2.0 / iBUG) or 468 (MediaPipe)")
-    axes = ["x", "y"] + (["z"] if all(f"z_{i}" in col for i in range(k)) else [])
-    ids = np.array([[col[f"{a}_{i}"] for a in axes] for i in range(k)])
-    return header, col, scheme, ids
+        return csv_layout(path, csv.reader(f))
 
 
 def _csv_rows(path: Path, ncol: int, start: int = 0):
@@ -335,10 +316,8 @@ def _open_csv(path: Path, fps, image_size) -> LandmarkStream:
         raise ValueError(f"landmark file {path} has no frames")
     if image_size is None:
         image_size = size_from_file
-    if fps is None and len(stamps) > 1:
-        step = float(np.median(np.diff(stamps)))
-        if np.isfinite(step) and step > 0:
-            fps = 1.0 / step
+    if fps is None:
+        fps = fps_from_times(stamps, default=None)
     fps, image_size = _check_meta(path, fps, image_size)
     valid = np.asarray(valid_list, bool)
     degenerate = 0
