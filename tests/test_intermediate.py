@@ -178,7 +178,7 @@ def test_a_clean_single_shape_sketch_never_comes_back_zero(ict_rig, same_topolog
 
 
 def test_trim_leaves_out_spikes_not_motion(ict_rig, same_topology_space):
-    from torchface.retarget.intermediate import trim_outliers
+    from torchface.retarget.outliers import trim_outliers
 
     target, space = same_topology_space
     rig = space.target_rig

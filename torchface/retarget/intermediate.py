@@ -16,14 +16,13 @@ coordinates (:func:`torchface.retarget.registration.barycentric_map`).
 many sketches of the same target cost only the per-sketch part; :func:`optimize_sketch` is
 the one-call form.
 
-The end of the module makes synthetic targets for tests and benchmarks
-(:func:`remesh`, :func:`synthetic_target`): a new ICT identity, re-meshed to another topology by
-a linear re-meshing (so a sketch can be re-meshed exactly the same way), in millimetres, with a
-rigid motion.
+A sketch's residual outliers are left out of the fit (:mod:`torchface.retarget.outliers`);
+synthetic targets for tests and benchmarks are made in :mod:`torchface.synthetic`.
 """
 
 from __future__ import annotations
 
+import inspect
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -35,6 +34,7 @@ from torch import Tensor
 
 from torchface.core.results import ResultMixin
 from torchface.core.rig import BlendshapeRig
+from torchface.retarget.outliers import fit_trimmed, trim_outliers
 from torchface.retarget.registration import (
     BarycentricMap,
     RegistrationResult,
@@ -319,16 +319,7 @@ class IntermediateSpace:
         """
 
         t0 = time.perf_counter()
-        if hasattr(target_sketch, "vertices") or isinstance(target_sketch, (str, Path)) or (
-            isinstance(target_sketch, tuple) and len(target_sketch) == 2
-        ):
-            sk, _ = as_mesh_arrays(target_sketch, name="target sketch")
-        else:
-            sk = _np(target_sketch)
-        if sk.ndim != 2 or sk.shape[-1] != 3:
-            raise ValueError(f"the target sketch must be (V_target, 3) vertices, got {sk.shape}")
-        if len(sk) == 0:
-            raise ValueError("the target sketch is empty")
+        sk = _sketch_vertices(target_sketch)
         tsk = self.template_sketch(sk)
         if gamma is not None:
             gammas = [float(gamma)]
@@ -345,7 +336,7 @@ class IntermediateSpace:
             sketch_rig_frame = torch.as_tensor(self.to_template_frame(tsk))
             default = INTERMEDIATE_LAMBDA
         lam = default if lam is None else (lam if lam == "auto" else float(lam))
-        res = _fit_trimmed(rig, sketch_rig_frame, trim, gammas=gammas, lam=lam, lower=lower,
+        res = fit_trimmed(rig, sketch_rig_frame, trim, gammas=gammas, lam=lam, lower=lower,
                            upper=upper)
         if fit_on == "target":
             mesh_vertices = self.to_target_frame(res.best_mesh.detach().cpu().numpy())
@@ -377,97 +368,27 @@ class IntermediateSpace:
         )
 
 
+def _sketch_vertices(target_sketch) -> np.ndarray:
+    """A target sketch in any of its forms (a mesh, ``(vertices, faces)``, a path, vertices)
+    -> its ``(V_target, 3)`` vertices."""
+    if hasattr(target_sketch, "vertices") or isinstance(target_sketch, (str, Path)) or (
+        isinstance(target_sketch, tuple) and len(target_sketch) == 2
+    ):
+        sk, _ = as_mesh_arrays(target_sketch, name="target sketch")
+    else:
+        sk = _np(target_sketch)
+    if sk.ndim != 2 or sk.shape[-1] != 3:
+        raise ValueError(f"the target sketch must be (V_target, 3) vertices, got {sk.shape}")
+    if len(sk) == 0:
+        raise ValueError("the target sketch is empty")
+    return sk
+
+
 #: ``lambda`` of eq (9) when fitting on the target's own vertices (``fit_on="target"``):
 #: chosen from the residual (:func:`torchface.core.lam.auto_lambda`), which there carries the
 #: sketch's noise and the transferred shapes' error; on coarse targets it beat any fixed value
 #: (``benchmarks/rigs.py``)
 TARGET_LAMBDA = "auto"
-
-
-def _fit_trimmed(rig, sketch, trim, *, gammas, lam, lower, upper):
-    """Algorithm 1 on ``rig`` without the sketch's residual outliers (:func:`trim_outliers`),
-    unless leaving them out costs what the shapes explain."""
-    from torchface.core.algorithm import optimize_expression
-
-    vertices = trim_outliers(rig, sketch, trim, lower=lower, upper=upper)
-    res = optimize_expression(rig, sketch, vertex_ids=vertices, gammas=gammas, lam=lam,
-                              lower=lower, upper=upper)
-    if vertices is not None:
-        # the trim must never cost what the shapes explain: where leaving the outliers out
-        # makes the whole mesh's e_rms worse by more than TRIM_TOLERANCE (it left out vertices
-        # that move, e.g. a squint whose transferred shape differs from the sketch's), or
-        # empties the fit, the whole mesh decides
-        full = optimize_expression(rig, sketch, gammas=gammas, lam=lam, lower=lower,
-                                   upper=upper)
-        if float(res.rms.min()) > TRIM_TOLERANCE * float(full.rms.min()) or float(
-            res.best_weights.max()
-        ) < _ZERO <= float(full.best_weights.max()):
-            res = full
-    return res
-
-
-#: a weight below this counts as "not used" (the F1 threshold of the benchmarks)
-_ZERO = 0.05
-
-#: a trimmed fit is kept while its e_rms on the whole template is at most this times the
-#: untrimmed fit's
-TRIM_TOLERANCE = 1.1
-
-
-def trim_outliers(rig: BlendshapeRig, sketch: Tensor, trim: float, *, lower=0.0, upper=1.0,
-                  k: float = 4.0):
-    r"""The vertices to fit once a sketch's outliers are left out, or ``None`` (all).
-
-    Outliers are vertices whose *residual* is far out of line after a first fit that explains
-    the motion: eq (9) without the penalty (``lambda = 0``, the weights' box kept), so a
-    vertex that moves as the shapes move is never an outlier however far it moves; only what
-    no combination of shapes explains (a sketch's spikes, the registration's sliding at the
-    lips and lids) is. A vertex is an outlier when its residual exceeds
-    ``median + k * 1.4826 * MAD`` of the residuals (a robust k-sigma); at most ``trim`` of
-    the vertices (the largest residuals) are left out.
-
-    Args:
-        rig: the rig the sketch is fitted with (``V`` vertices).
-        sketch: ``(V, 3)`` in the rig's frame and units.
-        trim: the largest fraction of vertices that may be left out, in ``[0, 1)``.
-        lower, upper: the weights' box of the first fit; k: the robust threshold.
-
-    Returns:
-        ``(K,)`` int64 sorted vertex ids (on the sketch's device), or ``None`` when nothing is
-        left out.
-
-    Raises:
-        ValueError: ``trim`` outside ``[0, 1)``.
-    """
-    from torchface.core.fit import fit_weights
-
-    if not 0.0 <= trim < 1.0:
-        raise ValueError(f"trim must be in [0, 1), got {trim}")
-    if trim == 0:
-        return None
-    n = sketch.shape[-2]
-    cap = int(trim * n)
-    # round-off residuals of a clean sketch are no outliers: a floor of 1e-6 of the motion
-    floor = 1e-6 * float((sketch - rig.neutral).norm(dim=-1).max())
-    keep = None
-    for _ in range(2):  # refit without the first pass's outliers: spikes bend the first fit
-        first = fit_weights(rig, sketch, lam=0.0, gamma=0.0, lower=lower, upper=upper,
-                            vertex_ids=keep)
-        residual = (rig(first) - sketch).norm(dim=-1)
-        base = residual if keep is None else residual[keep]
-        med = base.median()
-        mad = (base - med).abs().median()
-        thr = max(float(med + k * 1.4826 * mad), floor)
-        out = residual > thr
-        if int(out.sum()) > cap:
-            out = torch.zeros_like(out)
-            out[torch.argsort(residual, descending=True)[:cap]] = True
-        if not bool(out.any()):
-            return None
-        keep = torch.nonzero(~out).flatten()
-    if not bool(out.any()):
-        return None
-    return torch.nonzero(~out).flatten()
 
 
 def _rig64(rig: BlendshapeRig) -> BlendshapeRig:
@@ -486,15 +407,8 @@ def optimize_sketch(
     *,
     landmarks=None,
     landmark_set: str = "ibug68",
-    gammas: Iterable[float] | Tensor = range(0, 101),
-    lam: float | None = None,
-    gamma: float | None = None,
-    lower: float | None = 0.0,
-    upper: float | None = 1.0,
-    trim: float = 0.1,
-    fit_on: str = "auto",
     progress: bool | None = None,
-    **register_kwargs,
+    **options,
 ) -> SketchResult:
     r"""Optimise a sketch on a face that is not the rig's (the intermediate model space).
 
@@ -514,16 +428,14 @@ def optimize_sketch(
             target must have the rig's topology and registration is skipped.
         landmark_set: the rig's landmark set that ``landmarks`` follow (default ``"ibug68"``;
             any set added with ``rig.add_landmarks(name, ids)``, 5 points or more).
-        gammas: gamma values swept (default 0..100, the paper's).
-        lam: ``lambda`` of eq (9) (default :data:`INTERMEDIATE_LAMBDA`).
-        gamma: a fixed gamma instead of the sweep.
-        lower, upper: the weights' box (default ``[0, 1]``).
-        trim: the largest fraction of vertices left out of the fit as residual outliers
-            (see :meth:`IntermediateSpace.fit`).
-        fit_on: ``"auto"``, ``"target"`` (the target's own vertices) or ``"template"`` (see
-            :meth:`IntermediateSpace.fit`).
         progress: progress bars (``None``: only on a terminal).
-        **register_kwargs: passed on to :func:`~torchface.retarget.registration.register`.
+        **options: the per-sketch options of :meth:`IntermediateSpace.fit`, with its
+            defaults: ``gammas`` (0..100, the paper's), ``lam``, ``gamma`` (a fixed gamma
+            instead of the sweep), ``lower``, ``upper`` (the weights' box, ``[0, 1]``),
+            ``trim`` (the largest fraction of vertices left out as residual outliers) and
+            ``fit_on`` (``"auto"``, ``"target"`` or ``"template"``); the rest (``epsilon``
+            and those of :func:`~torchface.retarget.registration.register`) make the
+            :class:`IntermediateSpace`.
 
     Returns:
         :class:`SketchResult` with ``weights (N,)``, ``best_gamma``, ``gammas (G,)``,
@@ -541,7 +453,12 @@ def optimize_sketch(
         >>> res = optimize_sketch(rig, neutral_mesh, sketch_mesh, landmarks=ids)  # doctest: +SKIP
         >>> res.best_gamma, res.dominant(3), res.mesh.export("optimized.obj")  # doctest: +SKIP
     """
+    fit_options = {k: options.pop(k) for k in _FIT_OPTIONS if k in options}
     space = IntermediateSpace(rig, target_neutral, landmarks=landmarks,
-                              landmark_set=landmark_set, progress=progress, **register_kwargs)
-    return space.fit(target_sketch, gammas=gammas, lam=lam, gamma=gamma, lower=lower,
-                     upper=upper, trim=trim, fit_on=fit_on)
+                              landmark_set=landmark_set, progress=progress, **options)
+    return space.fit(target_sketch, **fit_options)
+
+
+#: the keyword options of :meth:`IntermediateSpace.fit` (``gammas``, ``lam``, ...), which
+#: :func:`optimize_sketch` hands to the fit; its other keywords make the space
+_FIT_OPTIONS = tuple(inspect.signature(IntermediateSpace.fit).parameters)[2:]
