@@ -222,7 +222,7 @@ def test_npz_sizes_are_checked_before_decompressing(tmp_path, monkeypatch):
     import io
     import zipfile
 
-    import torchface.io.rigs as rigs
+    import torchface.io.rig_npz as rig_npz
 
     # a header that declares 5 GB with a few bytes behind it
     p = tmp_path / "lie.npz"
@@ -238,7 +238,7 @@ def test_npz_sizes_are_checked_before_decompressing(tmp_path, monkeypatch):
     p = tmp_path / "zeros.npz"
     np.savez_compressed(p, neutral=np.zeros((1000, 3)), deltas=np.zeros((300, 1000, 3)))
     assert p.stat().st_size < 60_000
-    monkeypatch.setattr(rigs, "MAX_RIG_BYTES", 1 << 20)
+    monkeypatch.setattr(rig_npz, "MAX_RIG_BYTES", 1 << 20)
     with pytest.raises(ValueError, match="zeros.npz: its arrays declare 7 MB uncompressed"):
         load_rig(p)
 
