@@ -139,7 +139,7 @@ def test_stream_refuses_damaged_files(track, tmp_path):
 
 
 def test_envelope_keeps_peaks():
-    from torchface.cli.track import _envelope
+    from torchface.cli.track_exports import envelope
 
     T, N = 10_001, 3
     rng = np.random.default_rng(2)
@@ -149,7 +149,7 @@ def test_envelope_keeps_peaks():
     blocks = [{"frame": frames[i:i + 999], "time_s": frames[i:i + 999] / 30.0,
                "weights": w[i:i + 999], "face_found": frames[i:i + 999] != 77}
               for i in range(0, T, 999)]
-    t, e, f = _envelope(iter(blocks), T, 400)
+    t, e, f = envelope(iter(blocks), T, 400)
     assert len(t) <= 400 and np.all(np.diff(t) > 0)
     np.testing.assert_allclose(e.max(0), w.max(0))
     np.testing.assert_allclose(e.min(0), w.min(0))

@@ -1,0 +1,280 @@
+"""One ``torchface track`` run in its locked output folder.
+
+The run's manifest (``run.json``) and ``--resume``, the tracking loop that writes
+``weights.csv``, ``confidence.csv`` and ``track_state.npz`` as frames finish, and the summary;
+what is built from ``weights.csv`` afterwards is :mod:`torchface.cli.track_exports`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+__all__ = ["DERIVED", "OUTPUTS", "run_locked"]
+
+#: everything a run writes into OUT (removed before a fresh run, so none is left over)
+OUTPUTS = ("weights.csv", "live_link.csv", "animation.glb", "preview.mp4", "curves.png",
+           "track_state.npz", "run.json", "weights_arkit.csv", "weights_facs.csv",
+           "confidence.csv")
+#: what is rebuilt from weights.csv at the end of every run (removed first on --resume too)
+DERIVED = ("live_link.csv", "animation.glb", "preview.mp4", "curves.png", "weights_arkit.csv",
+           "weights_facs.csv")
+def _settings(args) -> dict:
+    return {"smooth": float(args.smooth), "lam": -1.0 if args.lam is None else float(args.lam),
+            "gamma": float(args.gamma), "solver": args.solver,
+            "focal": -1.0 if args.focal is None else float(args.focal),
+            "iterations": int(args.iterations),
+            "fov": -1.0 if getattr(args, "fov", None) is None else float(args.fov),
+            "fit": getattr(args, "fit", "joint"), "refit": not getattr(args, "no_refit", False)}
+
+
+def _neutral_options(args, rig) -> dict:
+    """``neutral_frames`` / ``neutral`` of track_iter from the options."""
+    from pathlib import Path
+
+    import numpy as np
+    import torch
+
+    from torchface.cli import CommandError
+
+    out = {}
+    if args.neutral_frames:
+        try:
+            a, b = (int(v) for v in args.neutral_frames.split(":"))
+        except ValueError:
+            raise CommandError(f"--neutral-frames must be A:B (two frame numbers), got "
+                               f"{args.neutral_frames!r}") from None
+        if not 0 <= a < b:
+            raise CommandError(f"--neutral-frames A:B needs 0 <= A < B, got {a}:{b}")
+        out["neutral_frames"] = (a, b)
+    if args.neutral:
+        path = Path(args.neutral)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                out["neutral"] = torch.from_numpy(z["neutral"]).to(rig.dtype)
+        except (OSError, KeyError, ValueError) as exc:
+            raise CommandError(f"--neutral {path}: not a track_state.npz with a 'neutral' "
+                               f"array ({exc})") from None
+    return out
+
+
+class _Begun(NamedTuple):
+    """Where a run starts: its ``weights.csv`` writer, the first frame to track, the neutral
+    of the run it resumes (``None`` for a fresh run) and whether it resumes."""
+
+    writer: object
+    start: int
+    neutral: object
+    resuming: bool
+
+
+def run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> dict:
+    """Track ``src`` (a path or a landmark stream of ``source``) with ``rig`` into ``out``,
+    which the caller has locked (``took_over``: the holder of a stale lock it took over).
+
+    Returns:
+        dict with ``frames``, ``faces`` and ``out`` (see :func:`~torchface.cli.track.track_clip`).
+    """
+    import sys
+
+    from torchface.cli import CommandError
+    from torchface.cli._safety import describe_holder
+
+    settings = _settings(args)
+    begun = _begin(args, rig, source, src, out, settings)
+    if took_over:
+        print(f"torchface track: note: took over the lock of a run that is gone "
+              f"({describe_holder(took_over)})", file=sys.stderr)
+    if args.focal is not None and args.fov is not None:
+        raise CommandError("give --focal or --fov, not both")
+    try:
+        extra = _neutral_options(args, rig)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    if begun.neutral is not None:
+        extra.pop("neutral", None)
+    info, acc = _track(args, rig, src, out, tracker, begun, settings, extra)
+    return _finish(args, rig, src, out, begun.writer, info, acc)
+
+
+def _begin(args, rig, source, src, out, settings) -> _Begun:
+    """A fresh run: its outputs cleared, ``run.json`` written, a new ``weights.csv``; with
+    ``--resume``: the same run checked against ``run.json``, the rebuilt outputs cleared and
+    ``weights.csv`` continued, with the neutral and camera of ``track_state.npz``."""
+    import json
+    import sys
+
+    import numpy as np
+    import torch
+
+    from torchface.cli import CommandError
+    from torchface.cli._safety import (
+        MANIFEST_NAME,
+        manifest_mismatch,
+        read_manifest,
+        remove_outputs,
+        rig_fingerprint,
+        source_fingerprint,
+        write_text_atomic,
+    )
+    from torchface.export.csv import WeightsCSVWriter
+
+    csv_path, state_path = out / "weights.csv", out / "track_state.npz"
+    options = {**settings, "neutral_frame": args.neutral_frame, "scheme": args.scheme,
+               "image_size": None if getattr(src, "image_size", None) is None
+               else list(src.image_size)}
+    manifest = {
+        "version": 1, "command": "track",
+        "source": source_fingerprint(source),
+        "rig": {"spec": str(args.rig), "sha256": rig_fingerprint(rig)},
+        "options": options,
+    }
+
+    neutral, start = None, 0
+    resuming = bool(args.resume and csv_path.exists())
+    if resuming:
+        old = read_manifest(out)
+        if old is None:
+            raise CommandError(f"cannot resume {out}: it has no {MANIFEST_NAME} (what "
+                               "identifies the run it holds); run again without --resume")
+        why = manifest_mismatch(old, manifest)
+        if why:
+            raise CommandError(f"cannot resume {out}: {why}; run again without --resume or "
+                               "with the same source, rig and options")
+        remove_outputs(out, DERIVED)
+        writer = WeightsCSVWriter(csv_path, rig.names, resume=True)
+        start = writer.next_frame
+        if state_path.exists():
+            try:
+                with np.load(state_path, allow_pickle=False) as st:
+                    neutral = torch.from_numpy(np.array(st["neutral"])).to(rig.dtype)
+                    camera = np.array(st["camera"]) if "camera" in st.files else None
+            except Exception as exc:  # noqa: BLE001 - any damage is the same one line
+                writer.close()
+                raise CommandError(
+                    f"cannot resume {out}: {state_path.name} is damaged ({type(exc).__name__}: "
+                    f"{exc}); run again without --resume") from None
+            if args.focal is None and args.fov is None and camera is not None:
+                args.focal = float(camera[0, 0])  # the run's (maybe estimated) camera
+    else:
+        if args.resume:
+            print(f"torchface track: nothing to resume in {out}; starting afresh", file=sys.stderr)
+        remove_outputs(out, OUTPUTS)
+        write_text_atomic(out / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
+        writer = WeightsCSVWriter(csv_path, rig.names)
+    return _Begun(writer, start, neutral, resuming)
+
+
+def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra):
+    """The tracking loop: rows of ``weights.csv`` and ``confidence.csv`` as chunks finish,
+    ``track_state.npz`` after the first chunk of a fresh run. Returns the tracker's ``info``
+    and, unless ``--no-preview``, every frame's landmarks (``acc``) for the preview."""
+    from torchface.cli._safety import remove_outputs
+    from torchface.video.tracker import track_iter
+
+    writer, start, neutral = begun.writer, begun.start, begun.neutral
+    keep_landmarks = not args.no_preview
+    acc = {"frames": [], "landmarks": [], "fitted": []}
+    info: dict = {}
+    n_rows = 0
+    ok = False
+    conf = None  # confidence.csv
+    if tracker is not None and not hasattr(tracker, "scores"):
+        from torchface.export.confidence import ScoreRecorder
+
+        tracker = ScoreRecorder(tracker)
+    try:
+        for chunk in track_iter(src, rig, smooth=args.smooth,
+                                neutral_frame=args.neutral_frame, solver=args.solver,
+                                lam=args.lam, gamma=args.gamma, focal=args.focal,
+                                scheme=args.scheme, chunk_size=args.chunk, start=start,
+                                iterations=args.iterations, fov=args.fov, fit=args.fit,
+                                refit=not args.no_refit,
+                                estimate_focal=not args.no_focal_estimate,
+                                tracker=tracker,
+                                **{"neutral": neutral, **extra}, progress=None, info=info):
+            if n_rows == 0 and neutral is None:
+                _save_state(out / "track_state.npz", info, settings)
+            writer.write(chunk.frames, chunk.times, chunk.face_found, chunk.pose,
+                         chunk.weights)
+            if conf is None:
+                from torchface.export.confidence import ConfidenceCSVWriter
+                from torchface.video.tracker import EYE_CORNERS
+
+                conf = ConfidenceCSVWriter(out / "confidence.csv", EYE_CORNERS[info["scheme"]],
+                                           resume=bool(args.resume and start > 0))
+                # the tracker saw every frame in order from the first one the stream read
+                first_read = 0 if neutral is None else max(0, start - info["margin"])
+            rec = getattr(tracker, "scores", None)
+            conf.write(chunk, None if rec is None else
+                       (lambda f, rec=rec, o=first_read: rec[f - o] if 0 <= f - o < len(rec)
+                        else None))
+            n_rows += len(chunk)
+            if keep_landmarks:
+                acc["frames"].append(chunk.frames.numpy())
+                acc["landmarks"].append(chunk.landmarks.numpy())
+                acc["fitted"].append(chunk.fitted.numpy())
+        ok = True
+    finally:
+        writer.close()
+        if not ok and n_rows == 0 and not begun.resuming:
+            # a run that tracked nothing leaves nothing behind
+            remove_outputs(out, OUTPUTS)
+        if conf is not None:
+            conf.close()
+    return info, acc
+
+
+def _save_state(state_path, info, settings) -> None:
+    """``track_state.npz``: the calibration (neutral, camera) and settings, for --resume."""
+    import numpy as np
+
+    from torchface.cli._safety import atomic_path
+
+    sol = info["solver"]
+    with atomic_path(state_path) as tmp:
+        np.savez(tmp, neutral=sol.lifter.neutral.cpu().numpy(),
+                 camera=sol.camera.cpu().numpy(), scheme=np.str_(info["scheme"]),
+                 fps=np.float64(info["fps"]),
+                 image_size=np.asarray(info["image_size"], np.int64),
+                 **{k: np.asarray(v) for k, v in settings.items()})
+
+
+def _finish(args, rig, src, out, writer, info, acc) -> dict:
+    """The checks and warnings after the loop, the exports, the summary line."""
+    import sys
+
+    import numpy as np
+
+    from torchface.cli import CommandError
+    from torchface.cli._safety import remove_outputs
+    from torchface.cli.track_exports import export_names, export_streamed, export_whole
+
+    csv_path = out / "weights.csv"
+    if not info:
+        raise CommandError("nothing was tracked")
+    T = writer.next_frame
+    if T == 0:
+        remove_outputs(out, OUTPUTS)
+        raise CommandError(f"{args.source}: no frames were tracked")
+    degenerate = getattr(src, "degenerate", 0)
+    if degenerate:
+        print(f"torchface track: warning: {degenerate} frames have all their landmarks at one "
+              "point (not a face): tracked as frames without a face", file=sys.stderr)
+    sol = info["solver"]
+    fps = float(info["fps"])
+    yfov = 2.0 * float(np.arctan(info["image_size"][1] / (2.0 * float(sol.camera[1, 1]))))
+
+    if args.no_preview:
+        n_found, wrote_ll = export_streamed(out, rig, csv_path, T, fps, yfov)
+    else:
+        n_found, wrote_ll = export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc,
+                                         getattr(args, "_preview_frames", None))
+    if n_found == 0:
+        print(f"torchface track: warning: no face found in any of the {T} frames",
+              file=sys.stderr)
+    if args.names is not None:
+        export_names(out, rig, csv_path, args.names)
+    extra = ", live_link.csv" if wrote_ll else ""
+    print(f"tracked {T} frames ({n_found} with a face) -> {out}/weights.csv{extra}, "
+          f"animation.glb, curves.png" + ("" if args.no_preview else ", preview.mp4"))
+    return {"frames": T, "faces": n_found, "out": out}
