@@ -148,6 +148,21 @@ def laplacian_deformer(
     )
 
 
+def _full_sketch(rig: BlendshapeRig, sketch) -> Tensor:
+    """The sketch as a finite ``(V, 3)`` tensor on the rig's device (e_rms needs all of it)."""
+    if not isinstance(sketch, Tensor):
+        sketch = torch.as_tensor(np.asarray(sketch), dtype=rig.dtype, device=rig.device)
+    if sketch.shape != (rig.num_vertices, 3):
+        raise ValueError(
+            f"sketch must be the full mesh ({rig.num_vertices}, 3) in the rig's vertex order "
+            f"(e_rms is measured on all of it), got {tuple(sketch.shape)}; a mesh of another "
+            "topology needs registration (torchface.retarget.intermediate.optimize_sketch)"
+        )
+    if not torch.isfinite(sketch).all():
+        raise ValueError("sketch has NaN or Inf vertex positions")
+    return sketch.to(device=rig.device)
+
+
 def optimize_expression(
     rig: BlendshapeRig,
     sketch: Tensor,
@@ -206,17 +221,7 @@ def optimize_expression(
     """
     if rebuild not in _REBUILDS:
         raise ValueError(f"rebuild must be one of {_REBUILDS}, got {rebuild!r}")
-    if not isinstance(sketch, Tensor):
-        sketch = torch.as_tensor(np.asarray(sketch), dtype=rig.dtype, device=rig.device)
-    if sketch.shape != (rig.num_vertices, 3):
-        raise ValueError(
-            f"sketch must be the full mesh ({rig.num_vertices}, 3) in the rig's vertex order "
-            f"(e_rms is measured on all of it), got {tuple(sketch.shape)}; a mesh of another "
-            "topology needs registration (torchface.retarget.intermediate.optimize_sketch)"
-        )
-    if not torch.isfinite(sketch).all():
-        raise ValueError("sketch has NaN or Inf vertex positions")
-    sketch = sketch.to(device=rig.device)
+    sketch = _full_sketch(rig, sketch)
     ids = resolve_vertex_ids(rig, vertex_ids)
     sweep = sweep_gamma(rig, sketch, gammas, lam=lam, vertex_ids=ids, lower=lower, upper=upper)
     weights = sweep.weights  # (G, N)

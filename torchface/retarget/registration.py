@@ -142,12 +142,11 @@ def register(
 ) -> RegistrationResult:
     r"""Landmark-guided non-rigid ICP of a template onto a target mesh (Amberg et al. 2007).
 
-    First a similarity (rotation, translation, scale; Umeyama) from the template landmarks to
-    the target landmarks brings the template into the target's frame and units; then, for
-    each stiffness ``alpha`` of the schedule (high to low), a few ICP iterations: closest
-    points on the target for every template vertex, matches on the target's border, with
-    normals more than ``max_normal_angle`` apart, or farther than ``max_distance`` dropped,
-    and the per-vertex affine transforms solved in one sparse Cholesky solve.
+    A similarity from the template landmarks to the target's (Umeyama) brings the template
+    into the target's frame and units; then, for each stiffness ``alpha`` of the schedule, a
+    few ICP iterations: closest points on the target, bad matches dropped, the per-vertex
+    affines solved in one sparse Cholesky solve. The options are explained at length in
+    ``docs/intermediate.md`` ("Registration options").
 
     Args:
         template_vertices: ``(V, 3)`` template (e.g. a rig's neutral), any units.
@@ -157,30 +156,20 @@ def register(
         template_landmarks: ``(K,)`` template vertex indices, ``K >= 5``.
         target_landmarks: ``(K,)`` target vertex indices matching ``template_landmarks`` one
             for one, or ``(K, 3)`` target-frame positions.
-        stiffness: decreasing ``alpha`` schedule (dimensionless: the template is scaled to
-            unit size inside).
-        landmark_weight: ``beta`` at the first step; it falls with ``alpha`` (down to a tenth)
-            so that the last steps follow the surface more than (noisy) landmarks.
+        stiffness: decreasing ``alpha`` schedule (unit-free: the template is scaled to unit
+            size inside).
+        landmark_weight: ``beta`` at the first step; it falls with ``alpha`` to a tenth.
         iterations_per_step: ICP iterations per stiffness.
-        translation_weight: weight of the translation against the linear part of each
-            affine (``g`` of ``G``; Amberg et al. call it gamma, a name kept here for the
-            paper's eq 8).
+        translation_weight: ``g`` of ``G``, the translation's weight in each affine.
         max_normal_angle: degrees; matches whose normals differ more are dropped.
         max_distance: matches farther than this (target units) are dropped; default: five
-            times the median match distance of the iteration, at least ``min_threshold``.
-        min_threshold: the smallest default distance threshold, as a fraction of the aligned
-            template's RMS radius (0.1: about 8 mm on a face). Smaller values drop parts that
-            lag behind (the underside of the chin, say) for good.
-        reject_boundary: drop matches on the target's border (open meshes: the template's
-            rim would otherwise be pulled onto the target's rim).
-        match_boundary: match the template's border vertices to the closest points of the
-            target's border (for targets that cover the same region as the template, e.g. a
-            face cut like the rig's: without it the rim is held only by the stiffness and
-            lags a few mm behind the target's rim). Leave off when the target covers more or
-            less than the template.
-        reuse_factor: factor the sparse system once per stiffness and solve the step's
-            later iterations by conjugate gradients preconditioned with it (same result to
-            1e-8, about twice as fast).
+            times the iteration's median match distance, at least ``min_threshold``.
+        min_threshold: the least default distance threshold, a fraction of the aligned
+            template's RMS radius.
+        reject_boundary: drop matches on the target's border.
+        match_boundary: match the template's border to the target's border (for targets cut
+            like the template).
+        reuse_factor: factor once per stiffness, later iterations by preconditioned CG.
         progress: show a progress bar (``None``: only on a terminal).
 
     Returns:
@@ -200,12 +189,7 @@ def register(
     tv, tf, gv, gf, t_ids, target_lm = _inputs(
         template_vertices, template_faces, target_mesh, template_landmarks, target_landmarks
     )
-    # -- similarity pre-alignment; everything below runs in the target's frame, with lengths
-    # divided by the aligned template's size so that the stiffness schedule is unit-free
-    s, R, t = similarity_transform(tv[t_ids], target_lm)
-    x0 = s * tv @ R.T + t
-    center = x0.mean(0)
-    size = float(np.sqrt(((x0 - center) ** 2).sum(1).mean()))
+    s, R, t, x0, center, size = _prealign(tv, t_ids, target_lm)
     x0n = (x0 - center) / size
     target_n = (gv - center) / size
     query = MeshQuery(target_n, gf)
@@ -235,6 +219,17 @@ def register(
         seconds=time.perf_counter() - t0,
         history=history,
     )
+
+
+def _prealign(tv, t_ids, target_lm):
+    """The landmark similarity ``(s, R, t)``, the template it aligns ``x0`` and that template's
+    center and RMS radius: registration runs in the target's frame with lengths divided by
+    that size, so that the stiffness schedule is unit-free."""
+    s, R, t = similarity_transform(tv[t_ids], target_lm)
+    x0 = s * tv @ R.T + t
+    center = x0.mean(0)
+    size = float(np.sqrt(((x0 - center) ** 2).sum(1).mean()))
+    return s, R, t, x0, center, size
 
 
 def _icp(system, matcher, x0n, stiffness, landmark_weight, iterations_per_step, reuse_factor,
