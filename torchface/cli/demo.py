@@ -126,7 +126,7 @@ def _demo(args, out, t0) -> int:
     from torchface.builtin import builtin_vertex_colors, load_builtin_rig
     from torchface.core.algorithm import optimize_expression
     from torchface.export.figures import expression_figure, png_bytes, rms_figure, track_figure
-    from torchface.export.report import GammaSlider, write_report
+    from torchface.export.report import GammaSlider
     from torchface.render.raster import fit_camera, render_mesh
 
     torch.manual_seed(args.seed)
@@ -194,7 +194,25 @@ def _demo(args, out, t0) -> int:
     neutral_png = png_bytes(render(rig.neutral))
     (out / "neutral.png").write_bytes(neutral_png)
     (out / "results.json").write_text(json.dumps(results, indent=1))
-    report = write_report(
+    report = _write_report(out, rig, args.frames, err, neutral_png, expr_figs, rms_png,
+                           track_png, sliders)
+    bar.update(1)
+    bar.close()
+    written = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    print(f"torchface demo: wrote {len(written)} files to {out.resolve()} "
+          f"in {time.perf_counter() - t0:.1f} s")
+    print(f"  open {report.resolve()}")
+    for n in written:
+        print(f"  {n}")
+    return 0
+
+
+def _write_report(out, rig, frames, err, neutral_png, expr_figs, rms_png, track_png, sliders):
+    """``report.html``: the rig, the sketches' figures, the e_rms curves, the sliders, the
+    track."""
+    from torchface.export.report import write_report
+
+    return write_report(
         out / "report.html",
         title="torchface demo: regression-based facial expression optimisation",
         intro=("Yu & Liu (2014), Algorithm 1, on torchface's built-in procedural FACS rig "
@@ -207,22 +225,13 @@ def _demo(args, out, t0) -> int:
             ("e_rms against gamma (Fig. 8)", "", [("e_rms vs gamma, all sketches", rms_png)]),
             ("sliders", "Move a slider to see the optimised face and its AU weights for that "
                         "gamma; the suggested gamma is the one of least e_rms.", []),
-            ("Frame by frame", f"A synthetic iBUG-68 landmark track ({args.frames} frames, "
+            ("Frame by frame", f"A synthetic iBUG-68 landmark track ({frames} frames, "
                                f"known weights and head motion) tracked with "
                                f"torchface.track; mean absolute weight error {err:.3f}.",
              [("recovered weight curves over the truth", track_png)]),
         ],
         sliders=sliders,
     )
-    bar.update(1)
-    bar.close()
-    written = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
-    print(f"torchface demo: wrote {len(written)} files to {out.resolve()} "
-          f"in {time.perf_counter() - t0:.1f} s")
-    print(f"  open {report.resolve()}")
-    for n in written:
-        print(f"  {n}")
-    return 0
 
 
 def _track(track, rig):

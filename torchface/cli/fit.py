@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from typing import NamedTuple
 
 from torchface.cli._safety import number, number_or
 
@@ -297,6 +298,20 @@ def run(args) -> int:
                 out.rmdir()  # only if the run left nothing
 
 
+class _Fit(NamedTuple):
+    """One fit's summary (``result.json``), its curve and the optimised mesh."""
+
+    result: dict
+    names: list
+    weights: list
+    gammas: list
+    rms: list
+    best_gamma: float
+    fit_rms: list | None
+    mesh_vertices: object
+    mesh_faces: object
+
+
 def _fit(args, out, lam, gammas, atomic_path) -> int:
     import json
     import math
@@ -312,73 +327,11 @@ def _fit(args, out, lam, gammas, atomic_path) -> int:
 
     rig = load_rig(args.rig, units=args.units, mesh=args.mesh)
     sketch_v, sketch_f = read_obj(args.sketch)
-
     if args.neutral is not None:
-        try:
-            from torchface.retarget.intermediate import optimize_sketch
-        except ModuleNotFoundError as exc:
-            if exc.name and exc.name.startswith("torchface"):
-                raise CommandError(
-                    "--neutral needs the intermediate model space (torchface.retarget), "
-                    "which this installation lacks"
-                ) from None
-            raise
-        import trimesh
-
-        neutral_v, neutral_f = read_obj(args.neutral)
-        if neutral_v.shape[0] != sketch_v.shape[0]:
-            raise CommandError(
-                f"the target neutral ({neutral_v.shape[0]} vertices) and the sketch "
-                f"({sketch_v.shape[0]}) must share one topology"
-            )
-        target_neutral = trimesh.Trimesh(neutral_v, neutral_f, process=False)
-        target_sketch = trimesh.Trimesh(sketch_v, neutral_f if sketch_f.size == 0 else sketch_f,
-                                        process=False)
-        landmarks = None
-        if args.landmarks is not None:
-            landmarks = read_index_file(args.landmarks)
-            if max(landmarks) >= neutral_v.shape[0]:
-                raise CommandError(
-                    f"--landmarks: index {max(landmarks)} is outside the target's "
-                    f"{neutral_v.shape[0]} vertices"
-                )
-        res = optimize_sketch(rig, target_neutral, target_sketch, landmarks=landmarks,
-                              gammas=gammas, lam=lam, gamma=args.gamma,
-                              landmark_set=args.landmark_set)
-        names = list(res.names)
-        weights = [float(x) for x in torch.as_tensor(res.weights).double().flatten()]
-        res_gammas = [float(x) for x in torch.as_tensor(res.gammas).double().flatten()]
-        rms = [float(x) for x in torch.as_tensor(res.rms).double().flatten()]
-        best_gamma = float(res.best_gamma)
-        mesh_v, mesh_f = res.mesh.vertices, res.mesh.faces
-        result = {
-            "names": names, "weights": weights, "best_gamma": best_gamma, "gammas": res_gammas,
-            "rms": rms, "units": "the target mesh's", "lam": getattr(res, "lam", None),
-            "path": "intermediate", "landmarks": None if landmarks is None else len(landmarks),
-        }
-        if getattr(res, "mesh_rms", None) is not None:
-            result["mesh_rms"] = float(res.mesh_rms)
-        fit_rms = None
+        fit = _fit_intermediate(args, rig, sketch_v, sketch_f, lam, gammas)
     else:
-        _check_topology(rig, sketch_v, sketch_f, args.sketch)
-        from torchface.core.algorithm import optimize_expression
-        from torchface.io.rigs import check_vertex_order
-
-        check_vertex_order(rig.neutral.cpu().numpy(), rig.faces.cpu().numpy(), sketch_v,
-                           name=str(args.sketch))
-
-        vertices = _resolve_rig_vertices(rig, args.vertices)
-        sketch = torch.as_tensor(sketch_v, dtype=rig.dtype)
-        res = optimize_expression(
-            rig, sketch, vertex_ids=vertices, gammas=gammas, lam=lam, alpha=args.alpha,
-            rebuild=args.rebuild, lower=args.lower, upper=args.upper, kind=args.laplacian,
-        )
-        result = res.to_dict()
-        result["path"] = "direct"
-        names, weights = result["names"], result["weights"]
-        res_gammas, rms, best_gamma = result["gammas"], result["rms"], result["best_gamma"]
-        fit_rms = result["fit_rms"] if vertices is not None else None
-        mesh_v, mesh_f = res.best_mesh, rig.faces
+        fit = _fit_direct(args, rig, sketch_v, sketch_f, lam, gammas)
+    result, names, weights, res_gammas, rms, best_gamma, fit_rms, mesh_v, mesh_f = fit
 
     result.update(rig=str(args.rig), sketch=str(args.sketch))
     if args.names is not None:
@@ -418,3 +371,83 @@ def _fit(args, out, lam, gammas, atomic_path) -> int:
     print(f"wrote {out / 'result.json'}, {out / 'optimized.obj'}, {out / 'gamma_curve.png'}",
           file=sys.stderr)
     return 0
+
+
+def _fit_intermediate(args, rig, sketch_v, sketch_f, lam, gammas) -> _Fit:
+    """``--neutral``: the sketch is on another face, fitted in the intermediate model space."""
+    import torch
+
+    from torchface.cli import CommandError
+    from torchface.io.obj import read_obj
+
+    try:
+        from torchface.retarget.intermediate import optimize_sketch
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.startswith("torchface"):
+            raise CommandError(
+                "--neutral needs the intermediate model space (torchface.retarget), "
+                "which this installation lacks"
+            ) from None
+        raise
+    import trimesh
+
+    neutral_v, neutral_f = read_obj(args.neutral)
+    if neutral_v.shape[0] != sketch_v.shape[0]:
+        raise CommandError(
+            f"the target neutral ({neutral_v.shape[0]} vertices) and the sketch "
+            f"({sketch_v.shape[0]}) must share one topology"
+        )
+    target_neutral = trimesh.Trimesh(neutral_v, neutral_f, process=False)
+    target_sketch = trimesh.Trimesh(sketch_v, neutral_f if sketch_f.size == 0 else sketch_f,
+                                    process=False)
+    landmarks = None
+    if args.landmarks is not None:
+        landmarks = read_index_file(args.landmarks)
+        if max(landmarks) >= neutral_v.shape[0]:
+            raise CommandError(
+                f"--landmarks: index {max(landmarks)} is outside the target's "
+                f"{neutral_v.shape[0]} vertices"
+            )
+    res = optimize_sketch(rig, target_neutral, target_sketch, landmarks=landmarks,
+                          gammas=gammas, lam=lam, gamma=args.gamma,
+                          landmark_set=args.landmark_set)
+    names = list(res.names)
+    weights = [float(x) for x in torch.as_tensor(res.weights).double().flatten()]
+    res_gammas = [float(x) for x in torch.as_tensor(res.gammas).double().flatten()]
+    rms = [float(x) for x in torch.as_tensor(res.rms).double().flatten()]
+    best_gamma = float(res.best_gamma)
+    mesh_v, mesh_f = res.mesh.vertices, res.mesh.faces
+    result = {
+        "names": names, "weights": weights, "best_gamma": best_gamma, "gammas": res_gammas,
+        "rms": rms, "units": "the target mesh's", "lam": getattr(res, "lam", None),
+        "path": "intermediate", "landmarks": None if landmarks is None else len(landmarks),
+    }
+    if getattr(res, "mesh_rms", None) is not None:
+        result["mesh_rms"] = float(res.mesh_rms)
+    return _Fit(result, names, weights, res_gammas, rms, best_gamma, None, mesh_v, mesh_f)
+
+
+def _fit_direct(args, rig, sketch_v, sketch_f, lam, gammas) -> _Fit:
+    """The sketch is on the rig's own mesh: Algorithm 1 directly."""
+    import torch
+
+    _check_topology(rig, sketch_v, sketch_f, args.sketch)
+    from torchface.core.algorithm import optimize_expression
+    from torchface.io.rigs import check_vertex_order
+
+    check_vertex_order(rig.neutral.cpu().numpy(), rig.faces.cpu().numpy(), sketch_v,
+                       name=str(args.sketch))
+
+    vertices = _resolve_rig_vertices(rig, args.vertices)
+    sketch = torch.as_tensor(sketch_v, dtype=rig.dtype)
+    res = optimize_expression(
+        rig, sketch, vertex_ids=vertices, gammas=gammas, lam=lam, alpha=args.alpha,
+        rebuild=args.rebuild, lower=args.lower, upper=args.upper, kind=args.laplacian,
+    )
+    result = res.to_dict()
+    result["path"] = "direct"
+    names, weights = result["names"], result["weights"]
+    res_gammas, rms, best_gamma = result["gammas"], result["rms"], result["best_gamma"]
+    fit_rms = result["fit_rms"] if vertices is not None else None
+    mesh_v, mesh_f = res.best_mesh, rig.faces
+    return _Fit(result, names, weights, res_gammas, rms, best_gamma, fit_rms, mesh_v, mesh_f)

@@ -43,8 +43,6 @@ def detector_deltas(rig, scheme: str, point_ids, vertex_ids, *, models_dir=None,
         ValueError: a scheme without a network, a rig without triangles.
         ModelNotInstalledError: the network is missing.
     """
-    import hashlib
-
     from torchface.video.detector import Roi, landmark_model
     from torchface.video.models import model_sha256
     from torchface.video.schemes import (
@@ -64,22 +62,12 @@ def detector_deltas(rig, scheme: str, point_ids, vertex_ids, *, models_dir=None,
     pts = np.asarray(torch.as_tensor(point_ids).cpu(), np.int64)
     verts = np.asarray(torch.as_tensor(vertex_ids).cpu(), np.int64)
     file = "mesh" if scheme == "mediapipe468" else "landmarker"
-    h = hashlib.sha1(VERSION.encode())
-    for a in (rig.neutral, rig.deltas):
-        h.update(a.detach().cpu().float().contiguous().numpy().tobytes())
-    h.update(pts.tobytes() + verts.tobytes() + model_sha256(file, models_dir).encode())
-    key = h.hexdigest()[:20]
+    key = _cache_key(rig, pts, verts, model_sha256(file, models_dir))
     disk = default_cache_dir() / f"basis_{scheme}_{key}.npy"
     rig_d = rig.deltas[:, torch.as_tensor(verts, device=rig.device)]
-    if cache and key in _MEMORY:
-        return _MEMORY[key].to(rig_d)
-    if cache and disk.is_file():
-        try:
-            out = torch.from_numpy(np.load(disk))
-            _MEMORY[key] = out
-            return out.to(rig_d)
-        except (OSError, ValueError):
-            pass
+    found = _cached(key, disk) if cache else None
+    if found is not None:
+        return found.to(rig_d)
 
     neutral = rig.neutral.detach().cpu().double().numpy()
     ibug = _full_ibug68(rig)
@@ -121,15 +109,46 @@ def detector_deltas(rig, scheme: str, point_ids, vertex_ids, *, models_dir=None,
         out[i] = canon @ rot
     result = torch.from_numpy(out)
     if cache:
-        _MEMORY[key] = result
-        try:
-            disk.parent.mkdir(parents=True, exist_ok=True)
-            tmp = disk.with_suffix(".tmp.npy")
-            np.save(tmp, result.numpy())
-            os.replace(tmp, disk)
-        except OSError:
-            pass
+        _store(key, disk, result)
     return result.to(rig_d)
+
+
+def _cache_key(rig, pts: np.ndarray, verts: np.ndarray, model_sha: str) -> str:
+    """The caches' key: the rig's neutral and deltas, the correspondence, the model file."""
+    import hashlib
+
+    h = hashlib.sha1(VERSION.encode())
+    for a in (rig.neutral, rig.deltas):
+        h.update(a.detach().cpu().float().contiguous().numpy().tobytes())
+    h.update(pts.tobytes() + verts.tobytes() + model_sha.encode())
+    return h.hexdigest()[:20]
+
+
+def _cached(key: str, disk) -> Tensor | None:
+    """The basis of ``key`` from memory or from ``disk``, or ``None``."""
+    if key in _MEMORY:
+        return _MEMORY[key]
+    if disk.is_file():
+        try:
+            out = torch.from_numpy(np.load(disk))
+            _MEMORY[key] = out
+            return out
+        except (OSError, ValueError):
+            pass
+    return None
+
+
+def _store(key: str, disk, result: Tensor) -> None:
+    """Keep ``result`` in memory and on ``disk`` (written atomically; a failure only skips the
+    disk)."""
+    _MEMORY[key] = result
+    try:
+        disk.parent.mkdir(parents=True, exist_ok=True)
+        tmp = disk.with_suffix(".tmp.npy")
+        np.save(tmp, result.numpy())
+        os.replace(tmp, disk)
+    except OSError:
+        pass
 
 
 def shape_gains(rig_deltas: Tensor, seen: Tensor, lo: float = 0.25, hi: float = 1.0) -> Tensor:
