@@ -13,6 +13,7 @@ __all__ = ["CURVE_POINTS", "envelope", "export_names", "export_streamed", "expor
 #: at most this many points per curve in curves.png (a long track is drawn as its envelope)
 CURVE_POINTS = 4000
 
+
 def envelope(blocks, T: int, points: int):
     """Times, weights and face flags of a track for plotting, at most ``points`` rows: a long
     track is cut into buckets and each bucket drawn by its minimum and maximum (peaks kept)."""

@@ -18,7 +18,10 @@ OUTPUTS = ("weights.csv", "live_link.csv", "animation.glb", "preview.mp4", "curv
 #: what is rebuilt from weights.csv at the end of every run (removed first on --resume too)
 DERIVED = ("live_link.csv", "animation.glb", "preview.mp4", "curves.png", "weights_arkit.csv",
            "weights_facs.csv")
+
+
 def _settings(args) -> dict:
+    """The options that decide the numbers (``run.json``, ``track_state.npz``)."""
     return {"smooth": float(args.smooth), "lam": -1.0 if args.lam is None else float(args.lam),
             "gamma": float(args.gamma), "solver": args.solver,
             "focal": -1.0 if args.focal is None else float(args.focal),

@@ -60,6 +60,7 @@ def check_range(where, rig: BlendshapeRig, dtype) -> None:
 
 
 def warn_zero_shapes(where, rig: BlendshapeRig) -> None:
+    """Warn of shapes that move no vertex (they can only fit to 0)."""
     flat = rig.deltas.detach().reshape(rig.num_shapes, -1)
     scale = float(flat.abs().max()) or 1.0
     zero = [rig.names[i] for i in range(rig.num_shapes)
@@ -105,6 +106,8 @@ def check_vertex_order(neutral, faces, vertices, *, name="shape") -> float:
 
 
 def numeric_array(p, item, a, kinds="fiu") -> np.ndarray:
+    """``a`` as an array of one of the dtype ``kinds`` (``ValueError`` naming ``p`` and ``item``
+    otherwise)."""
     a = np.asarray(a)
     if a.dtype.kind not in kinds:
         raise ValueError(f"{p}: {item} must be numeric, got dtype {a.dtype}")
@@ -112,6 +115,8 @@ def numeric_array(p, item, a, kinds="fiu") -> np.ndarray:
 
 
 def vertex_index_array(p, item, a) -> np.ndarray:
+    """``a`` as int64 vertex indices: whole numbers >= 0 (range against a mesh is the rig's
+    check)."""
     a = numeric_array(p, item, a)
     if a.dtype.kind == "f":
         if not np.isfinite(a).all() or not np.array_equal(a, np.round(a)):
@@ -122,6 +127,8 @@ def vertex_index_array(p, item, a) -> np.ndarray:
 
 
 def build_rig(p, neutral, deltas, faces, names, landmarks, units) -> BlendshapeRig:
+    """The rig of arrays a loader read from ``p``, checked (float64 while checking; every
+    problem one ``ValueError`` that names ``p``)."""
     neutral = numeric_array(p, "neutral", neutral)
     deltas = numeric_array(p, "deltas", deltas)
     if neutral.ndim != 2 or neutral.shape[-1] != 3:

@@ -46,6 +46,7 @@ def _obj_files(p: Path) -> list[Path]:
 
 
 def find_neutral_obj(p: Path) -> Path | None:
+    """``neutral.obj`` (any case) of the folder ``p``, or ``None``; two of them are an error."""
     hits = [f for f in _obj_files(p) if f.stem.lower() == "neutral"]
     if len(hits) > 1:
         raise ValueError(
@@ -62,6 +63,7 @@ def _read_json(f: Path):
 
 
 def load_ict_folder(p: Path, expressions, region) -> BlendshapeRig:
+    """The rig of an ICT FaceKit folder (see :func:`torchface.io.rigs.load_rig`)."""
     vi = p / "vertex_indices.json"
     meta = _read_json(vi)
     if not isinstance(meta, dict):
@@ -156,6 +158,7 @@ def _read_units(f: Path) -> str:
 
 
 def load_obj_folder(p: Path, neutral_file: Path, expressions) -> BlendshapeRig:
+    """The rig of a folder of OBJs: ``neutral_file`` and one OBJ per shape."""
     neutral, faces = read_obj(neutral_file)
     if expressions is None:
         files = [f for f in _obj_files(p) if f != neutral_file]

@@ -62,6 +62,7 @@ def npz_members(p: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
 
 
 def load_npz_rig(p: Path) -> BlendshapeRig:
+    """The rig of our ``.npz`` at ``p`` (sized first, never unpickled)."""
     try:
         members = npz_members(p)
         missing = [k for k in ("neutral", "deltas") if k not in members]
