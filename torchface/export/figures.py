@@ -24,6 +24,17 @@ def _plt():
     return plt
 
 
+def _save(fig, path, *, dpi: int, title: str = "", title_size: int = 10) -> Path:
+    """Title, lay out, write the PNG and close ``fig``; returns the path."""
+    if title:
+        fig.suptitle(title, fontsize=title_size)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=dpi)
+    _plt().close(fig)
+    return path
+
+
 def _np(x) -> np.ndarray:
     if hasattr(x, "detach"):
         x = x.detach().cpu().numpy()
@@ -99,13 +110,7 @@ def expression_figure(
         bx.tick_params(axis="y", labelsize=7)
         if j == 0 and wts is None:
             bx.text(0.5, 0.5, "sketch", ha="center", va="center", transform=bx.transAxes)
-    if title:
-        fig.suptitle(title, fontsize=11)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=90, title=title, title_size=11)
 
 
 def rms_figure(path, curves: Mapping[str, tuple], *, units: str = "cm") -> Path:
@@ -130,11 +135,7 @@ def rms_figure(path, curves: Mapping[str, tuple], *, units: str = "cm") -> Path:
                  fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=100)
 
 
 def track_figure(path, times, true_weights, est_weights, names: Sequence[str], *,
@@ -169,13 +170,7 @@ def track_figure(path, times, true_weights, est_weights, names: Sequence[str], *
     for k in range(len(idx), rows * cols):
         axes[k // cols, k % cols].axis("off")
     axes[0, 0].legend(fontsize=7)
-    if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=90, title=title, title_size=10)
 
 
 def png_bytes(image) -> bytes:
