@@ -38,7 +38,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from torchface import load_rig  # noqa: E402
-from torchface.render.raster import PinholeCamera, render_mesh  # noqa: E402
+from torchface.geometry.camera import PinholeCamera  # noqa: E402
+from torchface.render.raster import render_mesh  # noqa: E402
 
 DATA = ROOT.parent / "shared/data/ict-facekit"
 
@@ -203,7 +204,6 @@ def render_take(path, head, W, R, *, focal, size=(640, 480), fps=30.0, face_frac
     centre = neutral[:9409].mean(0)  # the head turns about the middle of the face
     width = float(neutral[:9409, 0].max() - neutral[:9409, 0].min())
     dist = focal * width / (face_frac * w_img)
-    flip = torch.diag(torch.tensor([1.0, -1.0, -1.0]))
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
     if not writer.isOpened():
         raise RuntimeError(f"cannot write {path}")
@@ -218,8 +218,8 @@ def render_take(path, head, W, R, *, focal, size=(640, 480), fps=30.0, face_frac
         Rk = Rt[k]
         # X_gl = R (X - centre) + (0, 0, -dist)  ->  t = -R centre + (0, 0, -dist)
         t = -Rk @ centre + torch.tensor([0.0, 0.0, -dist])
-        cam = PinholeCamera(focal=float(focal), rotation=flip @ Rk, translation=flip @ t)
-        img = render_mesh(verts, faces, image_size=(h_img, w_img), camera=cam, color=colours,
+        cam = PinholeCamera(focal=float(focal), rotation=Rk, translation=t)
+        img = render_mesh(verts, faces, image_size=(w_img, h_img), camera=cam, color=colours,
                           background=background, light_dir=(0.3, 0.5, 1.0), ambient=0.35,
                           diffuse=0.65, specular=0.06)
         writer.write(np.ascontiguousarray(img.numpy()[..., ::-1]))

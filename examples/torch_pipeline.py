@@ -20,7 +20,7 @@ import torch
 
 from torchface.builtin import load_builtin_rig
 from torchface.core.fit import fit_weights
-from torchface.video.lift import axis_angle_to_matrix
+from torchface.geometry.camera import axis_angle_to_matrix
 
 
 def main(argv=None):

@@ -163,7 +163,7 @@ def test_glb_read_back(tmp_path, ict_rig):
 def test_curves_and_preview(tmp_path, ict_rig):
     cv2 = pytest.importorskip("cv2")
     from torchface.export.video import main_shapes, write_curves_png, write_preview
-    from torchface.video.lift import camera_matrix, project
+    from torchface.geometry.camera import camera_matrix, project
 
     T = 4
     w = np.zeros((T, ict_rig.num_shapes))

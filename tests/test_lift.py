@@ -6,17 +6,19 @@ import numpy as np
 import pytest
 import torch
 
-from torchface.video.lift import (
-    Lifter,
+from torchface.geometry.camera import (
     axis_angle_to_matrix,
-    back_project,
     camera_matrix,
-    estimate_neutral,
     matrix_to_axis_angle,
     project,
+    transform_points,
+)
+from torchface.video.lift import (
+    Lifter,
+    back_project,
+    estimate_neutral,
     rigidity_weights,
     solve_pose,
-    transform_points,
 )
 
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from torchface.geometry.camera import PinholeCamera, fit_camera
 from torchface.render.preview import (
     EYE_CONTOURS,
     INNER_MOUTH,
@@ -19,7 +20,7 @@ from torchface.render.preview import (
     PreviewRenderer,
     rasterize_numpy,
 )
-from torchface.render.raster import PinholeCamera, fit_camera, project, rasterize
+from torchface.render.raster import rasterize
 
 SIZE = (192, 192)
 
@@ -47,7 +48,7 @@ def _box(screen, ids, pad=3):
 
 
 def _eye_boxes(rig, cam, size):
-    scr = project(rig.neutral, cam, size).numpy()[rig.landmarks["ibug68"].numpy()]
+    scr = cam.screen(rig.neutral, size).numpy()[rig.landmarks["ibug68"].numpy()]
     return [_box(scr, c) for c in EYE_CONTOURS], _box(scr, INNER_MOUTH, pad=6)
 
 
@@ -88,7 +89,7 @@ def test_blink_and_open_mouth_show(which, builtin_rig, request):
     import cv2
 
     v = rig(_weights(rig, **{jaw: 1.0}))
-    lips = project(v, cam, SIZE).numpy()[rig.landmarks["ibug68"].numpy()[list(INNER_MOUTH)]]
+    lips = cam.screen(v, SIZE).numpy()[rig.landmarks["ibug68"].numpy()[list(INNER_MOUTH)]]
     inner = np.zeros(SIZE, np.uint8)
     cv2.fillPoly(inner, [np.round(lips[:, :2]).astype(np.int32)], 1)
     inner = inner.astype(bool)
@@ -103,7 +104,7 @@ def test_numpy_rasteriser_matches_reference(builtin_rig):
     rig = builtin_rig
     v = rig(_weights(rig, AU26=0.7, AU12L=0.5))
     cam = fit_camera(v, SIZE)
-    scr = project(v, cam, SIZE)
+    scr = cam.screen(v, SIZE)
     ref = rasterize(scr, rig.faces, SIZE)
     ids, depth = rasterize_numpy(scr, rig.faces, SIZE)
     same = ids == ref.face_ids[0].numpy()
@@ -111,8 +112,8 @@ def test_numpy_rasteriser_matches_reference(builtin_rig):
     cov = ids >= 0
     np.testing.assert_allclose(depth[cov & same], ref.depth[0].numpy()[cov & same], atol=1e-3)
     # perspective, and a face far larger than the image (big triangles, clipping)
-    pc = PinholeCamera(focal=900.0, translation=(0.0, 0.0, 25.0))
-    scr = project(v, pc, SIZE)
+    pc = PinholeCamera(focal=900.0, translation=(0.0, 0.0, -25.0))
+    scr = pc.screen(v, SIZE)
     ref = rasterize(scr, rig.faces, SIZE, perspective=True)
     ids, depth = rasterize_numpy(scr, rig.faces, SIZE, perspective=True)
     same = ids == ref.face_ids[0].numpy()
@@ -128,8 +129,7 @@ def test_numpy_rasteriser_matches_reference(builtin_rig):
 def test_preview_video_shows_the_blink(tmp_path, builtin_rig):
     cv2 = pytest.importorskip("cv2")
     from torchface.export.video import write_preview
-    from torchface.video.lift import camera_matrix
-    from torchface.video.lift import project as lift_project
+    from torchface.geometry.camera import camera_matrix, project
 
     rig = builtin_rig
     T = 6
@@ -139,7 +139,7 @@ def test_preview_video_shows_the_blink(tmp_path, builtin_rig):
     pose = np.tile([0, 0, 0, 0, 0, -45.0], (T, 1))
     K = camera_matrix((320, 240), dtype=torch.float64)
     ids = rig.landmarks["ibug68"]
-    lm = lift_project(rig.neutral[ids].double(), torch.from_numpy(pose), K).numpy()
+    lm = project(rig.neutral[ids].double(), torch.from_numpy(pose), K).numpy()
     log = io.StringIO()
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a failed render warns: that fails here

@@ -6,16 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchface.render.raster import (
-    OrthographicCamera,
-    PinholeCamera,
-    draw_points,
-    fit_camera,
-    overlay,
-    project,
-    rasterize,
-    render_mesh,
-)
+from torchface.geometry.camera import OrthographicCamera, PinholeCamera, fit_camera
+from torchface.render.raster import draw_points, overlay, rasterize, render_mesh
 
 QUAD = torch.tensor([[0, 1, 2], [0, 2, 3]])
 
@@ -41,28 +33,28 @@ def test_depth_order_nearest_wins():
     v = torch.cat([far, near])
     f = torch.cat([QUAD, QUAD + 4])
     cam = OrthographicCamera(scale=20.0)
-    fr = rasterize(project(v, cam, 64), f, 64)
+    fr = rasterize(cam.screen(v, 64), f, 64)
     assert fr.face_ids[0, 32, 32] >= 2  # the near square
     assert fr.face_ids[0, 32, 12] in (0, 1)  # only the far one there
     # same result with the faces listed the other way round
-    fr2 = rasterize(project(v, cam, 64), torch.cat([QUAD + 4, QUAD]), 64)
+    fr2 = rasterize(cam.screen(v, 64), torch.cat([QUAD + 4, QUAD]), 64)
     assert fr2.face_ids[0, 32, 32] < 2
     # pinhole: the nearer square (z = 1, camera at z = 10) wins too
-    pc = PinholeCamera(focal=80.0, translation=(0.0, 0.0, 10.0))
-    fr3 = rasterize(project(v, pc, 64), f, 64, perspective=True)
+    pc = PinholeCamera(focal=80.0, translation=(0.0, 0.0, -10.0))
+    fr3 = rasterize(pc.screen(v, 64), f, 64, perspective=True)
     assert fr3.face_ids[0, 32, 32] >= 2
     assert (fr3.depth[0, 32, 32] - 9.0).abs() < 1e-4
 
 
 def test_color_background_batch_and_overlay():
     v = torch.stack([_square(0.0), _square(0.0, dx=0.5)])
-    img = render_mesh(v, QUAD, image_size=(48, 40), color=(1.0, 0.0, 0.0), background=(0, 0, 1))
+    img = render_mesh(v, QUAD, image_size=(40, 48), color=(1.0, 0.0, 0.0), background=(0, 0, 1))
     assert img.shape == (2, 48, 40, 3)
     assert img[0, 0, 0].tolist() == [0, 0, 255]  # corner: background
     c = img[0, 24, 20]
     assert c[0] > c[1] + 100 and c[0] > c[2] + 100  # lit red (plus a little specular)
     frame = np.full((48, 40, 3), 30, np.uint8)
-    ren, mask = render_mesh(v[0], QUAD, image_size=(48, 40), background=frame, return_mask=True)
+    ren, mask = render_mesh(v[0], QUAD, image_size=(40, 48), background=frame, return_mask=True)
     assert (ren.numpy()[~mask.numpy()] == 30).all()
     out = overlay(frame, ren.numpy(), mask.numpy(), alpha=0.5)
     assert isinstance(out, np.ndarray) and out.shape == frame.shape

@@ -321,7 +321,7 @@ def synthesize_landmarks(
 
     Args:
         rig: a rig with ``ibug68`` landmarks.
-        weights: ``(T, N)``; pose: ``(T, 6)`` (:mod:`torchface.video.lift` convention).
+        weights: ``(T, N)``; pose: ``(T, 6)`` (:mod:`torchface.geometry.camera` convention).
         image_size: ``(W, H)``; focal: pixels (default ``max(W, H)``).
         noise_px: standard deviation of Gaussian pixel noise.
         neutral: ``(V, 3)`` or ``(68, 3)`` the person's neutral (default the rig's): a
@@ -331,8 +331,8 @@ def synthesize_landmarks(
     Returns:
         :class:`torchface.video.LandmarkTrack` (``ibug68``, all frames valid).
     """
+    from torchface.geometry.camera import camera_matrix, project
     from torchface.video.landmark_files import LandmarkTrack
-    from torchface.video.lift import camera_matrix, project
     from torchface.video.schemes import scheme_vertices
 
     ids = scheme_vertices(rig, "ibug68")[1].to(rig.device)

@@ -2,10 +2,10 @@
 
 ``weights.csv``: one row per frame, columns ``frame,time_s,face_found,rx,ry,rz,tx,ty,tz`` and
 then one column per rig shape in rig order (pose: axis-angle radians and rig units, the
-convention of :mod:`torchface.video.lift`). :class:`WeightsCSVWriter` appends rows as frames finish
-and flushes after every chunk, so a run stopped part-way keeps every finished frame; opened
-with ``resume=True`` it checks the header, drops a torn last line and reports the next frame
-to compute, so a resumed run neither duplicates nor skips a frame.
+convention of :mod:`torchface.geometry.camera`). :class:`WeightsCSVWriter` appends rows as
+frames finish and flushes after every chunk, so a run stopped part-way keeps every finished
+frame; opened with ``resume=True`` it checks the header, drops a torn last line and reports
+the next frame to compute, so a resumed run neither duplicates nor skips a frame.
 
 Live Link Face CSV (Epic's iPhone app's take format: ``Timecode,BlendShapeCount`` then the 52
 ARKit curves, ``HeadYaw,HeadPitch,HeadRoll`` and six eye angles): written when the rig's names
@@ -314,7 +314,7 @@ def head_yaw_pitch_roll(pose) -> np.ndarray:
     """
     import torch
 
-    from torchface.video.lift import axis_angle_to_matrix
+    from torchface.geometry.camera import axis_angle_to_matrix
 
     R = axis_angle_to_matrix(torch.as_tensor(np.asarray(pose)[:, :3], dtype=torch.float64))
     R = R.numpy()

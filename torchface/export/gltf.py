@@ -13,8 +13,9 @@ What :func:`write_animation_glb` writes:
   field of view, so the animation plays back as the video saw it.
 
 glTF's unit is the metre: a rig in ``cm`` or ``mm`` (``rig.units``) is scaled on the way out;
-other units are written as they are. The pose convention is :mod:`torchface.video.lift`'s (``y`` up,
-the camera looking down ``-z``), which is glTF's own.
+other units are written as they are. The pose convention is
+:mod:`torchface.geometry.camera`'s (``y`` up, the camera looking down ``-z``), which is glTF's
+own.
 """
 
 from __future__ import annotations

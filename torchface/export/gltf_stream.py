@@ -59,7 +59,7 @@ def write_animation_glb_stream(
     import torch
 
     from torchface.export.gltf import UNIT_SCALE, _vertex_normals
-    from torchface.video.lift import quaternion_from_axis_angle
+    from torchface.geometry.camera import quaternion_from_axis_angle
 
     N = rig.num_shapes
     # pass 1: count, key-time range, the first frame, checks

@@ -145,7 +145,7 @@ def write_preview(
     Args:
         path: output ``.mp4``.
         rig: the rig tracked.
-        weights: ``(T, N)``; pose: ``(T, 6)`` (:mod:`torchface.video.lift` convention).
+        weights: ``(T, N)``; pose: ``(T, 6)`` (:mod:`torchface.geometry.camera` convention).
         camera: ``(3, 3)`` tracking intrinsics; image_size: ``(W, H)`` of the frames.
         fps: frame rate of the video written.
         frames: iterable of ``(index, time_s, image_bgr)`` (e.g. a
@@ -169,7 +169,12 @@ def write_preview(
     import cv2
     import torch
 
-    from torchface.video.lift import axis_angle_to_matrix
+    from torchface.geometry.camera import (
+        OrthographicCamera,
+        PinholeCamera,
+        axis_angle_to_matrix,
+        fit_camera,
+    )
     from torchface.video.progress import Progress
 
     W = torch.as_tensor(_np(weights), dtype=rig.dtype)
@@ -192,7 +197,6 @@ def write_preview(
     renderer = side_cam = None
     if rig.faces.numel():
         from torchface.render.preview import PreviewRenderer
-        from torchface.render.raster import OrthographicCamera, PinholeCamera, fit_camera
 
         renderer = PreviewRenderer(rig)
         side_cam = fit_camera(rig.neutral, (panel, panel), margin=0.08)
@@ -200,7 +204,6 @@ def write_preview(
         warnings.warn("preview without the rendered face (the rig has no triangles): "
                       "landmarks only", stacklevel=2)
     gaze = gaze_offsets(_np(weights), list(rig.names))
-    flip = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
     failed: list = []
 
     def compose(t: int, image):
@@ -217,11 +220,8 @@ def write_preview(
                 R = axis_angle_to_matrix(P[t, :3])
                 g = None if gaze is None else gaze[t]
                 if found[t]:
-                    cam = PinholeCamera(focal=(float(K[0, 0]) * s, float(K[1, 1]) * s),
-                                        rotation=(flip @ R).to(rig.dtype),
-                                        translation=tuple((flip @ P[t, 3:]).tolist()),
-                                        principal=(float(K[0, 2]) * s, float(K[1, 2]) * s))
-                    left, _ = renderer.render(verts, cam, (h1, w1), background=left, gaze=g,
+                    cam = PinholeCamera.from_pose(P[t], K, scale=s)
+                    left, _ = renderer.render(verts, cam, (w1, h1), background=left, gaze=g,
                                               alpha=0.55)
                 # the rig, head rotation only, framed once for the whole video
                 rot = OrthographicCamera(scale=side_cam.scale, center=side_cam.center,

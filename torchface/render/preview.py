@@ -29,7 +29,7 @@ Example:
     >>> import torch
     >>> from torchface.builtin import load_builtin_rig
     >>> from torchface.render.preview import PreviewRenderer
-    >>> from torchface.render.raster import fit_camera
+    >>> from torchface.geometry.camera import fit_camera
     >>> rig = load_builtin_rig()
     >>> r = PreviewRenderer(rig)
     >>> img, mask = r.render(rig.neutral, fit_camera(rig.neutral, 128), (128, 128))
@@ -71,10 +71,10 @@ def rasterize_numpy(screen, faces, image_size, *, perspective: bool = False, _fa
 
     Args:
         screen: ``(V, 3)`` ``u`` (column), ``v`` (row) in pixels and depth (smaller is nearer;
-            the camera ``Z`` for a pinhole camera), as :func:`torchface.render.raster.project`
-            gives (a tensor or an array).
+            the camera-frame depth for a pinhole camera), as a camera's ``screen`` gives (a
+            tensor or an array).
         faces: ``(F, 3)`` triangles (``F < 2**24``).
-        image_size: ``(H, W)``.
+        image_size: ``(W, H)``.
         perspective: interpolate ``1/Z`` (exact for a pinhole camera) instead of the depth.
 
     Returns:
@@ -84,7 +84,7 @@ def rasterize_numpy(screen, faces, image_size, *, perspective: bool = False, _fa
     Raises:
         ValueError: bad shapes.
     """
-    h, w = (int(s) for s in image_size)
+    w, h = (int(s) for s in image_size)
     scr = _np(screen, np.float32)
     f = _np(faces).astype(np.int64, copy=False)
     if scr.ndim != 2 or scr.shape[1] != 3:
@@ -290,9 +290,9 @@ class PreviewRenderer:
 
         Args:
             vertices: ``(V, 3)`` world positions (rig units), tensor or array.
-            camera: :class:`~torchface.render.raster.OrthographicCamera` or
-                :class:`~torchface.render.raster.PinholeCamera`.
-            image_size: ``(H, W)`` in pixels.
+            camera: :class:`~torchface.geometry.camera.OrthographicCamera` or
+                :class:`~torchface.geometry.camera.PinholeCamera`.
+            image_size: ``(W, H)`` in pixels.
             background: ``(H, W, 3)`` uint8 RGB image to draw over, ``(3,)`` RGB 0..255, or
                 ``None`` for white.
             gaze: ``(2, 2)`` per eye (subject's right, left) the iris offset ``(right, up)``
@@ -309,15 +309,15 @@ class PreviewRenderer:
         """
         import torch
 
-        from torchface.render.raster import OrthographicCamera, PinholeCamera, project
+        from torchface.geometry.camera import PinholeCamera, as_image_size
 
-        h, w = (int(s) for s in image_size)
+        w, h = as_image_size(image_size)
         vt = torch.as_tensor(vertices).detach()
         if vt.ndim != 2 or tuple(vt.shape) != (self.num_vertices, 3):
             raise ValueError(f"vertices must be ({self.num_vertices}, 3), got "
                              f"{tuple(vt.shape)}")
         vt = vt.to("cpu", torch.float32)
-        screen = project(vt, camera, (h, w)).numpy()
+        screen = camera.screen(vt, (w, h)).numpy()
         persp = isinstance(camera, PinholeCamera)
         if background is None:
             out = np.full((h, w, 3), 255, np.uint8)
@@ -344,17 +344,9 @@ class PreviewRenderer:
         if x1 <= x0 or y1 <= y0:
             return out, mask
         local = screen - np.array([x0, y0, 0], np.float32)
-        ids, depth = rasterize_numpy(local, self.faces, (y1 - y0, x1 - x0), perspective=persp,
+        ids, depth = rasterize_numpy(local, self.faces, (x1 - x0, y1 - y0), perspective=persp,
                                      _faces_t=self._faces_t)
-        vv = vt.numpy()
-        if isinstance(camera, OrthographicCamera):
-            if camera.rotation is not None:
-                vv = vv @ _np(camera.rotation, np.float32).T
-        else:
-            rot = camera.rotation
-            rot = np.diag([1.0, -1.0, -1.0]).astype(np.float32) if rot is None else \
-                _np(rot, np.float32)
-            vv = vv @ (rot.T * np.array([1.0, -1.0, -1.0], np.float32))
+        vv = camera.view(vt).numpy()  # view axes: x right, y up, z towards the viewer
         colors = (self._shade(vv.astype(np.float32)) * 255.0 + 0.5).astype(np.uint8)
 
         crop = out[y0:y1, x0:x1]

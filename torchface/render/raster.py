@@ -4,17 +4,14 @@ Pure torch (CPU or GPU), no OpenGL context, no window: it serves the figures of 
 the report and the tracking preview video. A 9k-vertex face at 256 x 256 renders in about
 10-20 ms on one CPU core.
 
-Conventions (the rig's, e.g. the ICT FaceKit and the built-in rig): ``+y`` is up, ``+z``
-points out of the face towards the viewer, ``+x`` is the subject's left (so it appears on
-the right of a frontal image). Images are ``(H, W, 3)`` ``uint8``, row 0 at the top.
-
-Two cameras:
-
-* :class:`OrthographicCamera`: ``u = W/2 + scale (x - cx)``, ``v = H/2 - scale (y - cy)``,
-  looking down ``-z`` (after an optional rotation of the world about ``center``).
-* :class:`PinholeCamera`: OpenCV convention ``X_c = R X + t``, ``u = fx X_c/Z_c + px``,
-  ``v = fy Y_c/Z_c + py`` (camera ``x`` right, ``y`` down, ``z`` forward). The default
-  ``R = diag(1, -1, -1)`` looks at the face from ``+z``.
+Conventions: the rig's and the camera's are :mod:`torchface.geometry.camera`'s (``+y`` up,
+``+z`` out of the face towards the viewer, ``+x`` the subject's left, so it appears on the right
+of a frontal image; image sizes ``(W, H)``). Images are ``(H, W, 3)`` ``uint8``, row 0 at the
+top. The cameras are :class:`~torchface.geometry.camera.PinholeCamera` (a pose and
+intrinsics) and :class:`~torchface.geometry.camera.OrthographicCamera` (a front view, framed
+by :func:`~torchface.geometry.camera.fit_camera`); both are importable from here too. Either
+maps points to screen coordinates ``(u, v, depth)`` with ``camera.screen(points,
+image_size)``, which :func:`rasterize` takes.
 
 Example:
     >>> import torch
@@ -33,12 +30,18 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from torchface.geometry.camera import (
+    OrthographicCamera,
+    PinholeCamera,
+    as_image_size,
+    fit_camera,
+)
+
 __all__ = [
-    "OrthographicCamera",
-    "PinholeCamera",
+    "OrthographicCamera",  # from torchface.geometry.camera
+    "PinholeCamera",  # from torchface.geometry.camera
+    "fit_camera",  # from torchface.geometry.camera
     "Fragments",
-    "fit_camera",
-    "project",
     "rasterize",
     "vertex_normals",
     "render_mesh",
@@ -51,41 +54,6 @@ DEFAULT_BACKGROUND = (1.0, 1.0, 1.0)
 
 
 @dataclass
-class OrthographicCamera:
-    """Orthographic front view.
-
-    Attributes:
-        scale: pixels per rig unit.
-        center: ``(3,)`` world point that lands on the image centre (its ``z`` is ignored
-            for the projection but is the pivot of ``rotation``).
-        rotation: optional ``(3, 3)`` rotation applied to the world about ``center`` before
-            projecting (e.g. a three-quarter view); ``None`` for the frontal view.
-    """
-
-    scale: float
-    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rotation: Tensor | None = None
-
-
-@dataclass
-class PinholeCamera:
-    """Perspective camera, OpenCV convention.
-
-    Attributes:
-        focal: ``fx`` (and ``fy`` if a pair) in pixels.
-        rotation: ``(3, 3)`` world -> camera rotation ``R`` (default ``diag(1, -1, -1)``:
-            looking along ``-z`` at a face that faces ``+z``).
-        translation: ``(3,)`` ``t`` in rig units (the face must have ``Z_c > 0``).
-        principal: ``(px, py)`` in pixels; ``None`` for the image centre.
-    """
-
-    focal: float | tuple[float, float]
-    rotation: Tensor | None = None
-    translation: Tensor | tuple[float, float, float] = (0.0, 0.0, 50.0)
-    principal: tuple[float, float] | None = None
-
-
-@dataclass
 class Fragments:
     """Rasteriser output for a batch of ``B`` images of ``H x W`` pixels.
 
@@ -93,7 +61,7 @@ class Fragments:
         face_ids: ``(B, H, W)`` int64 index of the visible triangle, ``-1`` for background.
         bary: ``(B, H, W, 3)`` barycentric coordinates of the pixel centre in that triangle
             (perspective-corrected for a pinhole camera; zeros on background).
-        depth: ``(B, H, W)`` depth (``-z`` for orthographic, camera ``Z`` for pinhole);
+        depth: ``(B, H, W)`` depth along the view (``-z`` of the camera frame, rig units);
             ``inf`` on background.
     """
 
@@ -108,15 +76,6 @@ class Fragments:
         return self.face_ids >= 0
 
 
-def _check_size(image_size) -> tuple[int, int]:
-    if isinstance(image_size, int):
-        image_size = (image_size, image_size)
-    h, w = (int(s) for s in image_size)
-    if h <= 0 or w <= 0:
-        raise ValueError(f"image_size must be positive (H, W), got {image_size}")
-    return h, w
-
-
 def _batched(vertices: Tensor) -> tuple[Tensor, bool]:
     if not isinstance(vertices, Tensor):
         vertices = torch.as_tensor(vertices)
@@ -127,91 +86,6 @@ def _batched(vertices: Tensor) -> tuple[Tensor, bool]:
     if vertices.ndim == 3 and vertices.shape[-1] == 3:
         return vertices, True
     raise ValueError(f"vertices must be (V, 3) or (B, V, 3), got {tuple(vertices.shape)}")
-
-
-def fit_camera(
-    vertices: Tensor,
-    image_size: int | tuple[int, int] = 256,
-    *,
-    margin: float = 0.06,
-    rotation: Tensor | None = None,
-) -> OrthographicCamera:
-    """An orthographic camera that frames ``vertices`` (all of a batch together).
-
-    Args:
-        vertices: ``(V, 3)`` or ``(B, V, 3)``; a batch is framed as one, so an animation
-            does not jitter.
-        image_size: ``H`` or ``(H, W)``.
-        margin: fraction of the image left free on each side.
-        rotation: optional ``(3, 3)`` view rotation (see :class:`OrthographicCamera`).
-
-    Returns:
-        :class:`OrthographicCamera`.
-    """
-    h, w = _check_size(image_size)
-    v, _ = _batched(vertices)
-    pts = v.detach().reshape(-1, 3).double()
-    center = 0.5 * (pts.amin(0) + pts.amax(0))
-    if rotation is not None:
-        rot = torch.as_tensor(rotation, dtype=pts.dtype)
-        pts = (pts - center) @ rot.T + center
-    lo, hi = pts.amin(0), pts.amax(0)
-    c2 = 0.5 * (lo + hi)
-    ext = (hi - lo).clamp_min(1e-9)
-    usable = 1.0 - 2.0 * margin
-    scale = min(w * usable / float(ext[0]), h * usable / float(ext[1]))
-    # the pivot stays the unrotated centre; shift so the rotated box lands in the middle
-    return OrthographicCamera(
-        scale=scale,
-        center=(float(c2[0]), float(c2[1]), float(center[2])),
-        rotation=rotation,
-    )
-
-
-def project(
-    points: Tensor,
-    camera: OrthographicCamera | PinholeCamera,
-    image_size: int | tuple[int, int],
-) -> Tensor:
-    """Project world points to pixels.
-
-    Args:
-        points: ``(..., 3)`` world positions (rig units).
-        camera: :class:`OrthographicCamera` or :class:`PinholeCamera`.
-        image_size: ``H`` or ``(H, W)``.
-
-    Returns:
-        ``(..., 3)``: ``u`` (column, pixels, ``0`` = left edge), ``v`` (row, pixels, ``0`` =
-        top edge) and depth (smaller is nearer), same dtype/device as ``points``.
-    """
-    h, w = _check_size(image_size)
-    if points.shape[-1] != 3:
-        raise ValueError(f"points must be (..., 3), got {tuple(points.shape)}")
-    dev, dt = points.device, points.dtype
-    if isinstance(camera, OrthographicCamera):
-        c = torch.as_tensor(camera.center, dtype=dt, device=dev)
-        p = points
-        if camera.rotation is not None:
-            rot = torch.as_tensor(camera.rotation, dtype=dt, device=dev)
-            p = (p - c) @ rot.T + c
-        u = w / 2 + camera.scale * (p[..., 0] - c[0])
-        v = h / 2 - camera.scale * (p[..., 1] - c[1])
-        return torch.stack([u, v, -p[..., 2]], -1)
-    if isinstance(camera, PinholeCamera):
-        rot = camera.rotation
-        if rot is None:
-            rot = torch.diag(torch.tensor([1.0, -1.0, -1.0]))
-        rot = torch.as_tensor(rot, dtype=dt, device=dev)
-        t = torch.as_tensor(camera.translation, dtype=dt, device=dev)
-        pc = points @ rot.T + t
-        fx, fy = (
-            camera.focal if isinstance(camera.focal, (tuple, list)) else (camera.focal,) * 2
-        )
-        px, py = camera.principal if camera.principal is not None else (w / 2, h / 2)
-        z = pc[..., 2]
-        zs = torch.where(z.abs() < 1e-9, torch.full_like(z, 1e-9), z)
-        return torch.stack([fx * pc[..., 0] / zs + px, fy * pc[..., 1] / zs + py, z], -1)
-    raise ValueError(f"camera must be OrthographicCamera or PinholeCamera, got {type(camera)}")
 
 
 def vertex_normals(vertices: Tensor, faces: Tensor) -> Tensor:
@@ -246,16 +120,16 @@ def rasterize(
     vectorised, no Python loop over triangles. Triangles are two-sided.
 
     Args:
-        screen: ``(B, V, 3)`` (or ``(V, 3)``) ``u, v, depth`` from :func:`project`.
+        screen: ``(B, V, 3)`` (or ``(V, 3)``) ``u, v, depth`` from a camera's ``screen``.
         faces: ``(F, 3)`` int64 triangles.
-        image_size: ``H`` or ``(H, W)``.
+        image_size: ``(W, H)`` (or an ``int``).
         perspective: interpolate barycentrics perspective-correctly (``depth`` must be the
-            camera ``Z``, as :class:`PinholeCamera` gives).
+            camera-frame depth, as :class:`PinholeCamera` gives).
 
     Returns:
         :class:`Fragments` with a batch dimension.
     """
-    h, w = _check_size(image_size)
+    w, h = as_image_size(image_size)
     screen, _ = _batched(screen)
     faces = torch.as_tensor(faces, device=screen.device).long()
     if faces.ndim != 2 or faces.shape[1] != 3:
@@ -329,6 +203,56 @@ def _color_tensor(x, name: str, dtype, device) -> Tensor:
     return t
 
 
+def _background(background, b: int, h: int, w: int, dt, dev) -> Tensor:
+    """``(B, H, W, 3)`` float 0..1: the canvas, from a colour or an image (a composite)."""
+    if background is None:
+        background = DEFAULT_BACKGROUND
+    bg = torch.as_tensor(background, device=dev)
+    if bg.ndim >= 3:
+        bg = bg.to(dt) / 255.0 if not bg.is_floating_point() or bg.max() > 1.0 else bg.to(dt)
+        if bg.shape[-3:-1] != (h, w):
+            raise ValueError(f"background image must be ({h}, {w}, 3), got {tuple(bg.shape)}")
+        out = bg.expand(b, h, w, 3).clone() if bg.ndim == 3 else bg.clone()
+        if out.shape[0] != b:
+            raise ValueError(f"background batch {out.shape[0]} != vertices batch {b}")
+        return out
+    bg = _color_tensor(bg.to(dt), "background", dt, dev)
+    return bg.expand(b, h, w, 3).clone()
+
+
+def _shade(frags: Fragments, faces: Tensor, view_verts: Tensor, normals: Tensor, col: Tensor,
+           out: Tensor, *, persp: bool, light_dir, ambient: float, diffuse: float,
+           specular: float, shininess: float) -> None:
+    """Phong-shade the covered pixels of ``frags`` into ``out (B, H, W, 3)``, in place."""
+    dt, dev = out.dtype, out.device
+    bi, yi, xi = frags.mask.nonzero(as_tuple=True)
+    fid = frags.face_ids[bi, yi, xi]
+    bc = frags.bary[bi, yi, xi]  # (P, 3)
+    corner = faces[fid]  # (P, 3)
+    n = (normals[bi[:, None], corner] * bc[..., None]).sum(1)
+    n = torch.nn.functional.normalize(n, dim=-1, eps=1e-12)
+    if persp:
+        # view direction from the surface point to the eye
+        pv = (view_verts[bi[:, None], corner] * bc[..., None]).sum(1)
+        view = torch.nn.functional.normalize(-pv, dim=-1)
+    else:
+        view = torch.tensor([0.0, 0.0, 1.0], dtype=dt, device=dev).expand_as(n)
+    # two-sided: a back face is lit as if seen from the front
+    facing = (n * view).sum(-1, keepdim=True)
+    n = torch.where(facing < 0, -n, n)
+    light = torch.nn.functional.normalize(torch.as_tensor(light_dir, dtype=dt, device=dev),
+                                          dim=0)
+    lam = (n @ light).clamp_min(0.0)
+    half = torch.nn.functional.normalize(light + view, dim=-1)
+    spec = (n * half).sum(-1).clamp_min(0.0) ** shininess
+    if col.ndim == 2:
+        base = (col[corner] * bc[..., None]).sum(1)
+    else:
+        base = col.expand(n.shape[0], 3)
+    shade = base * (ambient + diffuse * lam)[:, None] + specular * spec[:, None]
+    out[bi, yi, xi] = shade.clamp(0.0, 1.0)
+
+
 def render_mesh(
     vertices: Tensor,
     faces: Tensor,
@@ -349,7 +273,7 @@ def render_mesh(
     Args:
         vertices: ``(V, 3)`` or ``(B, V, 3)`` world positions (rig units).
         faces: ``(F, 3)`` int64 triangles.
-        image_size: ``H`` or ``(H, W)`` in pixels.
+        image_size: ``(W, H)`` in pixels (or an ``int``, square).
         camera: :class:`OrthographicCamera` / :class:`PinholeCamera`; ``None`` fits an
             orthographic frontal camera to the whole batch (:func:`fit_camera`).
         color: ``(3,)`` RGB in 0..1 (or 0..255), or ``(V, 3)`` per-vertex colours
@@ -368,7 +292,7 @@ def render_mesh(
     Raises:
         ValueError: bad shapes.
     """
-    h, w = _check_size(image_size)
+    w, h = as_image_size(image_size)
     verts, batched = _batched(vertices)
     verts = verts.detach()
     dev = verts.device
@@ -378,77 +302,26 @@ def render_mesh(
     if faces.numel() and (faces.min() < 0 or faces.max() >= verts.shape[1]):
         raise ValueError(f"faces index vertices outside 0..{verts.shape[1] - 1}")
     if camera is None:
-        camera = fit_camera(verts, (h, w))
-    screen = project(verts, camera, (h, w))
+        camera = fit_camera(verts, (w, h))
+    if not isinstance(camera, (OrthographicCamera, PinholeCamera)):
+        raise ValueError(f"camera must be OrthographicCamera or PinholeCamera, got "
+                         f"{type(camera)}")
     persp = isinstance(camera, PinholeCamera)
-    frags = rasterize(screen, faces, (h, w), perspective=persp)
-    b = verts.shape[0]
-
-    # normals in view space (x right, y up, z towards the viewer)
-    if isinstance(camera, OrthographicCamera):
-        view_verts = verts
-        if camera.rotation is not None:
-            view_verts = verts @ torch.as_tensor(camera.rotation, dtype=dt, device=dev).T
-    else:
-        rot = camera.rotation
-        if rot is None:
-            rot = torch.diag(torch.tensor([1.0, -1.0, -1.0]))
-        rot = torch.as_tensor(rot, dtype=dt, device=dev)
-        t = torch.as_tensor(camera.translation, dtype=dt, device=dev)
-        flip = torch.tensor([1.0, -1.0, -1.0], dtype=dt, device=dev)
-        view_verts = (verts @ rot.T + t) * flip  # the eye at the origin
+    frags = rasterize(camera.screen(verts, (w, h)), faces, (w, h), perspective=persp)
+    # normals in view space (x right, y up, z towards the viewer; the eye at the origin for a
+    # pinhole camera)
+    view_verts = camera.view(verts)
     normals = vertex_normals(view_verts, faces)  # (B, V, 3)
-
     col = _color_tensor(color, "color", dt, dev)
-    per_vertex = col.ndim == 2
-    if per_vertex and col.shape[0] != verts.shape[1]:
+    if col.ndim == 2 and col.shape[0] != verts.shape[1]:
         raise ValueError(
             f"per-vertex color must be (V={verts.shape[1]}, 3), got {tuple(col.shape)}"
         )
-
-    if background is None:
-        background = DEFAULT_BACKGROUND
-    bg = torch.as_tensor(background, device=dev)
-    if bg.ndim >= 3:
-        bg = bg.to(dt) / 255.0 if not bg.is_floating_point() or bg.max() > 1.0 else bg.to(dt)
-        if bg.shape[-3:-1] != (h, w):
-            raise ValueError(f"background image must be ({h}, {w}, 3), got {tuple(bg.shape)}")
-        out = bg.expand(b, h, w, 3).clone() if bg.ndim == 3 else bg.clone()
-        if out.shape[0] != b:
-            raise ValueError(f"background batch {out.shape[0]} != vertices batch {b}")
-    else:
-        bg = _color_tensor(bg.to(dt), "background", dt, dev)
-        out = bg.expand(b, h, w, 3).clone()
-
+    out = _background(background, verts.shape[0], h, w, dt, dev)
     mask = frags.mask
     if mask.any():
-        bi, yi, xi = mask.nonzero(as_tuple=True)
-        fid = frags.face_ids[bi, yi, xi]
-        bc = frags.bary[bi, yi, xi]  # (P, 3)
-        corner = faces[fid]  # (P, 3)
-        n = (normals[bi[:, None], corner] * bc[..., None]).sum(1)
-        n = torch.nn.functional.normalize(n, dim=-1, eps=1e-12)
-        if persp:
-            # view direction from the surface point to the eye
-            pv = (view_verts[bi[:, None], corner] * bc[..., None]).sum(1)
-            view = torch.nn.functional.normalize(-pv, dim=-1)
-        else:
-            view = torch.tensor([0.0, 0.0, 1.0], dtype=dt, device=dev).expand_as(n)
-        # two-sided: a back face is lit as if seen from the front
-        facing = (n * view).sum(-1, keepdim=True)
-        n = torch.where(facing < 0, -n, n)
-        light = torch.nn.functional.normalize(
-            torch.as_tensor(light_dir, dtype=dt, device=dev), dim=0
-        )
-        lam = (n @ light).clamp_min(0.0)
-        half = torch.nn.functional.normalize(light + view, dim=-1)
-        spec = (n * half).sum(-1).clamp_min(0.0) ** shininess
-        if per_vertex:
-            base = (col[corner] * bc[..., None]).sum(1)
-        else:
-            base = col.expand(n.shape[0], 3)
-        shade = base * (ambient + diffuse * lam)[:, None] + specular * spec[:, None]
-        out[bi, yi, xi] = shade.clamp(0.0, 1.0)
+        _shade(frags, faces, view_verts, normals, col, out, persp=persp, light_dir=light_dir,
+               ambient=ambient, diffuse=diffuse, specular=specular, shininess=shininess)
     img = (out * 255.0 + 0.5).clamp(0, 255).to(torch.uint8)
     if not batched:
         img, mask = img[0], mask[0]

@@ -4,40 +4,35 @@ Per frame (docs/method.md, "Frame-by-frame reproduction"): 2D (or 2D + z) landma
 -> head pose -> the positions of the landmark vertices in the rig's own frame, measured from
 **the person's own neutral face** -> a sketch for eq (9).
 
-Conventions (used by every function here and by :mod:`torchface.video.tracker`):
+The camera, its conventions (image size ``(W, H)``, ``v`` down, an OpenGL-style camera frame
+looking down ``-z``, poses ``(rx, ry, rz, tx, ty, tz)`` with ``X_cam = R X_rig + t``) and the
+projection are :mod:`torchface.geometry.camera`'s; :func:`camera_matrix`, :func:`project`,
+:func:`transform_points` and the rotation helpers are importable from here too.
 
-* **Camera**: a pinhole camera ``K = [[f, 0, cx], [0, f, cy], [0, 0, 1]]`` in pixels; images
-  have ``u`` to the right and ``v`` down (OpenCV). The default focal length is
-  ``max(W, H)`` (a horizontal field of view of about 53 degrees for a landscape frame, the usual
-  guess for webcams and phones when nothing is known).
-* **Camera frame**: OpenGL / glTF style, ``x`` right, ``y`` up, the camera at the origin
-  looking down ``-z``. The rig's frame has the same axes (ICT: ``y`` up, the face looking
-  ``+z``), so the identity rotation is a face looking straight into the camera and the pose can
-  be put on a glTF node as it is.
-* **Pose** ``(..., 6)``: ``(rx, ry, rz, tx, ty, tz)``, an axis-angle rotation (radians) and a
-  translation (rig units) with ``X_cam = R X_rig + t``; a face in front of the camera has
-  ``tz < 0``.
-
-The math is in pure, batched tensor functions (:func:`project`, :func:`solve_pose`,
-:func:`back_project`, :func:`estimate_neutral`); :class:`Lifter` keeps what one rig and one
-camera need (the landmark vertices' neutral and deltas, per-landmark rigidity weights, the
-person's neutral once estimated).
+The math is in pure, batched tensor functions (:func:`solve_pose`, :func:`back_project`,
+:func:`estimate_neutral`); :class:`Lifter` keeps what one rig and one camera need (the
+landmark vertices' neutral and deltas, per-landmark rigidity weights, the person's neutral
+once estimated).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import torch
-from kornia.geometry import conversions as _kc
 from torch import Tensor
 
+# the camera is torchface.geometry.camera's; its names stay importable from here (the same
+# objects: one camera_matrix, one project)
+from torchface.geometry.camera import (  # noqa: F401
+    axis_angle_to_matrix,
+    camera_matrix,
+    matrix_to_axis_angle,
+    normalize_pixels,
+    project,
+    quaternion_from_axis_angle,
+    transform_points,
+)
+
 __all__ = [
-    "camera_matrix",
-    "axis_angle_to_matrix",
-    "matrix_to_axis_angle",
-    "transform_points",
-    "project",
     "solve_pose",
     "back_project",
     "rigidity_weights",
@@ -47,120 +42,8 @@ __all__ = [
 
 
 # --------------------------------------------------------------------------------------------
-# camera and rotations
+# pose
 # --------------------------------------------------------------------------------------------
-def camera_matrix(image_size: Sequence[int], focal: float | None = None, *, dtype=None,
-                  device=None) -> Tensor:
-    """The ``(3, 3)`` pinhole intrinsics of an image.
-
-    Args:
-        image_size: ``(W, H)`` in pixels.
-        focal: focal length in pixels; default ``max(W, H)`` (about 53 degrees horizontal field
-            of view for a landscape frame).
-        dtype, device: of the result (default float32, CPU).
-
-    Returns:
-        ``(3, 3)`` tensor ``[[f, 0, W/2], [0, f, H/2], [0, 0, 1]]``.
-
-    Raises:
-        ValueError: a non-positive size or focal length.
-
-    Example:
-        >>> camera_matrix((640, 360))[0]
-        tensor([640.,   0., 320.])
-    """
-    if len(image_size) != 2:
-        raise ValueError(f"image_size must be (W, H), got {image_size!r}")
-    w, h = float(image_size[0]), float(image_size[1])
-    if w <= 0 or h <= 0:
-        raise ValueError(f"image_size must be positive, got {image_size!r}")
-    f = float(max(w, h) if focal is None else focal)
-    if f <= 0:
-        raise ValueError(f"focal length must be positive, got {focal}")
-    return torch.tensor(
-        [[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]],
-        dtype=dtype or torch.float32,
-        device=device,
-    )
-
-
-def axis_angle_to_matrix(r: Tensor) -> Tensor:
-    """Rodrigues' formula: ``(..., 3)`` axis-angle (radians) -> ``(..., 3, 3)`` rotations.
-
-    kornia's ``axis_angle_to_rotation_matrix`` (exact and differentiable at ``r = 0``).
-    """
-    return _kc.axis_angle_to_rotation_matrix(r)
-
-
-def matrix_to_axis_angle(R: Tensor) -> Tensor:
-    """``(..., 3, 3)`` rotations -> ``(..., 3)`` axis-angle with angle in ``[0, pi]``.
-
-    kornia's ``rotation_matrix_to_axis_angle`` (through a unit quaternion: safe at 0 and pi).
-    """
-    return _kc.rotation_matrix_to_axis_angle(R)
-
-
-def quaternion_from_axis_angle(r: Tensor) -> Tensor:
-    """``(..., 3)`` axis-angle -> ``(..., 4)`` unit quaternions ``(x, y, z, w)`` (glTF order).
-
-    kornia's ``axis_angle_to_quaternion`` gives ``(w, x, y, z)``; glTF wants ``w`` last.
-    """
-    return _kc.axis_angle_to_quaternion(r).roll(-1, -1)
-
-
-# --------------------------------------------------------------------------------------------
-# projection and pose
-# --------------------------------------------------------------------------------------------
-def transform_points(points: Tensor, pose: Tensor) -> Tensor:
-    """Rig frame -> camera frame: ``X_cam = R X + t``.
-
-    Args:
-        points: ``(..., K, 3)`` in the rig frame (broadcast against ``pose``'s batch).
-        pose: ``(..., 6)`` ``(rx, ry, rz, tx, ty, tz)``.
-
-    Returns:
-        ``(..., K, 3)`` camera-frame points (``y`` up, looking down ``-z``).
-    """
-    if pose.shape[-1] != 6:
-        raise ValueError(f"pose must be (..., 6), got {tuple(pose.shape)}")
-    if points.shape[-1] != 3:
-        raise ValueError(f"points must be (..., K, 3), got {tuple(points.shape)}")
-    R = axis_angle_to_matrix(pose[..., :3])
-    return points @ R.transpose(-1, -2) + pose[..., None, 3:]
-
-
-def _normalise(image_points: Tensor, camera: Tensor) -> Tensor:
-    """Pixels (``v`` down) -> normalised camera coordinates (``y`` up)."""
-    f = camera[..., 0, 0, None]
-    x = (image_points[..., 0] - camera[..., 0, 2, None]) / f
-    y = -(image_points[..., 1] - camera[..., 1, 2, None]) / f
-    return torch.stack([x, y], -1)
-
-
-def project(points: Tensor, pose: Tensor, camera: Tensor) -> Tensor:
-    """Pinhole projection of rig-frame points into the image.
-
-    Args:
-        points: ``(..., K, 3)`` rig-frame points.
-        pose: ``(..., 6)`` head pose.
-        camera: ``(3, 3)`` intrinsics (:func:`camera_matrix`).
-
-    Returns:
-        ``(..., K, 2)`` pixel coordinates ``(u, v)``, ``v`` down.
-
-    Example:
-        >>> K = camera_matrix((640, 480))
-        >>> project(torch.zeros(1, 3), torch.tensor([0., 0, 0, 0, 0, -50]), K)
-        tensor([[320., 240.]])
-    """
-    P = transform_points(points, pose)
-    depth = (-P[..., 2]).clamp_min(1e-9)
-    f = camera[0, 0]
-    u = camera[0, 2] + f * P[..., 0] / depth
-    v = camera[1, 2] - f * P[..., 1] / depth
-    return torch.stack([u, v], -1)
-
-
 def _weak_perspective_pose(X: Tensor, x: Tensor, w: Tensor) -> Tensor:
     """Closed-form scaled-orthographic pose: a starting point for Gauss-Newton.
 
@@ -241,7 +124,7 @@ def solve_pose(
     w = torch.ones(B, K, dtype=dtype, device=device) if weights is None else (
         weights.to(dtype=dtype, device=device).expand(B, K))
     cam = camera.to(dtype=dtype, device=device)
-    x = _normalise(image_points, cam)
+    x = normalize_pixels(image_points, cam)
     if init is None:
         pose = _weak_perspective_pose(X, x, w)
     else:
@@ -326,7 +209,7 @@ def back_project(
         ``(B, K, 3)`` rig-frame positions (rig units) of the landmarks.
     """
     cam = camera.to(image_points)
-    x = _normalise(image_points, cam)
+    x = normalize_pixels(image_points, cam)
     P_model = transform_points(depth_points.to(image_points), pose)
     d_model = -P_model[..., 2]
     if z is None:

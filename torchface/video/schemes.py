@@ -217,7 +217,8 @@ def render_neutral(rig, *, image_size: int = 512, supersample: int = 2, vertices
         ``(image_bgr (S, S, 3) uint8, project (callable (P, 3) rig points -> (P, 3) pixels u, v
         and camera depth), visible (V,) bool, face_height_px float)``.
     """
-    from torchface.render.raster import PinholeCamera, project, rasterize, render_mesh
+    from torchface.geometry.camera import PinholeCamera
+    from torchface.render.raster import rasterize, render_mesh
 
     neutral = rig.neutral.detach().cpu().double().numpy()
     faces = rig.faces.detach().cpu().long()
@@ -228,7 +229,7 @@ def render_neutral(rig, *, image_size: int = 512, supersample: int = 2, vertices
     big = image_size * supersample
     dist = 8.0 * height  # a mild perspective, as a phone at arm's length
     focal = 0.42 * big * dist / height
-    cam = PinholeCamera(focal=focal, translation=(0.0, 0.0, dist))
+    cam = PinholeCamera(focal=focal, translation=(0.0, 0.0, -dist))
     img = render_mesh(canon, faces, image_size=big, camera=cam, color=(0.78, 0.62, 0.52),
                       background=(0.12, 0.12, 0.12), light_dir=(0.0, 0.25, 1.0),
                       ambient=0.3, diffuse=0.7, specular=0.05)
@@ -236,7 +237,7 @@ def render_neutral(rig, *, image_size: int = 512, supersample: int = 2, vertices
 
     bgr = cv2.resize(np.ascontiguousarray(img.numpy()[..., ::-1]), (image_size, image_size),
                      interpolation=cv2.INTER_AREA)
-    screen = project(canon, cam, big)
+    screen = cam.screen(canon, big)
     frags = rasterize(screen, faces, big, perspective=True)
     zbuf = frags.depth[0]
     uv = screen[:, :2].floor().long()
@@ -248,7 +249,7 @@ def render_neutral(rig, *, image_size: int = 512, supersample: int = 2, vertices
 
     def to_pixels(points):
         pts = torch.as_tensor((np.asarray(points, np.float64) - centre) @ rot.T)
-        s = project(pts, cam, big).numpy()
+        s = cam.screen(pts, big).numpy()
         s[:, :2] /= supersample
         return s
 
