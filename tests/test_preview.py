@@ -18,9 +18,9 @@ from torchface.render.preview import (
     PUPIL,
     SCLERA,
     PreviewRenderer,
-    rasterize_numpy,
 )
 from torchface.render.raster import rasterize
+from torchface.render.zbuffer import shade_faces, zbuffer
 
 SIZE = (192, 192)
 
@@ -100,13 +100,13 @@ def test_blink_and_open_mouth_show(which, builtin_rig, request):
     assert _near(open_img.astype(np.float64), MOUTH) < 0.25 * inner.sum()  # lips barely apart
 
 
-def test_numpy_rasteriser_matches_reference(builtin_rig):
+def test_compiled_rasteriser_matches_reference(builtin_rig):
     rig = builtin_rig
     v = rig(_weights(rig, AU26=0.7, AU12L=0.5))
     cam = fit_camera(v, SIZE)
     scr = cam.screen(v, SIZE)
     ref = rasterize(scr, rig.faces, SIZE)
-    ids, depth = rasterize_numpy(scr, rig.faces, SIZE)
+    ids, depth = zbuffer(scr, rig.faces, SIZE)
     same = ids == ref.face_ids[0].numpy()
     assert same.mean() > 0.998  # edge pixels shared by two triangles may go either way
     cov = ids >= 0
@@ -115,15 +115,30 @@ def test_numpy_rasteriser_matches_reference(builtin_rig):
     pc = PinholeCamera(focal=900.0, translation=(0.0, 0.0, -25.0))
     scr = pc.screen(v, SIZE)
     ref = rasterize(scr, rig.faces, SIZE, perspective=True)
-    ids, depth = rasterize_numpy(scr, rig.faces, SIZE, perspective=True)
+    ids, depth = zbuffer(scr, rig.faces, SIZE, perspective=True)
     same = ids == ref.face_ids[0].numpy()
     assert same.mean() > 0.998 and (ids >= 0).mean() > 0.5
     ok = same & (ids >= 0)
     np.testing.assert_allclose(depth[ok], ref.depth[0].numpy()[ok], rtol=1e-4)
-    empty, d = rasterize_numpy(scr, rig.faces[:0], SIZE)
+    empty, d = zbuffer(scr, rig.faces[:0], SIZE)
     assert (empty == -1).all() and np.isinf(d).all()
     with pytest.raises(ValueError):
-        rasterize_numpy(scr[:, :2], rig.faces, SIZE)
+        zbuffer(scr[:, :2], rig.faces, SIZE)
+    with pytest.raises(ValueError, match="outside"):
+        zbuffer(scr, rig.faces + rig.num_vertices, SIZE)
+
+
+def test_shading_is_lit_from_the_light(builtin_rig):
+    """A triangle facing the light is brighter than one turned away; back faces are lit as
+    front faces (two-sided); per-vertex colours come through."""
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 0], [0, 1, 0], [1, 0, 0.0]])
+    f = np.array([[0, 1, 2], [3, 4, 5]])
+    lit = shade_faces(v, f, (0.5, 0.5, 0.5), (0.0, 0.0, 1.0))
+    assert (lit[0] == lit[1]).all() and lit[0, 0] > 140  # 0.5 (0.22 + 0.72) + 0.12
+    side = shade_faces(v, f[:1], (0.5, 0.5, 0.5), (1.0, 0.0, 0.2))
+    assert side[0, 0] < lit[0, 0] - 50
+    red = shade_faces(v, f[:1], np.tile([1.0, 0.0, 0.0], (6, 1)), (0.0, 0.0, 1.0))
+    assert red[0, 0] > 200 and red[0, 1] < 40
 
 
 def test_preview_video_shows_the_blink(tmp_path, builtin_rig):
@@ -208,3 +223,23 @@ def test_track_prints_progress_to_a_log(tmp_path, capsys, builtin_rig):
     assert len(rows) == 41 and rows[1].split(",")[2] == ""  # a landmark file has no scores
     res = np.array([float(r.split(",")[3]) for r in rows[1:]])
     assert (res > 0).all() and np.median(res) < 2.0  # pixels, with 0.5 px landmark noise
+
+
+def test_bgr_and_in_place_give_the_same_picture(builtin_rig):
+    """``channels="bgr"`` is the RGB render with its channels reversed, and drawing in place
+    into a view of a larger image gives the same pixels as drawing on a copy."""
+    rig = builtin_rig
+    v = rig(_weights(rig, AU26=0.6))
+    cam = fit_camera(v, SIZE, margin=0.08)
+    rgb, m1 = PreviewRenderer(rig).render(v, cam, SIZE, background=(30, 60, 90))
+    big = np.zeros((SIZE[1], SIZE[0] + 10, 3), np.uint8)
+    big[:, 10:] = (90, 60, 30)
+    bgr = PreviewRenderer(rig, channels="bgr")
+    out, m2 = bgr.render(v, cam, SIZE, background=big[:, 10:], inplace=True)
+    assert np.shares_memory(out, big)
+    np.testing.assert_array_equal(big[:, 10:, ::-1], rgb)
+    assert (m1 == m2).all() and (big[:, :10] == 0).all()
+    with pytest.raises(ValueError, match="inplace"):
+        bgr.render(v, cam, SIZE, background=(1, 2, 3), inplace=True)
+    with pytest.raises(ValueError, match="channels"):
+        PreviewRenderer(rig, channels="rgba")

@@ -4,8 +4,9 @@
 video frame with the fitted face rendered over it through the tracking camera (head pose and
 expression), the observed landmarks (green) and the fitted face's landmarks (red); on the right
 the rig itself, animated by the weights and the head rotation, from the front. Rendering uses
-:func:`torchface.render.raster.render_mesh`; where it is not available (or fails) the preview still
-shows the frames and both sets of landmarks, and says so once.
+:class:`torchface.render.preview.PreviewRenderer` (compiled, on threads, in OpenCV's BGR order
+so frames go from the decoder to the encoder without conversions); where it is not available
+(or fails) the preview still shows the frames and both sets of landmarks, and says so once.
 
 :func:`write_curves_png` plots the main weights (largest peaks) over time, face-less frames
 shaded.
@@ -115,6 +116,101 @@ def _dots(image, pts, color, scale: float) -> None:
             image[y[ok], x[ok]] = color
 
 
+class _Composer:
+    """One preview frame from one video frame: the overlay, the rig panel, the landmarks.
+
+    Everything fixed for the clip (the renderer, the panel's framing, the sizes, the gaze
+    offsets) is set up once here; :meth:`__call__` is safe to run on several threads.
+    """
+
+    def __init__(self, rig, weights, pose, camera, image_size, face_found, landmarks, fitted,
+                 max_height: int) -> None:
+        import torch
+
+        from torchface.geometry.camera import fit_camera
+
+        self.rig = rig
+        self.W = torch.as_tensor(_np(weights), dtype=rig.dtype)
+        self.P = torch.as_tensor(_np(pose), dtype=torch.float64)
+        T = self.W.shape[0]
+        self.found = np.ones(T, bool) if face_found is None else _np(face_found).astype(bool)
+        self.lms, self.fit = _np(landmarks), _np(fitted)
+        self.K = torch.as_tensor(_np(camera), dtype=torch.float64)
+        self.w0, self.h0 = int(image_size[0]), int(image_size[1])
+        self.s = s = min(1.0, max_height / self.h0)
+        self.w1 = max(2, int(round(self.w0 * s)) // 2 * 2)
+        self.h1 = max(2, int(round(self.h0 * s)) // 2 * 2)
+        self.panel = self.h1
+        self.renderer = self.side_cam = None
+        if rig.faces.numel():
+            from torchface.render.preview import PreviewRenderer
+
+            self.renderer = PreviewRenderer(rig, channels="bgr")
+            self.side_cam = fit_camera(rig.neutral, (self.panel, self.panel), margin=0.08)
+        else:
+            warnings.warn("preview without the rendered face (the rig has no triangles): "
+                          "landmarks only", stacklevel=3)
+        self.gaze = gaze_offsets(_np(weights), list(rig.names))
+        self.failed: list = []
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """``(W, H)`` of the preview video."""
+        return self.w1 + self.panel, self.h1
+
+    def _render(self, t: int, left: np.ndarray, right: np.ndarray) -> None:
+        """Draw frame ``t``'s face over ``left`` and the rig into ``right``, in place."""
+        import torch
+
+        from torchface.geometry.camera import (
+            OrthographicCamera,
+            PinholeCamera,
+            axis_angle_to_matrix,
+        )
+
+        with torch.no_grad():
+            verts = self.rig(self.W[t])
+        g = None if self.gaze is None else self.gaze[t]
+        if self.found[t]:
+            cam = PinholeCamera.from_pose(self.P[t], self.K, scale=self.s)
+            self.renderer.render(verts, cam, (self.w1, self.h1), background=left, gaze=g,
+                                 alpha=0.55, inplace=True)
+        # the rig, head rotation only, framed once for the whole video
+        rot = OrthographicCamera(scale=self.side_cam.scale, center=self.side_cam.center,
+                                 rotation=axis_angle_to_matrix(self.P[t, :3]).float())
+        self.renderer.render(verts, rot, (self.panel, self.panel), background=right, gaze=g,
+                             inplace=True)
+
+    def __call__(self, t: int, image) -> np.ndarray:
+        """``(H, W + H, 3)`` uint8 BGR: frame ``t`` (``image``, BGR, or ``None``: grey)."""
+        import cv2
+
+        h1, w1 = self.h1, self.w1
+        out = np.empty((h1, w1 + self.panel, 3), np.uint8)
+        left, right = out[:, :w1], out[:, w1:]
+        if image is None:
+            left[:] = 96
+        elif image.shape[:2] == (h1, w1):
+            left[:] = image
+        else:
+            cv2.resize(image, (w1, h1), dst=left, interpolation=cv2.INTER_AREA)
+        right[:] = 255
+        if self.renderer is not None and not self.failed:
+            try:
+                self._render(t, left, right)
+            except Exception as exc:  # noqa: BLE001 - the preview must not kill a run
+                self.failed.append(exc)
+        if self.found[t]:
+            if self.lms is not None:
+                _dots(left, self.lms[t], (60, 220, 60), self.s)
+            if self.fit is not None:
+                _dots(left, self.fit[t], (40, 40, 235), self.s)
+        else:
+            cv2.putText(left, "no face", (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7,
+                        (0, 0, 255), 2)
+        return out
+
+
 def write_preview(
     path,
     rig,
@@ -140,7 +236,7 @@ def write_preview(
     landmarks (red). Right: the rig from the front, animated by the weights and the head
     rotation. Both are drawn by :class:`torchface.render.preview.PreviewRenderer` (eyes with
     an iris that follows the eye-look shapes, lids that close, a dark open mouth) on
-    ``workers`` threads.
+    ``workers`` threads while this thread decodes and encodes.
 
     Args:
         path: output ``.mp4``.
@@ -167,80 +263,18 @@ def write_preview(
     from concurrent.futures import ThreadPoolExecutor
 
     import cv2
-    import torch
 
-    from torchface.geometry.camera import (
-        OrthographicCamera,
-        PinholeCamera,
-        axis_angle_to_matrix,
-        fit_camera,
-    )
     from torchface.video.progress import Progress
 
-    W = torch.as_tensor(_np(weights), dtype=rig.dtype)
-    P = torch.as_tensor(_np(pose), dtype=torch.float64)
-    T = W.shape[0]
-    found = np.ones(T, bool) if face_found is None else _np(face_found).astype(bool)
-    lms = _np(landmarks)
-    fit = _np(fitted)
-    K = torch.as_tensor(_np(camera), dtype=torch.float64)
-    w0, h0 = int(image_size[0]), int(image_size[1])
-    s = min(1.0, max_height / h0)
-    w1, h1 = max(2, int(round(w0 * s)) // 2 * 2), max(2, int(round(h0 * s)) // 2 * 2)
-    panel = h1
+    compose = _Composer(rig, weights, pose, camera, image_size, face_found, landmarks, fitted,
+                        max_height)
+    T = compose.W.shape[0]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps),
-                             (w1 + panel, h1))
+                             compose.size)
     if not writer.isOpened():
         raise ValueError(f"cannot open a video writer for {path}")
-    renderer = side_cam = None
-    if rig.faces.numel():
-        from torchface.render.preview import PreviewRenderer
-
-        renderer = PreviewRenderer(rig)
-        side_cam = fit_camera(rig.neutral, (panel, panel), margin=0.08)
-    else:
-        warnings.warn("preview without the rendered face (the rig has no triangles): "
-                      "landmarks only", stacklevel=2)
-    gaze = gaze_offsets(_np(weights), list(rig.names))
-    failed: list = []
-
-    def compose(t: int, image):
-        if image is None:
-            image = np.full((h0, w0, 3), 96, np.uint8)
-        left = image if image.shape[:2] == (h1, w1) else \
-            cv2.resize(image, (w1, h1), interpolation=cv2.INTER_AREA)
-        left = np.ascontiguousarray(left[..., ::-1])  # RGB
-        right = np.full((panel, panel, 3), 255, np.uint8)
-        if renderer is not None and not failed:
-            try:
-                with torch.no_grad():
-                    verts = rig(W[t])
-                R = axis_angle_to_matrix(P[t, :3])
-                g = None if gaze is None else gaze[t]
-                if found[t]:
-                    cam = PinholeCamera.from_pose(P[t], K, scale=s)
-                    left, _ = renderer.render(verts, cam, (w1, h1), background=left, gaze=g,
-                                              alpha=0.55)
-                # the rig, head rotation only, framed once for the whole video
-                rot = OrthographicCamera(scale=side_cam.scale, center=side_cam.center,
-                                         rotation=R.to(torch.float32))
-                right, _ = renderer.render(verts, rot, (panel, panel), gaze=g)
-            except Exception as exc:  # noqa: BLE001 - the preview must not kill a run
-                failed.append(exc)
-        left = np.ascontiguousarray(left[..., ::-1])
-        right = np.ascontiguousarray(right[..., ::-1])
-        if found[t]:
-            if lms is not None:
-                _dots(left, lms[t], (60, 220, 60), s)
-            if fit is not None:
-                _dots(left, fit[t], (40, 40, 235), s)
-        else:
-            cv2.putText(left, "no face", (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7,
-                        (0, 0, 255), 2)
-        return np.ascontiguousarray(np.concatenate([left, right], 1))
-
     n_workers = workers or min(4, os.cpu_count() or 1)
     it = iter(frames) if frames is not None else None
     bar = Progress(T, "preview", enabled=progress, stream=progress_stream)
@@ -263,7 +297,7 @@ def write_preview(
     finally:
         bar.close()
         writer.release()
-    if failed:
-        warnings.warn(f"preview rendering failed ({failed[0]}); landmarks only", stacklevel=2)
+    if compose.failed:
+        warnings.warn(f"preview rendering failed ({compose.failed[0]}); landmarks only",
+                      stacklevel=2)
     return path
-
