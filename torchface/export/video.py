@@ -142,14 +142,19 @@ class _Composer:
         self.h1 = max(2, int(round(self.h0 * s)) // 2 * 2)
         self.panel = self.h1
         self.renderer = self.side_cam = None
-        if rig.faces.numel():
-            from torchface.render.preview import PreviewRenderer
-
-            self.renderer = PreviewRenderer(rig, channels="bgr")
-            self.side_cam = fit_camera(rig.neutral, (self.panel, self.panel), margin=0.08)
-        else:
+        if not rig.faces.numel():
             warnings.warn("preview without the rendered face (the rig has no triangles): "
                           "landmarks only", stacklevel=3)
+        else:
+            try:
+                from torchface.render.preview import PreviewRenderer
+            except ImportError as exc:  # numba missing or broken: still a preview
+                warnings.warn(f"preview without the rendered face ({exc}): landmarks only",
+                              stacklevel=3)
+            else:
+                self.renderer = PreviewRenderer(rig, channels="bgr")
+                self.side_cam = fit_camera(rig.neutral, (self.panel, self.panel),
+                                           margin=0.08)
         self.gaze = gaze_offsets(_np(weights), list(rig.names))
         self.failed: list = []
 

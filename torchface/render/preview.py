@@ -1,4 +1,4 @@
-"""A fast CPU renderer for previews: a vectorised NumPy z-buffer, eyes and an inner mouth.
+"""A fast CPU renderer for previews: a compiled z-buffer, eyes and an inner mouth.
 
 :func:`torchface.render.raster.render_mesh` shades every pixel in torch (smooth normals,
 Phong) and takes about 60 ms for a 9k-vertex face at 360 x 360 on one core: two of them per
@@ -52,7 +52,6 @@ IRIS = (70, 48, 32)
 PUPIL = (12, 10, 10)
 MOUTH = (62, 22, 26)
 LASH = (74, 52, 46)
-
 
 
 def _np(x, dtype=None):
