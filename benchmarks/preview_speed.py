@@ -70,8 +70,12 @@ def _clip() -> Path:
 
 def _timed(tree: Path, track: Path, clip: Path, rig: str, workers: int, out: Path) -> dict:
     env = dict(os.environ, PYTHONPATH=str(tree), OMP_NUM_THREADS="1")
+    # run from the tree itself: ``python -c`` puts the working directory first on sys.path
     res = subprocess.run([sys.executable, "-c", _RUN, str(track), str(clip), rig, str(workers),
-                          str(out)], env=env, capture_output=True, text=True, check=True)
+                          str(out)], env=env, cwd=tree, capture_output=True, text=True,
+                         check=True)
+    if "preview rendering failed" in res.stderr or "landmarks only" in res.stderr:
+        raise RuntimeError(f"{tree}: the preview did not render:\n{res.stderr[-2000:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
