@@ -243,3 +243,31 @@ def test_bgr_and_in_place_give_the_same_picture(builtin_rig):
         bgr.render(v, cam, SIZE, background=(1, 2, 3), inplace=True)
     with pytest.raises(ValueError, match="channels"):
         PreviewRenderer(rig, channels="rgba")
+
+
+def test_preview_scales_large_frames_and_draws_over_them(tmp_path, builtin_rig):
+    """Frames taller than ``max_height`` are scaled down; the face is drawn over the frame
+    (not over grey) and the frame shows where there is no face."""
+    cv2 = pytest.importorskip("cv2")
+    from torchface.export.video import write_preview
+    from torchface.geometry.camera import camera_matrix, project
+
+    rig = builtin_rig
+    T, size = 3, (400, 300)
+    w = np.zeros((T, rig.num_shapes))
+    pose = np.tile([0, 0, 0, 0, 0, -45.0], (T, 1))
+    K = camera_matrix(size, dtype=torch.float64)
+    lm = project(rig.neutral[rig.landmarks["ibug68"]].double(), torch.from_numpy(pose),
+                 K).numpy()
+    g = np.random.default_rng(0)
+    frames = [(k, k / 10, g.integers(0, 60, (size[1], size[0], 3), dtype=np.uint8))
+              for k in range(T)]
+    out = write_preview(tmp_path / "p.mp4", rig, w, pose, K, size, fps=10.0, frames=frames,
+                        landmarks=lm, fitted=lm, max_height=150)
+    cap = cv2.VideoCapture(str(out))
+    ok, f = cap.read()
+    assert ok and f.shape == (150, 200 + 150, 3)
+    left = f[:, :200].astype(np.float64)
+    face = left.max(-1) > 100  # the frames are dark noise; the shaded face is light
+    assert 0.05 < face.mean() < 0.8
+    assert left[~face].mean() < 50  # the frame itself around the face

@@ -71,7 +71,7 @@ def as_image_size(image_size: int | Sequence[int]) -> tuple[int, int]:
     Raises:
         ValueError: not one or two positive sizes.
     """
-    if isinstance(image_size, (int, float)) and not isinstance(image_size, bool):
+    if not hasattr(image_size, "__len__"):  # an int (Python or numpy): a square image
         image_size = (image_size, image_size)
     if len(image_size) != 2:
         raise ValueError(f"image_size must be (W, H), got {image_size!r}")
