@@ -81,7 +81,8 @@ class PreviewRenderer:
             and gives; colours given here are RGB either way.
 
     Raises:
-        ValueError: the rig has no triangles, an unknown ``channels``.
+        ValueError: the rig has no triangles (or triangles of vertices it has not), an unknown
+            ``channels``.
     """
 
     def __init__(self, rig, *, color=(204, 168, 148), eyes: bool = True,
@@ -99,6 +100,8 @@ class PreviewRenderer:
             raise ValueError("the rig has no triangles to render")
         nv = int(rig.neutral.shape[0])
         self.num_vertices = nv
+        if self.faces.min() < 0 or self.faces.max() >= nv:
+            raise ValueError(f"the rig's faces index vertices outside 0..{nv - 1}")
         col = np.asarray(_np(color), np.float32)
         if col.size and col.max() <= 1.0 + 1e-6:
             col = col * 255.0
@@ -171,7 +174,8 @@ class PreviewRenderer:
         if x1 <= x0 or y1 <= y0:
             return out, mask
         local = screen - np.array([x0, y0, 0], np.float32)
-        ids, depth = zbuffer(local, self.faces, (x1 - x0, y1 - y0), perspective=persp)
+        ids, depth = zbuffer(local, self.faces, (x1 - x0, y1 - y0), perspective=persp,
+                             validate=False)  # checked against the rig once
         # view axes: x right, y up, z towards the viewer
         colors = shade_faces(camera.view(vt).numpy(), self.faces, self.color, self.light,
                              ambient=self.ambient, diffuse=self.diffuse,

@@ -25,7 +25,7 @@ __all__ = ["zbuffer", "shade_faces", "paint_faces", "blend"]
 
 
 @njit(cache=True, nogil=True)
-def _rasterize(u, v, q, faces, ids, qbuf):  # pragma: no cover - compiled
+def _rasterize(u, v, q, faces, ids, qbuf, depth, perspective):  # pragma: no cover - compiled
     h, w = ids.shape
     eps = -1e-5
     for f in range(faces.shape[0]):
@@ -38,20 +38,22 @@ def _rasterize(u, v, q, faces, ids, qbuf):  # pragma: no cover - compiled
         area = (u1 - u0) * (v2 - v0) - (u2 - u0) * (v1 - v0)
         if abs(area) <= 1e-12:
             continue
-        xa = max(math.ceil(min(u0, u1, u2) - 0.5), 0.0)
-        xb = min(math.floor(max(u0, u1, u2) - 0.5), w - 1.0)
-        ya = max(math.ceil(min(v0, v1, v2) - 0.5), 0.0)
-        yb = min(math.floor(max(v0, v1, v2) - 0.5), h - 1.0)
+        # the bounding box's pixel centres (at +0.5), clamped to the image; the corners are
+        # clamped to just outside it first, so that far-away points cannot overflow an int
+        xa = max(math.ceil(min(max(min(u0, u1, u2), -1.0), w + 1.0) - 0.5), 0)
+        xb = min(math.floor(min(max(max(u0, u1, u2), -1.0), w + 1.0) - 0.5), w - 1)
+        ya = max(math.ceil(min(max(min(v0, v1, v2), -1.0), h + 1.0) - 0.5), 0)
+        yb = min(math.floor(min(max(max(v0, v1, v2), -1.0), h + 1.0) - 0.5), h - 1)
         if xb < xa or yb < ya:
             continue
         inv = 1.0 / area
         a0, b0, c0 = (v1 - v2) * inv, (u2 - u1) * inv, (u1 * v2 - u2 * v1) * inv
         a1, b1, c1 = (v2 - v0) * inv, (u0 - u2) * inv, (u2 * v0 - u0 * v2) * inv
-        for y in range(int(ya), int(yb) + 1):
+        for y in range(ya, yb + 1):
             cy = y + 0.5
             r0 = b0 * cy + c0
             r1 = b1 * cy + c1
-            for x in range(int(xa), int(xb) + 1):
+            for x in range(xa, xb + 1):
                 cx = x + 0.5
                 w0 = a0 * cx + r0
                 w1 = a1 * cx + r1
@@ -61,6 +63,7 @@ def _rasterize(u, v, q, faces, ids, qbuf):  # pragma: no cover - compiled
                     if d < qbuf[y, x]:
                         qbuf[y, x] = d
                         ids[y, x] = f
+                        depth[y, x] = -1.0 / d if perspective else d
 
 
 @njit(cache=True, nogil=True)
@@ -121,7 +124,7 @@ def _array(x, dtype):
     return np.ascontiguousarray(x, dtype=dtype)
 
 
-def zbuffer(screen, faces, image_size, *, perspective: bool = False):
+def zbuffer(screen, faces, image_size, *, perspective: bool = False, validate: bool = True):
     """Z-buffer rasterisation of triangles in screen space.
 
     Args:
@@ -132,6 +135,9 @@ def zbuffer(screen, faces, image_size, *, perspective: bool = False):
         image_size: ``(W, H)``.
         perspective: interpolate ``1/depth`` (exact for a pinhole camera) instead of the
             depth; triangles with a corner at depth ``<= 1e-6`` are skipped.
+        validate: check that ``faces`` index ``screen``'s vertices (a caller that checked
+            them once, as :class:`~torchface.render.preview.PreviewRenderer` does, skips it;
+            an index out of range is then undefined behaviour).
 
     Returns:
         ``(face_ids, depth)``: ``(H, W)`` int32, ``-1`` where no triangle covers the pixel
@@ -147,10 +153,11 @@ def zbuffer(screen, faces, image_size, *, perspective: bool = False):
         raise ValueError(f"screen must be (V, 3), got {scr.shape}")
     if f.ndim != 2 or f.shape[1] != 3:
         raise ValueError(f"faces must be (F, 3), got {f.shape}")
-    if f.size and (f.min() < 0 or f.max() >= scr.shape[0]):
+    if validate and f.size and (f.min() < 0 or f.max() >= scr.shape[0]):
         raise ValueError(f"faces index vertices outside 0..{scr.shape[0] - 1}")
     ids = np.full((h, w), -1, np.int32)
     qbuf = np.full((h, w), np.inf)
+    depth = np.full((h, w), np.inf)
     z = scr[:, 2]
     if perspective:
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -159,12 +166,7 @@ def zbuffer(screen, faces, image_size, *, perspective: bool = False):
         q = np.ascontiguousarray(z)
     if f.shape[0]:
         _rasterize(np.ascontiguousarray(scr[:, 0]), np.ascontiguousarray(scr[:, 1]), q, f,
-                   ids, qbuf)
-    if perspective:
-        with np.errstate(divide="ignore"):
-            depth = np.where(ids >= 0, -1.0 / qbuf, np.inf)
-    else:
-        depth = qbuf
+                   ids, qbuf, depth, bool(perspective))
     return ids, depth
 
 
