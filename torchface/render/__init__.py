@@ -1,1 +1,3 @@
-"""A small torch software renderer: cameras, rasterisation, shading, overlays."""
+"""Headless software renderers: the batched torch one (``raster``: rasterisation, shading,
+overlays) and the preview's compiled one (``preview`` on ``zbuffer``); the cameras are
+:mod:`torchface.geometry.camera`'s."""

@@ -1,8 +1,9 @@
 """A small headless software renderer: z-buffered triangle rasterisation and Phong shading.
 
-Pure torch (CPU or GPU), no OpenGL context, no window: it serves the figures of the demo,
-the report and the tracking preview video. A 9k-vertex face at 256 x 256 renders in about
-10-20 ms on one CPU core.
+Pure torch (CPU or GPU), batched, no OpenGL context, no window: it serves the figures of the
+demo and the report, the known-truth clips of the benchmarks and the face-mesh model's view
+of a rig (the tracking preview has its own compiled renderer, :mod:`torchface.render.preview`).
+A 9k-vertex face at 256 x 256 renders in a few tens of milliseconds on one CPU core.
 
 Conventions: the rig's and the camera's are :mod:`torchface.geometry.camera`'s (``+y`` up,
 ``+z`` out of the face towards the viewer, ``+x`` the subject's left, so it appears on the right
