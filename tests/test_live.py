@@ -50,6 +50,64 @@ def _clip_frames(feat_media, n=40):
     return frames
 
 
+def test_box_qp_is_exact_on_random_problems():
+    """The one-problem pivoting solver lands on the KKT point the batched core solver finds."""
+    import torch
+
+    from torchface.core.solvers import kkt_residual, solve_box_qp
+    from torchface.video.live_fit import box_qp
+
+    rng = np.random.default_rng(3)
+    for trial in range(20):
+        N = 42
+        A = rng.normal(size=(3 * N, N)) * rng.uniform(0.01, 1, N)  # ill-conditioned columns
+        Q, q = A.T @ A, rng.normal(size=N)
+        lo, hi = np.zeros(N), np.ones(N)
+        start = np.clip(rng.normal(0.3, 0.5, N), 0, 1) if trial % 2 else np.zeros(N)
+        w = box_qp(Q, q, lo, hi, start)
+        ref = solve_box_qp(torch.from_numpy(Q), torch.from_numpy(q), 0.0, 1.0).numpy()
+        assert float(kkt_residual(torch.from_numpy(Q), torch.from_numpy(q)[None],
+                                  torch.from_numpy(w)[None], 0.0, 1.0)) < 1e-8
+        np.testing.assert_allclose(w, ref, atol=1e-6)
+        assert ((w == 0) | (w == 1)).any() and (w >= 0).all() and (w <= 1).all()
+
+
+def test_frame_fit_matches_the_sequence_solver(feat_media, models_dir, builtin_rig):
+    """Live's NumPy fit of one frame is the solver's joint fit warm-started from the previous
+    frame, on the same landmarks of a real clip (float64 here, float32 there)."""
+    import torch
+
+    from torchface.video.detector import FaceTracker
+    from torchface.video.live_fit import FrameFit
+    from torchface.video.solver import SequenceSolver
+
+    tracker = FaceTracker(model="478")
+    pts = torch.from_numpy(np.stack([tracker(f).landmarks for f in _clip_frames(feat_media, 14)]))
+    sol = SequenceSolver(builtin_rig, "mediapipe468", (640, 360))
+    sol.calibrate(pts[:8], torch.ones(8, dtype=torch.bool))
+    fit = FrameFit(sol)
+    r = sol.solve(pts[8:9])
+    pose, w = r["pose"][0].double().numpy(), r["weights"][0].double().numpy()
+    ids = sol.point_ids.numpy()
+    for k in range(9, 14):
+        ref = sol.solve(pts[k:k + 1], init=(torch.from_numpy(pose[None]).float(),
+                                            torch.from_numpy(w[None]).float()))
+        p2, w2, resid = fit.solve(pts[k].numpy()[ids, :2], pose, w)
+        np.testing.assert_allclose(w2, ref["weights"][0].double().numpy(), atol=2e-3)
+        np.testing.assert_allclose(p2[:3], ref["pose"][0, :3].double().numpy(), atol=1e-4)
+        np.testing.assert_allclose(p2[3:], ref["pose"][0, 3:].double().numpy(), rtol=1e-4,
+                                   atol=1e-3)
+        assert abs(resid - float(ref["residual"][0])) < 1e-2 and 0 < resid < 10
+        pose, w = p2, w2
+    # a missing point takes no part: the fit without it still explains the others
+    uv = pts[13].numpy()[ids, :2].astype(np.float64)
+    uv[:40] = np.nan
+    p3, w3, resid3 = fit.solve(uv, pose, w)
+    assert np.isfinite(p3).all() and np.isfinite(w3).all() and resid3 < 10
+    with pytest.raises(ValueError, match="joint"):
+        FrameFit(SequenceSolver(builtin_rig, "mediapipe468", (640, 360), fit="alternate"))
+
+
 def test_live_tracking_is_causal(feat_media, models_dir, builtin_rig):
     """Past results do not change when later frames do (also across the re-calibration)."""
     from torchface.video.live import LiveTracker

@@ -8,11 +8,12 @@
   from arrival to result.
 * :class:`LiveTracker`: one frame in, one result out, using only what came before: landmarks
   (:class:`~torchface.video.detector.FaceTracker`), pose and eq (9) for that frame
-  (:class:`~torchface.video.tracker.SequenceSolver`), then the causal
-  :class:`~torchface.video.smoothing.OneEuroFilter` (the offline smoother looks ahead and
-  cannot serve live input). The person's neutral is estimated from the first face frame at
-  once and again, robustly, once ``calibration_frames`` face frames have been seen; from then
-  on it is fixed. Changing a later frame therefore never changes an earlier result.
+  (:class:`~torchface.video.tracker.SequenceSolver`; from a face's second frame on, its joint
+  fit for one frame in NumPy, warm from the previous frame: :mod:`torchface.video.live_fit`),
+  then the causal :class:`~torchface.video.smoothing.OneEuroFilter` (the offline smoother
+  looks ahead and cannot serve live input). The person's neutral is estimated from the first
+  face frame at once and again, robustly, once ``calibration_frames`` face frames have been
+  seen; from then on it is fixed. Changing a later frame therefore never changes an earlier result.
 
 Example:
     >>> tracker = LiveTracker(load_rig("ict_face.npz"), image_size=(640, 360))  # doctest: +SKIP
@@ -163,9 +164,10 @@ class LiveTracker:
         tracker: landmark tracker (default :class:`~torchface.video.detector.FaceTracker`).
         focal, lam, gamma, iterations, scheme: as for :func:`torchface.video.tracker.track`
             (``iterations`` alternations on a face's first frame).
-        warm_start: after a face's first frame, one pose/expression alternation started from
-            the previous frame's result (about 3 times faster; ``False``: ``iterations``
-            alternations from scratch every frame).
+        warm_start: after a face's first frame, the joint fit started from the previous
+            frame's result, in NumPy (:class:`~torchface.video.live_fit.FrameFit`: the
+            solver's fit for one frame, about 4 times faster than torch's on one frame;
+            ``False``: the solver's fit from scratch every frame).
         threads: torch threads while a frame is solved (one frame's matrices are small: more
             threads only add synchronisation; ``None`` leaves torch's setting).
 
@@ -177,6 +179,7 @@ class LiveTracker:
                  calibration_frames: int = 30, tracker=None, focal=None, lam=None,
                  gamma: float = 0.0, iterations: int = 3, scheme: str | None = None,
                  warm_start: bool = True, threads: int | None = 1) -> None:
+        from torchface.video.live_fit import FrameFit
         from torchface.video.smoothing import OneEuroFilter
         from torchface.video.tracker import SequenceSolver, _correspondence
 
@@ -199,6 +202,8 @@ class LiveTracker:
         self._prev = None
         self.warm_start = bool(warm_start)
         self.threads = threads
+        self.fit = FrameFit(self.solver)
+        self._ids = self.solver.point_ids.numpy()
 
     @property
     def tracker(self):
@@ -239,6 +244,10 @@ class LiveTracker:
             sol.calibrate(pts, torch.ones(1, dtype=torch.bool))
             sol.solve(pts)
         sol.lifter.set_neutral(sol.lifter.rig_neutral)
+        self.fit.sync()
+        p0 = sol.rest_pose.double().numpy()
+        self.fit.solve(self.fit.project(self.fit.shape(np.zeros(self.rig.num_shapes)), p0), p0,
+                       np.zeros(self.rig.num_shapes))
         torch.set_num_threads(before)
 
     def _points(self, face):
@@ -274,39 +283,34 @@ class LiveTracker:
                 self.filter.reset()
             return LiveFrame(index, time_s, w.copy(), p.copy(), False,
                              time.perf_counter() - arrived)
-        pts = torch.from_numpy(self._points(face))[None]
+        pts = self._points(face)
         sol = self.solver
         if not self._calibrated:
-            self._seen.append(pts[0])
+            self._seen.append(torch.from_numpy(pts))
             if len(self._seen) == 1 or len(self._seen) == self.calibration_frames:
                 stack = torch.stack(self._seen)
                 sol.calibrate(stack, torch.ones(len(stack), dtype=torch.bool))
+                self.fit.sync()
                 self._prev = None
             if len(self._seen) >= self.calibration_frames:
                 self._calibrated, self._seen = True, []
-        with torch.no_grad():
-            if self._prev is None or not self.warm_start:
-                r = sol.solve(pts)
-                w_t, p_t = r["weights"], r["pose"]
-            else:
-                # warm from the previous frame's pose and expression: across frames the
-                # previous frame is the better start, and it is in the past
-                w_prev, p_prev = self._prev
-                r = sol.solve(pts, init=(p_prev, w_prev))
-                w_t, p_t = r["weights"], r["pose"]
-            self._prev = (w_t, p_t)
-        w = w_t[0].double().numpy()
-        p = p_t[0].double().numpy()
+        uv = pts[self._ids, :2].astype(np.float64)
+        if self._prev is None or not self.warm_start:
+            with torch.no_grad():
+                r = sol.solve(torch.from_numpy(pts)[None])
+            w, p = r["weights"][0].double().numpy(), r["pose"][0].double().numpy()
+        else:
+            # warm from the previous frame's pose and expression (in the past): one frame's
+            # joint fit in NumPy, the same fit as the solver's without torch's per-call cost
+            p, w, _ = self.fit.solve(uv, *self._prev)
+        self._prev = (p, w)
         if self.filter is not None:
             z = self.filter(np.concatenate([w, p]), time_s)
             w, p = z[: w.size], z[w.size:]
             if sol.lower is not None or sol.upper is not None:
                 w = np.clip(w, sol.lower, sol.upper)
-        with torch.no_grad():
-            fitted = sol.project_fitted(torch.from_numpy(p[None]).to(self.rig.dtype),
-                                        torch.from_numpy(w[None]).to(self.rig.dtype))[0]
-        obs = pts[0, sol.point_ids, :2].to(fitted.dtype)
-        resid = float((fitted - obs).norm(dim=-1).mean())
+        mask = np.isfinite(uv).all(1)
+        resid = self.fit.residual(np.nan_to_num(uv), mask, p, w)
         self._last = (w, p)
         return LiveFrame(index, time_s, w, p, True, time.perf_counter() - arrived,
                          float(face.score), resid)
