@@ -1,26 +1,23 @@
-"""MediaPipe's face detector and face mesh, run by OpenCV's DNN module alone.
+"""MediaPipe's face detector, and the tracker that chains it with the face-mesh networks.
 
-Two TFLite models (see :mod:`torchface.video.models`), read with
-``cv2.dnn.readNetFromTFLite`` (OpenCV 4.8+ and 5.x):
+TFLite models (see :mod:`torchface.video.models`), read with ``cv2.dnn.readNetFromTFLite``
+(OpenCV 4.8+ and 5.x):
 
 * **BlazeFace short range** (:class:`BlazeFace`): a 128 x 128 RGB image in ``[-1, 1]``
   (letterboxed), 896 SSD anchors (stride 8: a 16 x 16 grid with 2 anchors a cell; stride 16:
   8 x 8 with 6 a cell), per anchor a box and 6 key points (right eye, left eye, nose tip, mouth,
   right ear, left ear) relative to the anchor, and a score logit; weighted non-maximum
   suppression merges the overlapping boxes.
-* **Face mesh** (:class:`FaceMeshModel`): a 192 x 192 RGB crop in ``[0, 1]`` -> 468 x
-  ``(x, y, z)`` in crop pixels and a face-presence logit.
-* **FaceLandmarker's landmark network** (:class:`FaceLandmarkerModel`, optional): a 256 x 256
-  RGB crop in ``[0, 1]`` -> 478 x ``(x, y, z)`` (the 468 mesh points in the same order, then
-  5 + 5 iris points) and a face-presence logit. Its eyelids close on a blink (lid gap down to
-  10-25 % of the open gap on rendered faces) where the 468 model's stay more than half open,
-  so it is the default where it is installed.
+* the landmark networks on a rotated face crop (:class:`FaceMeshModel`: 468 points,
+  :class:`FaceLandmarkerModel`: 478 points; :class:`Roi`, :func:`landmark_model`), in
+  :mod:`torchface.video.face_mesh` and importable from here.
 
 :class:`FaceTracker` chains them the way MediaPipe's face-mesh graph does: detect, crop a square
 1.5 x the face box, rotated so the eye line is level; on the next frame crop around the previous
 landmarks (eye corners 33 and 263 give the rotation) and run the detector again only when the
 face score drops below ``min_tracking_score``. Blobs go in as NCHW; outputs are picked by size,
-because their order differs between OpenCV versions.
+because their order differs between OpenCV versions (the helpers are shared with
+:mod:`~torchface.video.face_mesh`).
 
 Landmarks are returned in image pixels: ``x`` right, ``y`` down, ``z`` the model's relative depth
 (smaller is nearer the camera) scaled by the same factor as ``x`` and ``y`` -- MediaPipe's
@@ -35,6 +32,15 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from torchface.video.face_mesh import (
+    FaceLandmarkerModel,
+    FaceMeshModel,
+    Roi,
+    _check_image,
+    _forward_by_size,
+    _load_net,
+    landmark_model,
+)
 from torchface.video.models import model_path
 
 __all__ = [
@@ -45,42 +51,13 @@ __all__ = [
     "FaceMeshModel",
     "FaceTracker",
     "Roi",
+    "landmark_model",
     "ssd_anchors",
     "weighted_nms",
 ]
 
 #: landmarks of the two outer eye corners in the 468 scheme (subject's right, subject's left)
 EYE_CORNERS = (33, 263)
-
-
-def _check_image(image: np.ndarray) -> np.ndarray:
-    if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3:
-        shape = getattr(image, "shape", type(image).__name__)
-        raise ValueError(f"image must be a (H, W, 3) BGR uint8 array, got {shape}")
-    if image.dtype != np.uint8:
-        raise ValueError(f"image must be uint8 (BGR, as cv2 reads it), got {image.dtype}")
-    return image
-
-
-def _load_net(path) -> cv2.dnn.Net:
-    net = cv2.dnn.readNetFromTFLite(str(path))
-    return net
-
-
-def _forward_by_size(net: cv2.dnn.Net, blob: np.ndarray, sizes: tuple) -> list:
-    """Run ``net`` and return its outputs flattened, ordered as the element counts ``sizes``."""
-    net.setInput(blob)
-    outs = [np.asarray(o).reshape(-1) for o in net.forward(net.getUnconnectedOutLayersNames())]
-    picked = []
-    for n in sizes:
-        match = [o for o in outs if o.size == n]
-        if not match:
-            raise RuntimeError(
-                f"model output sizes {[o.size for o in outs]} do not include {n}: "
-                "is this the right model file?"
-            )
-        picked.append(match[0])
-    return picked
 
 
 # ----------------------------------------------------------------------------- detector
@@ -234,158 +211,6 @@ class BlazeFace:
         return out
 
     __call__ = detect
-
-
-# ----------------------------------------------------------------------------- face mesh
-
-
-@dataclass
-class Roi:
-    """A square, rotated region of the image that the face mesh looks at.
-
-    Attributes:
-        center: ``(cx, cy)`` in pixels.
-        size: side length in pixels.
-        angle: rotation in radians (image coordinates, y down: positive turns x towards y).
-    """
-
-    center: tuple
-    size: float
-    angle: float
-
-    def crop_to_image(self, crop_size: int) -> np.ndarray:
-        """``(2, 3)`` affine map from crop pixels to image pixels."""
-        c, s = math.cos(self.angle), math.sin(self.angle)
-        k = self.size / crop_size
-        rot = np.array([[c, -s], [s, c]]) * k
-        t = np.asarray(self.center, np.float64) - rot @ np.array([crop_size / 2, crop_size / 2])
-        return np.concatenate([rot, t[:, None]], 1)
-
-    @staticmethod
-    def from_points(
-        points: np.ndarray, start: np.ndarray, end: np.ndarray, scale: float = 1.5
-    ) -> Roi:
-        """The ROI MediaPipe derives from a box or landmarks: the axis-aligned bounding box of
-        ``points`` ``(P, 2)``, rotated so that ``start -> end`` is level, its long side times
-        ``scale``, squared."""
-        lo, hi = points.min(0), points.max(0)
-        d = np.asarray(end, np.float64) - np.asarray(start, np.float64)
-        angle = math.atan2(d[1], d[0])
-        size = float(max(hi - lo)) * scale
-        return Roi(center=tuple(((lo + hi) / 2).tolist()), size=size, angle=angle)
-
-
-class FaceMeshModel:
-    """MediaPipe's face-mesh model: 468 landmarks and a face score from a face crop.
-
-    Args:
-        models_dir: model cache folder.
-
-    Raises:
-        ModelNotInstalledError: the model is not installed (run ``torchface models install``).
-    """
-
-    input_size = 192
-    num_landmarks = 468
-
-    def __init__(self, models_dir=None):
-        self.net = _load_net(model_path("mesh", models_dir))
-
-    def crop(self, image: np.ndarray, roi: Roi) -> np.ndarray:
-        """The ``(192, 192, 3)`` BGR crop of ``roi`` (border pixels replicated)."""
-        n = self.input_size
-        m = roi.crop_to_image(n)
-        return cv2.warpAffine(image, m, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                              borderMode=cv2.BORDER_REPLICATE)
-
-    def run(self, image: np.ndarray, roi: Roi) -> tuple:
-        """Landmarks of the face in ``roi``.
-
-        Args:
-            image: ``(H, W, 3)`` uint8 BGR.
-            roi: the region to look at (see :meth:`Roi.from_points`).
-
-        Returns:
-            ``(landmarks (468, 3) float32 image pixels, score float in [0, 1])``; ``z`` is
-            scaled like ``x`` and ``y`` (MediaPipe's normalised z times the image width).
-        """
-        n = self.input_size
-        crop = self.crop(_check_image(image), roi)
-        blob = cv2.dnn.blobFromImage(crop, 1 / 255.0, (n, n), (0, 0, 0), swapRB=True)
-        raw, logit = _forward_by_size(self.net, blob, (self.num_landmarks * 3, 1))
-        pts = raw.reshape(self.num_landmarks, 3).astype(np.float64)
-        m = roi.crop_to_image(n)
-        xy = pts[:, :2] @ m[:, :2].T + m[:, 2]
-        z = pts[:, 2] * (roi.size / n)
-        score = float(1 / (1 + math.exp(-float(np.clip(logit[0], -100, 100)))))
-        return np.concatenate([xy, z[:, None]], 1).astype(np.float32), score
-
-    __call__ = run
-
-
-class FaceLandmarkerModel(FaceMeshModel):
-    """MediaPipe FaceLandmarker's landmark network: 478 landmarks and a face score.
-
-    Same crop and output conventions as :class:`FaceMeshModel`, a 256 x 256 input.
-
-    Args:
-        models_dir: model cache folder.
-
-    Raises:
-        ModelNotInstalledError: not installed (run ``torchface models install``).
-    """
-
-    input_size = 256
-    num_landmarks = 478
-
-    def __init__(self, models_dir=None):
-        self.net = _load_net(model_path("landmarker", models_dir))
-        names = list(self.net.getUnconnectedOutLayersNames())
-        # two outputs are scalars (face presence, a second flag): pick them by name
-        self._names = names
-        self._presence = names.index("Identity_1") if "Identity_1" in names else None
-
-    def run(self, image: np.ndarray, roi: Roi) -> tuple:
-        n = self.input_size
-        crop = self.crop(_check_image(image), roi)
-        blob = cv2.dnn.blobFromImage(crop, 1 / 255.0, (n, n), (0, 0, 0), swapRB=True)
-        self.net.setInput(blob)
-        outs = [np.asarray(o).reshape(-1) for o in self.net.forward(self._names)]
-        raw = next((o for o in outs if o.size == self.num_landmarks * 3), None)
-        if raw is None or self._presence is None:
-            raise RuntimeError(f"landmark network outputs {[o.size for o in outs]}: is this "
-                               "face_landmarks_detector.tflite?")
-        logit = outs[self._presence]
-        pts = raw.reshape(self.num_landmarks, 3).astype(np.float64)
-        m = roi.crop_to_image(n)
-        xy = pts[:, :2] @ m[:, :2].T + m[:, 2]
-        z = pts[:, 2] * (roi.size / n)
-        score = float(1 / (1 + math.exp(-float(np.clip(logit[0], -100, 100)))))
-        return np.concatenate([xy, z[:, None]], 1).astype(np.float32), score
-
-    __call__ = run
-
-
-def landmark_model(models_dir=None, model: str = "auto") -> FaceMeshModel:
-    """The landmark network to track with.
-
-    Args:
-        models_dir: model cache folder.
-        model: ``"478"`` (:class:`FaceLandmarkerModel`), ``"468"`` (:class:`FaceMeshModel`)
-            or ``"auto"``: the 478 one where installed, else the 468 one.
-
-    Raises:
-        ValueError: an unknown ``model``.
-        ModelNotInstalledError: the model asked for is not installed.
-    """
-    from torchface.video.models import landmarker_installed
-
-    model = str(model)
-    if model not in ("auto", "478", "468"):
-        raise ValueError(f"unknown landmark model {model!r}; expected 'auto', '478' or '468'")
-    if model == "478" or (model == "auto" and landmarker_installed(models_dir)):
-        return FaceLandmarkerModel(models_dir)
-    return FaceMeshModel(models_dir)
 
 
 # ----------------------------------------------------------------------------- tracker
