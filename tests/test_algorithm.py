@@ -36,7 +36,7 @@ def test_landmarks_both_rebuilds_give_sensible_full_mesh_rms(ict_rig, sketches):
             assert res.gammas.shape == (G,) and res.weights.shape == (G, N)
             assert res.rms.shape == (G,) and res.fit_rms.shape == (G,)
             assert res.meshes.shape == (G, V, 3)
-            assert res.best_index == int(res.rms.argmin())
+            assert res.best_index == int(res.weights_rms.argmin())  # suggest='weights'
             assert res.best_gamma == float(res.gammas[res.best_index])
             assert torch.equal(res.best_weights, res.weights[res.best_index])
             assert torch.equal(res.best_mesh, res.meshes[res.best_index])
@@ -47,6 +47,9 @@ def test_landmarks_both_rebuilds_give_sensible_full_mesh_rms(ict_rig, sketches):
             assert res.fit_rms[0] <= res.fit_rms[-1] + 1e-6
             assert res.names == ict_rig.names and res.units == "cm"
         assert by_rig.rebuild == "blendshape" and by_rig.anchor_residual is None
+        assert torch.equal(by_rig.weights_rms, by_rig.rms)  # no rebuild: the same curve
+        assert torch.allclose(by_lap.weights_rms, rms_error(ict_rig(by_lap.weights), sketch),
+                              atol=1e-6)
         assert by_lap.rebuild == "laplacian" and by_lap.anchor_residual.shape == (101,)
         # 68 landmarks explain the whole face about as well as the truth does ...
         assert float(by_rig.rms[by_rig.best_index]) < 1.15 * noise
@@ -57,6 +60,46 @@ def test_landmarks_both_rebuilds_give_sensible_full_mesh_rms(ict_rig, sketches):
         assert float(by_lap.anchor_residual[by_lap.best_index]) < 0.05
         ratios.append(lap / neutral)
     assert sum(ratios) / len(ratios) < 0.8  # about 0.55-0.65 over seeds 0-3
+
+
+def test_suggested_gamma_on_landmarks_keeps_the_expression(ict_rig):
+    """On 68 landmarks with the Laplacian rebuild, the suggested gamma's face is the sketch's
+    expression, not a nearly neutral one (issue 13): the suggestion is made on the weights'
+    own face; the paper's rule on the rebuilt mesh (``suggest="rebuilt"``) shrinks it."""
+    expressions = {  # clearly expressive ICT sketches (weights in the rig's own names)
+        "surprise": {"browInnerUp_L": 0.8, "browInnerUp_R": 0.8, "browOuterUp_L": 0.7,
+                     "browOuterUp_R": 0.7, "eyeWide_L": 0.6, "eyeWide_R": 0.6, "jawOpen": 0.6},
+        "scream": {"jawOpen": 0.9, "mouthStretch_L": 0.6, "mouthStretch_R": 0.6,
+                   "browInnerUp_L": 0.7, "browInnerUp_R": 0.7},
+        "brows up": {"browInnerUp_L": 0.9, "browInnerUp_R": 0.9, "browOuterUp_L": 0.9,
+                     "browOuterUp_R": 0.9},
+    }
+    W, S = known_au_sketches(ict_rig, 12, seed=0)
+    sketches = [(S[i], W[i]) for i in range(12)]
+    for aus in expressions.values():
+        w = torch.zeros(ict_rig.num_shapes)
+        for name, v in aus.items():
+            w[ict_rig.index(name)] = v
+        sketches.append((ict_rig(w), w))
+    mae = {"weights": [], "rebuilt": []}
+    kept = {"weights": [], "rebuilt": []}
+    for sketch, w_true in sketches:
+        for rule in mae:
+            res = optimize_expression(ict_rig, sketch, vertex_ids="ibug68", rebuild="laplacian",
+                                      suggest=rule)
+            assert res.suggest == rule
+            curve = res.weights_rms if rule == "weights" else res.rms
+            assert res.best_index == int(curve.argmin())
+            mae[rule].append(float((res.best_weights - w_true).abs().mean()))
+            kept[rule].append(float(res.best_weights.sum() / w_true.sum()))
+    # the clearly expressive sketches: the paper's rule keeps 19-38 % of the weight sum, the
+    # weights' face 73-92 %
+    assert max(kept["rebuilt"][-3:]) < 0.45 and min(kept["weights"][-3:]) > 0.7
+    # over the known-AU sketches too the weights' face is the better suggestion
+    assert sum(mae["weights"]) < 0.7 * sum(mae["rebuilt"])
+    assert sum(kept["weights"]) > sum(kept["rebuilt"]) + 0.1 * len(sketches)
+    with pytest.raises(ValueError, match="suggest"):
+        optimize_expression(ict_rig, sketches[0][0], vertex_ids="ibug68", suggest="least")
 
 
 def test_sweep_and_rebuild_are_what_they_say(ict_rig, sketches):

@@ -36,7 +36,10 @@ def test_fit_landmarks_laplacian_writes_outputs(ict_face_path, sketch_obj, tmp_p
     result = json.loads((out / "result.json").read_text())
     assert result["gammas"] == [float(x) for x in range(0, 101, 10)]
     assert len(result["rms"]) == 11 and result["best_gamma"] in result["gammas"]
-    assert result["rms"][result["gammas"].index(result["best_gamma"])] == min(result["rms"])
+    # the suggestion is the least e_rms of the weights' own face (not of the Laplacian rebuild)
+    best = result["gammas"].index(result["best_gamma"])
+    assert result["suggest"] == "weights" and len(result["weights_rms"]) == 11
+    assert result["weights_rms"][best] == min(result["weights_rms"])
     assert len(result["names"]) == len(result["weights"]) == 53
     assert result["units"] == "cm" and result["rebuild"] == "laplacian"
     assert result["num_fitted_vertices"] == 68
@@ -169,6 +172,12 @@ def test_plot_gamma_curve_direct(tmp_path):
     assert (tmp_path / "sub" / "g.png").read_bytes()[:4] == b"\x89PNG"
     labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     assert "best gamma = 50" in labels
+    # after a Laplacian rebuild the suggestion is the least e_rms of the weights' own face
+    fig = plot_gamma_curve(gammas, rms, weights_rms=0.1 + 1e-5 * (gammas - 20) ** 2)
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert "best gamma = 20" in labels and "the weights' own face vs sketch" in labels
+    with pytest.raises(ValueError, match="weights_rms"):
+        plot_gamma_curve(gammas, rms, weights_rms=rms[:3])
     assert plot_gamma_curve([3.0], [0.1]).axes[0].get_xlabel() == "gamma"  # one point is fine
     with pytest.raises(ValueError, match="equal length"):
         plot_gamma_curve([0, 1], [0.1])

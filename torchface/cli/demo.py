@@ -134,7 +134,6 @@ def _demo(args, out, t0) -> int:
     colors = builtin_vertex_colors()
     camera = fit_camera(rig.neutral, args.size, margin=0.04)
     gammas = list(range(0, 101))
-    slider_gammas = list(range(0, 101, 5))
 
     def render(v):
         return render_mesh(v, rig.faces, image_size=args.size, camera=camera, color=colors)
@@ -167,13 +166,10 @@ def _demo(args, out, t0) -> int:
             expr_figs.append((f"{key}: sketch (true AU weights in red) and the optimised face "
                               f"for several gamma (AU weights in blue)", fig))
             curves[key] = (res.gammas, res.rms, res.best_gamma)
-            sidx = [gammas.index(x) for x in slider_gammas]
-            simgs = render(res.meshes[sidx])
-            sliders.append(GammaSlider(
-                title=key, gammas=slider_gammas, images=[png_bytes(im) for im in simgs],
-                weights=res.weights[sidx], names=rig.names, rms=res.rms[sidx].tolist(),
-                best_index=int(torch.argmin(res.rms[sidx])), sketch_image=png_bytes(sketch_img),
-                units=rig.units,
+            # every 5th gamma and the suggested one: the slider starts where the note says
+            sliders.append(GammaSlider.from_result(
+                key, res, lambda meshes: list(render(meshes)), every=5,
+                sketch_image=png_bytes(sketch_img),
                 note=f"{desc}. Suggested gamma over 0..100: {res.best_gamma:g} "
                      f"(e_rms {float(res.rms[res.best_index]):.4f} {rig.units}).",
             ))
@@ -200,13 +196,16 @@ def _demo(args, out, t0) -> int:
         intro=("Yu & Liu (2014), Algorithm 1, on torchface's built-in procedural FACS rig "
                f"({rig.num_vertices} vertices, {rig.num_shapes} Action Units, {rig.units}). "
                "Each sketch is an AU combination with twisted vertices; gamma is swept 0..100 "
-               "and the gamma of least full-mesh e_rms is suggested."),
+               "and the gamma of least full-mesh e_rms of the weights' own face is suggested "
+               "(on 68 landmarks the faces shown are the Laplacian rebuild, whose own error "
+               "would favour a nearly neutral face)."),
         sections=[
             ("Built-in rig", "The neutral face of the built-in rig.", [("neutral", neutral_png)]),
             ("Sketches and optimised faces (Fig. 5-7)", "", expr_figs),
             ("e_rms against gamma (Fig. 8)", "", [("e_rms vs gamma, all sketches", rms_png)]),
             ("sliders", "Move a slider to see the optimised face and its AU weights for that "
-                        "gamma; the suggested gamma is the one of least e_rms.", []),
+                        "gamma; it starts at the suggested gamma, the one of least e_rms of the "
+                        "weights' own face.", []),
             ("Frame by frame", f"A synthetic iBUG-68 landmark track ({args.frames} frames, "
                                f"known weights and head motion) tracked with "
                                f"torchface.track; mean absolute weight error {err:.3f}.",

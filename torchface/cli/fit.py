@@ -405,7 +405,9 @@ def _fit(args, out, lam, gammas, atomic_path) -> int:
     units = rig.units if args.neutral is None else ""
     with atomic_path(out / "gamma_curve.png") as tmp:
         plot_gamma_curve(res_gammas, rms, tmp, best_gamma=best_gamma,
-                         fit_rms=fit_rms, units=units, title=title)
+                         fit_rms=fit_rms, units=units, title=title,
+                         weights_rms=result.get("weights_rms")
+                         if result.get("rebuild") == "laplacian" else None)
 
     best_i = min(range(len(res_gammas)), key=lambda i: abs(res_gammas[i] - best_gamma))
     unit = "" if units in ("", "unknown") else f" {units}"

@@ -7,6 +7,14 @@ feature points ``S0 + D W`` at the subset as anchors, eq 12); e_rms (eq 10) agai
 sketch picks the gamma to suggest. On the fitted vertices e_rms can only grow with gamma, so
 the full sketch is what makes the choice meaningful (``docs/method.md``, "Choosing gamma").
 
+The suggestion is made on the weights' own face ``rig(W)`` (``suggest="weights"``, default),
+not on the Laplacian rebuild (``suggest="rebuilt"``, the paper's rule): the rebuild's own error
+grows with the size of the expression (the neutral's differential coordinates cannot follow a
+dropped jaw or raised brows: the forehead rides up with the brow anchors), so on 68 landmarks
+the paper's rule suggests a nearly neutral face for clearly expressive sketches (on the ICT
+known-AU sketches it keeps 56 % of the true weight sum, weight MAE 0.035; the weights' face
+keeps 72 %, MAE 0.020). Without a rebuild both rules are the same.
+
 All gammas are solved as one batch (:func:`torchface.core.fit.sweep_gamma`), and the Laplacian
 rebuild of the whole sweep is one call of a :class:`~torchface.core.laplacian.LaplacianDeformer`
 factored once and cached on the rig for that vertex subset.
@@ -36,6 +44,7 @@ __all__ = [
 ]
 
 _REBUILDS = ("blendshape", "laplacian")
+_SUGGEST = ("weights", "rebuilt")
 
 
 @dataclass
@@ -47,7 +56,10 @@ class ExpressionResult(ResultMixin):
         weights: ``(G, N)`` weights of eq (9) per gamma.
         rms: ``(G,)`` e_rms (eq 10) of the rebuilt full mesh against the full sketch (rig units).
         meshes: ``(G, V, 3)`` the rebuilt full mesh per gamma.
-        best_index: index of the least ``rms``; ``best_gamma``: its gamma (the suggestion).
+        weights_rms: ``(G,)`` e_rms of the weights' own face ``rig(W)`` against the full
+            sketch (equal to ``rms`` without a Laplacian rebuild).
+        best_index: index of the suggested gamma, the least ``weights_rms`` (``suggest=
+            "weights"``) or the least ``rms`` (``"rebuilt"``); ``best_gamma``: its gamma.
         best_weights: ``(N,)``; ``best_mesh``: ``(V, 3)``.
         names: the rig's shape names (order of the weights).
         fit_rms: ``(G,)`` e_rms on the fitted vertices only (equal to ``rms`` on the full mesh).
@@ -74,6 +86,8 @@ class ExpressionResult(ResultMixin):
     alpha: float = 0.5
     rebuild: str = "blendshape"
     units: str = "unknown"
+    weights_rms: Tensor | None = None
+    suggest: str = "weights"
 
     def dominant(self, k: int = 8, threshold: float = 1e-3) -> list[tuple[str, float]]:
         """The ``k`` largest weights of the chosen gamma above ``threshold``, as (name, weight)."""
@@ -93,6 +107,8 @@ class ExpressionResult(ResultMixin):
             "gammas": self.gammas,
             "rms": self.rms,
             "fit_rms": self.fit_rms,
+            "weights_rms": self.weights_rms,
+            "suggest": self.suggest,
             "units": self.units,
             "lam": self.lam,
             "rebuild": self.rebuild,
@@ -160,6 +176,7 @@ def optimize_expression(
     lower: float | None = 0.0,
     upper: float | None = 1.0,
     kind: str = "uniform",
+    suggest: str = "weights",
 ) -> ExpressionResult:
     r"""Algorithm 1: the blendshape weights and full face that best explain a sketch.
 
@@ -181,13 +198,16 @@ def optimize_expression(
             On the full mesh (``vertex_ids=None``) both are ``rig(W)``.
         lower, upper: the box of eq (9) (``None``: unbounded).
         kind: Laplacian for ``rebuild="laplacian"``: ``"uniform"`` (paper) or ``"cotangent"``.
+        suggest: which e_rms picks the gamma: ``"weights"`` (of ``rig(W)``, default) or
+            ``"rebuilt"`` (of the rebuilt mesh, the paper's rule; see the module docstring).
 
     Returns:
         :class:`ExpressionResult` with per-gamma ``weights (G, N)``, ``rms (G,)``,
         ``meshes (G, V, 3)`` and the best gamma's weights and mesh.
 
     Raises:
-        ValueError: a sketch that is not ``(V, 3)`` for the rig, an unknown ``rebuild``, bad
+        ValueError: a sketch that is not ``(V, 3)`` for the rig, an unknown ``rebuild`` or
+            ``suggest``, bad
             vertex ids, empty, NaN or Inf gammas, NaN/Inf ``lam`` or bounds.
 
     Example:
@@ -206,6 +226,8 @@ def optimize_expression(
     """
     if rebuild not in _REBUILDS:
         raise ValueError(f"rebuild must be one of {_REBUILDS}, got {rebuild!r}")
+    if suggest not in _SUGGEST:
+        raise ValueError(f"suggest must be one of {_SUGGEST}, got {suggest!r}")
     if not isinstance(sketch, Tensor):
         sketch = torch.as_tensor(np.asarray(sketch), dtype=rig.dtype, device=rig.device)
     if sketch.shape != (rig.num_vertices, 3):
@@ -231,7 +253,8 @@ def optimize_expression(
         rebuild = "blendshape" if ids is None else rebuild
         meshes = rig(weights).to(dtype)
     rms = rms_error(meshes, sketch.to(dtype))
-    best = int(rms.argmin())
+    weights_rms = rms if residual is None else rms_error(rig(weights).to(dtype), sketch.to(dtype))
+    best = int((weights_rms if suggest == "weights" else rms).argmin())
     return ExpressionResult(
         gammas=sweep.gammas,
         weights=weights,
@@ -249,4 +272,6 @@ def optimize_expression(
         alpha=float(alpha),
         rebuild=rebuild,
         units=rig.units,
+        weights_rms=weights_rms,
+        suggest=suggest,
     )

@@ -26,6 +26,7 @@ def plot_gamma_curve(
     *,
     best_gamma: float | None = None,
     fit_rms=None,
+    weights_rms=None,
     units: str = "",
     title: str | None = None,
     dpi: int = 120,
@@ -36,8 +37,13 @@ def plot_gamma_curve(
         gammas: ``(G,)`` gamma values (tensor, array or list).
         rms: ``(G,)`` e_rms of the full mesh against the sketch per gamma.
         path: where to write the PNG (parent folders are created); ``None``: do not write.
-        best_gamma: the gamma to mark (default: the gamma of least ``rms``).
+        best_gamma: the gamma to mark (default: the least ``weights_rms`` where given, else
+            the least ``rms``).
         fit_rms: optional ``(G,)`` e_rms on the fitted vertices (a simplified mesh), drawn dashed.
+        weights_rms: optional ``(G,)`` e_rms of the weights' own face ``rig(W)`` against the
+            sketch, the curve the suggestion minimises after a Laplacian rebuild
+            (:class:`~torchface.core.algorithm.ExpressionResult`), drawn dash-dotted with its
+            own marker at the suggested gamma.
         units: the rig's length unit for the axis label (``"cm"``).
         title: figure title.
         dpi: resolution of the PNG.
@@ -56,8 +62,13 @@ def plot_gamma_curve(
         raise ValueError(
             f"gammas and rms must be non-empty and of equal length, got {g.size} and {r.size}"
         )
+    wr = None
+    if weights_rms is not None:
+        wr = _np(weights_rms)
+        if wr.shape != g.shape:
+            raise ValueError(f"weights_rms has {wr.size} values for {g.size} gammas")
     if best_gamma is None:
-        best_gamma = float(g[int(np.argmin(r))])
+        best_gamma = float(g[int(np.argmin(r if wr is None else wr))])
     best_i = int(np.argmin(np.abs(g - best_gamma)))
     unit = f" ({units})" if units and units != "unknown" else ""
     fig = Figure(figsize=(5.0, 3.4), dpi=dpi)
@@ -69,12 +80,16 @@ def plot_gamma_curve(
         fr = _np(fit_rms)
         if fr.shape == g.shape:
             ax.plot(g, fr, "--", color="#888888", lw=1.2, label="fitted vertices")
+    if wr is not None:
+        ax.plot(g, wr, "-.", color="#2e8b57", lw=1.2, label="the weights' own face vs sketch")
+        ax.plot([g[best_i]], [wr[best_i]], "o", color="#c0392b", ms=5, zorder=5)
     ax.plot([g[best_i]], [r[best_i]], "o", color="#c0392b", ms=7, zorder=5,
             label=f"best gamma = {g[best_i]:g}")
     # keep the label inside the axes: left of a point in the right half, below a high one
     span = g.max() - g.min()
     right = span > 0 and g[best_i] > g.min() + 0.6 * span
-    lo = float(np.concatenate([r, _np(fit_rms) if fit_rms is not None else r]).min())
+    lo = float(np.concatenate([r, _np(fit_rms) if fit_rms is not None else r,
+                               r if wr is None else wr]).min())
     hi = float(r.max())
     high = hi > lo and r[best_i] > lo + 0.6 * (hi - lo)
     suffix = f" {units}" if unit else ""

@@ -3,7 +3,10 @@ interactive adjustment of gamma).
 
 One file, no network: images are embedded as ``data:`` URIs, the script is inline, no fonts or
 styles are fetched. Moving a slider shows the optimised face of that gamma, its e_rms and its
-largest AU weights; the suggested (least e_rms) gamma is marked.
+largest AU weights; the suggested gamma is marked, and the slider starts there.
+:meth:`GammaSlider.from_result` makes a slider from Algorithm 1's result with the suggested
+gamma always one of its stops (a slider over every 5th gamma alone would start at 40 for a
+suggested 42).
 """
 
 from __future__ import annotations
@@ -38,11 +41,19 @@ class GammaSlider:
         images: ``G`` PNG byte strings (renders of the optimised face per gamma).
         weights: ``(G, N)`` weights.
         names: ``N`` shape names.
-        rms: ``G`` e_rms values (rig units).
-        best_index: index of the suggested gamma.
+        rms: ``G`` e_rms values of the faces shown (rig units).
+        best_index: index of the suggested gamma (where the slider starts).
         sketch_image: PNG bytes of the sketch (shown beside), optional.
         units: rig units.
         note: a line of text under the title.
+        top_k: how many of the largest weights the table lists.
+        weights_rms: ``G`` e_rms of the weights' own face ``rig(W)``, shown beside ``rms``
+            where the faces shown are a Laplacian rebuild (the suggestion minimises it), or
+            ``None``.
+
+    Raises:
+        ValueError: (from :func:`write_report`) lengths that differ, ``best_index`` outside
+            the gammas.
     """
 
     title: str
@@ -57,6 +68,43 @@ class GammaSlider:
     note: str = ""
     top_k: int = 8
     extra: dict = field(default_factory=dict)
+    weights_rms: Sequence[float] | None = None
+
+    @classmethod
+    def from_result(cls, title: str, result, render, *, every: int = 5, **fields) -> GammaSlider:
+        """A slider over Algorithm 1's sweep: every ``every``-th gamma of ``result`` and its
+        suggested gamma, which is always a stop and where the slider starts.
+
+        Args:
+            title: the slider's title.
+            result: an :class:`~torchface.core.algorithm.ExpressionResult` (``gammas (G,)``,
+                ``weights (G, N)``, ``meshes (G, V, 3)``, ``rms``, ``best_index``, ...).
+            render: ``(k, V, 3)`` meshes -> ``k`` images (``(H, W, 3)`` uint8 arrays or PNG
+                bytes).
+            every: the step between stops, in positions of ``result.gammas``.
+            fields: other :class:`GammaSlider` fields (``sketch_image``, ``note``, ...).
+
+        Raises:
+            ValueError: ``every < 1``, or ``render`` giving another number of images.
+        """
+        from torchface.export.figures import png_bytes
+
+        if int(every) < 1:
+            raise ValueError(f"every must be >= 1, got {every}")
+        best = int(result.best_index)
+        idx = sorted(set(range(0, len(result.gammas), int(every))) | {best})
+        images = [im if isinstance(im, bytes) else png_bytes(im)
+                  for im in render(result.meshes[idx])]
+        if len(images) != len(idx):
+            raise ValueError(f"render gave {len(images)} images for {len(idx)} meshes")
+        wr = getattr(result, "weights_rms", None)
+        shown_wr = None
+        if getattr(result, "rebuild", "blendshape") != "blendshape" and wr is not None:
+            shown_wr = [float(wr[i]) for i in idx]
+        return cls(title=title, gammas=[float(result.gammas[i]) for i in idx], images=images,
+                   weights=result.weights[idx], names=list(result.names),
+                   rms=[float(result.rms[i]) for i in idx], best_index=idx.index(best),
+                   units=getattr(result, "units", "cm"), weights_rms=shown_wr, **fields)
 
 
 _CSP = (
@@ -82,6 +130,9 @@ function tfShow(i, k){
   document.getElementById('tf-img-' + i).src = d.images[k];
   document.getElementById('tf-gamma-' + i).textContent = d.gammas[k];
   document.getElementById('tf-rms-' + i).textContent = d.rms[k].toFixed(4);
+  if (d.weights_rms) {
+    document.getElementById('tf-wrms-' + i).textContent = d.weights_rms[k].toFixed(4);
+  }
   var w = d.weights[k]; var idx = w.map(function(v, j){return j;});
   idx.sort(function(a, b){return w[b] - w[a];});
   var rows = '';
@@ -106,6 +157,8 @@ def _slider_html(i: int, s: GammaSlider) -> str:
     if s.sketch_image is not None:
         sketch = f'<div><img alt="sketch" src="{data_uri(s.sketch_image)}"><br>sketch</div>'
     note = f"<p>{html.escape(s.note)}</p>" if s.note else ""
+    wrms = "" if s.weights_rms is None else (
+        f' (the weights\' own face: <span id="tf-wrms-{i}"></span>)')
     return f"""
 <div class="slider" id="tf-slider-{i}">
   {sketch}
@@ -113,8 +166,8 @@ def _slider_html(i: int, s: GammaSlider) -> str:
   <div class="ctl">
     <b>{html.escape(s.title)}</b>{note}
     <p>gamma = <span id="tf-gamma-{i}"></span><span class="best" id="tf-isbest-{i}"></span>,
-    e_rms = <span id="tf-rms-{i}"></span> {html.escape(s.units)};
-    suggested gamma: <span class="best">{g[best]:g}</span>
+    e_rms = <span id="tf-rms-{i}"></span> {html.escape(s.units)}{wrms};
+    suggested gamma: <span class="best" id="tf-suggested-{i}">{g[best]:g}</span>
     <button onclick="tfShow({i}, TF_DATA[{i}].best)">show suggested</button></p>
     <input type="range" id="tf-range-{i}" min="0" max="{len(g) - 1}" step="1" value="{best}"
       oninput="tfShow({i})" aria-label="gamma">
@@ -149,8 +202,13 @@ def write_report(
     for s in sliders:
         w = np.asarray(s.weights.detach().cpu() if hasattr(s.weights, "detach") else s.weights,
                        dtype=float)
-        if len(s.images) != len(s.gammas) or w.shape[0] != len(s.gammas):
-            raise ValueError(f"slider {s.title!r}: images, weights and gammas differ in length")
+        if len(s.images) != len(s.gammas) or w.shape[0] != len(s.gammas) or len(s.rms) != len(
+                s.gammas) or (s.weights_rms is not None and len(s.weights_rms) != len(s.gammas)):
+            raise ValueError(f"slider {s.title!r}: images, weights, e_rms and gammas differ in "
+                             "length")
+        if not 0 <= int(s.best_index) < len(s.gammas):
+            raise ValueError(f"slider {s.title!r}: best_index {s.best_index} is not one of its "
+                             f"{len(s.gammas)} gammas")
         data.append({
             "gammas": [float(x) for x in s.gammas],
             "images": [data_uri(b) for b in s.images],
@@ -158,6 +216,7 @@ def write_report(
             # shown through innerHTML: escaped here, so a name is text, never markup
             "names": [html.escape(str(n)) for n in s.names],
             "rms": [float(x) for x in s.rms],
+            "weights_rms": None if s.weights_rms is None else [float(x) for x in s.weights_rms],
             "best": int(s.best_index),
             "top_k": int(s.top_k),
         })
