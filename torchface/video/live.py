@@ -290,8 +290,9 @@ class LiveTracker:
             if len(self._seen) == 1 or len(self._seen) == self.calibration_frames:
                 stack = torch.stack(self._seen)
                 sol.calibrate(stack, torch.ones(len(stack), dtype=torch.bool))
+                # the previous frame's result (fitted against the earlier neutral) is still
+                # the better start than none: the fit stays warm across the re-calibration
                 self.fit.sync()
-                self._prev = None
             if len(self._seen) >= self.calibration_frames:
                 self._calibrated, self._seen = True, []
         uv = pts[self._ids, :2].astype(np.float64)
