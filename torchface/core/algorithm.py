@@ -219,7 +219,7 @@ def optimize_expression(
         >>> sketch = rig(torch.tensor([0.7, 0.0, 0.2]))
         >>> res = optimize_expression(rig, sketch, vertex_ids="lm", rebuild="laplacian",
         ...                           gammas=range(0, 101, 10))
-        >>> res.meshes.shape, res.best_index == int(res.rms.argmin())
+        >>> res.meshes.shape, res.best_index == int(res.weights_rms.argmin())
         (torch.Size([11, 30, 3]), True)
         >>> [name for name, _ in res.dominant(2)]
         ['a', 'c']
