@@ -14,9 +14,13 @@ neutral at the landmark vertices, ``D`` the rig's deltas there) seen through a p
   landmarks to 3D at the face's depth (:class:`~torchface.video.lift.Lifter`), eq (9) on that
   3D sketch, ``iterations`` times.
 
-Against the L1 penalty's shrinkage, ``refit=True`` re-solves each frame's weights on
-the support the penalty chose with a penalty a tenth as large; ``refit=False`` is the plain
-eq (9).
+Against the L1 penalty's shrinkage, ``refit=True`` (default) chooses each frame's support
+with a penalty three times ``lambda`` (fewer false activations) and re-solves the weights on
+that support without the penalty (no shrinkage); ``refit=False`` is the paper's plain eq (9).
+
+The person's neutral is refined by triangulation (:meth:`SequenceSolver.triangulate_neutral`)
+after the robust estimate, so each landmark's depth is the one that explains how it moves as
+the head turns, not the network's reported ``z``.
 
 Points whose image position is NaN are missing: they take no part in that frame's pose or fit.
 """
@@ -40,7 +44,7 @@ from torchface.video.schemes import SCHEMES
 __all__ = ["SequenceSolver", "correspondence"]
 
 FITS = ("joint", "alternate")
-BASES = ("rig", "detector", "gain")
+BASES = ("rig", "detector", "gain", "hybrid")
 
 
 def correspondence(rig, scheme: str):
@@ -67,7 +71,10 @@ class SequenceSolver:
         lam, gamma, lower, upper, solver: eq (9) (:func:`~torchface.core.fit.fit_weights`).
         iterations: pose/expression alternations per frame (``fit="alternate"``).
         fit: ``"joint"`` or ``"alternate"``.
-        refit: re-fit the weights on their support with a tenth of the penalty.
+        refit: choose the support at ``3 lam``, re-fit the weights on it without the penalty
+            (``False``: plain eq 9).
+        triangulate: rounds of :meth:`triangulate_neutral` after the neutral's estimate
+            (joint fit; 0: off).
         max_iter, tol: the joint fit's iteration cap and weight-change tolerance.
         basis: ``"rig"`` (the rig's deltas at the landmarks) or ``"detector"`` (the same
             shapes as the landmark network reports them,
@@ -81,8 +88,9 @@ class SequenceSolver:
 
     def __init__(self, rig, scheme: str, image_size, *, focal=None, camera=None, lam=None,
                  gamma=0.0, lower=0.0, upper=1.0, solver="exact", iterations: int = 3,
-                 fit: str = "joint", refit: bool = False, max_iter: int = 12,
-                 tol: float = 2e-3, basis: str = "gain", models_dir=None) -> None:
+                 fit: str = "joint", refit: bool = True, max_iter: int = 12,
+                 tol: float = 2e-3, basis: str = "gain", models_dir=None,
+                 triangulate: int = 2) -> None:
         from torchface.core.fit import default_lambda
 
         if fit not in FITS:
@@ -109,6 +117,12 @@ class SequenceSolver:
         self.iterations = max(1, int(iterations))
         self.fit_mode = fit
         self.refit = bool(refit)
+        # refit: support = weights over refit_min at refit_select x lambda, then refitted at
+        # refit_scale x lambda (tried on the known-truth clips: 1e-3 / 1 / 0.1 loses to the
+        # plain fit, 0.1 / 3 / 0 wins; docs/tracking.md)
+        self.refit_min, self.refit_select, self.refit_scale = 0.1, 3.0, 0.0
+        self.robust = 0.0
+        self.triangulate = int(triangulate)
         self.max_iter = int(max_iter)
         self.tol = float(tol)
         self.uses_z = scheme.startswith("mediapipe")
@@ -127,8 +141,13 @@ class SequenceSolver:
                 warnings.warn(f"basis {basis!r} unavailable ({exc}); using the rig's deltas",
                               stacklevel=3)
                 Dd, self.basis = D, "rig"
-            self.lifter.deltas = Dd if self.basis == "detector" else (
-                D * shape_gains(D, Dd)[:, None, None])
+            if self.basis == "hybrid":
+                from torchface.video.detector_basis import hybrid_deltas
+
+                self.lifter.deltas = hybrid_deltas(D, Dd, list(rig.names))
+            else:
+                self.lifter.deltas = Dd if self.basis == "detector" else (
+                    D * shape_gains(D, Dd)[:, None, None])
         width = float(rig.neutral[:, 0].max() - rig.neutral[:, 0].min())
         # a frontal face filling 40 % of the frame: the pose shown before any face was seen
         self.rest_pose = torch.tensor(
@@ -162,10 +181,12 @@ class SequenceSolver:
                             vertex_ids=self.vertex_ids, solver=self.solver, init=init)
         return w.detach()
 
-    def _pose(self, uv, mask, weights=None, init=None, iterations=None):
+    def _pose(self, uv, mask, weights=None, init=None, iterations=None, robust=None):
         L = self.lifter
         X = L.shape(weights).expand(uv.shape[0], -1, -1)
         w = L.rigidity[None] * mask.to(uv.dtype)
+        if robust is not None:
+            w = w * robust
         if iterations is None:
             iterations = L.pose_iterations if init is None else 2
         return solve_pose(X, uv, self.camera, weights=w, init=init, iterations=iterations)
@@ -202,6 +223,15 @@ class SequenceSolver:
                                                      device=Q.device)
         return solve_box_qp(Q, q, self.lower, upper, init=w0)
 
+    def _robust_weights(self, uv, mask, pose, w):
+        """``(B, K)`` Huber weights of the points' reprojection residuals (per frame,
+        scale from the rigid points' median residual)."""
+        e = (project(self.lifter.shape(w), pose, self.camera) - uv).norm(dim=-1)
+        rig = (self.lifter.rigidity > 0.5)[None] & mask
+        big = torch.where(rig, e, torch.full_like(e, float("nan")))
+        s = (self.robust * 1.4826 * big.nanmedian(-1, keepdim=True).values).nan_to_num(1.0)
+        return torch.where(e > s, s / e.clamp_min(1e-12), torch.ones_like(e))
+
     def _solve_joint(self, uv, mask, init=None):
         B = uv.shape[0]
         N = self.rig.num_shapes
@@ -213,9 +243,14 @@ class SequenceSolver:
             pose, w = init
             pose = self._pose(uv, mask, w, init=pose)
         upper = self.upper
+        rob = None
+        # with the refit, the penalty only chooses the support: a stronger one
+        lam = self.lam * (self.refit_select if self.refit else 1.0)
         for it in range(self.max_iter):
-            w_new = self._weight_qp(uv, mask, pose, w, self.lam, upper)
-            pose = self._pose(uv, mask, w_new, init=pose, iterations=2)
+            w_new = self._weight_qp(uv, mask, pose, w, lam, upper)
+            if self.robust:
+                rob = self._robust_weights(uv, mask, pose, w_new)
+            pose = self._pose(uv, mask, w_new, init=pose, iterations=2, robust=rob)
             delta = float((w_new - w).abs().max()) if B else 0.0
             w = w_new
             if it and delta < self.tol:
@@ -223,9 +258,10 @@ class SequenceSolver:
         if self.refit:
             # the penalty picked the support; its shrinkage of the weights is undone
             hi = self.upper if self.upper is not None else float("inf")
-            support = torch.where(w > 1e-3, torch.full_like(w, hi), torch.zeros_like(w))
+            support = torch.where(w > self.refit_min, torch.full_like(w, hi), torch.zeros_like(w))
+            w = torch.minimum(w, support)
             for _ in range(2):
-                w = self._weight_qp(uv, mask, pose, w, 0.1 * self.lam, support)
+                w = self._weight_qp(uv, mask, pose, w, self.refit_scale * self.lam, support)
                 pose = self._pose(uv, mask, w, init=pose, iterations=2)
         return pose, w
 
@@ -385,6 +421,53 @@ class SequenceSolver:
         _, used, act = self.neutral_from(points[idx], quantile=quantile)
         self.neutral_frames = idx[used] + first_index
         self.neutral_activation = act
+        if self.triangulate:
+            self.triangulate_neutral(points[idx], rounds=self.triangulate)
+        return L.neutral
+
+    def triangulate_neutral(self, points: Tensor, rounds: int = 2, fraction: float = 0.5,
+                            ridge: float = 1e-3) -> Tensor:
+        r"""Refine the person's neutral by triangulation over frames ``points (T, P, D)``.
+
+        The lifted neutral takes each point's depth from the network's ``z`` (or the rig);
+        a point whose reported depth is off (an eye contour drawn on the eyeball rather than
+        the lid) then moves in the image as the head turns in a way no pose explains, and
+        the weights absorb it (``eyeLookIn`` following yaw). Here each round fits pose and
+        weights, takes the least expressive ``fraction`` of the frames, and solves for each
+        landmark's rig-frame position ``N_k`` that best reprojects, with the fitted pose and
+        expression held (``proj(R (N_k + D_k w) + t) = x``, linear in ``N_k`` once
+        multiplied out by the depth; each frame's rows divided by its depth so the error is
+        the reprojection error; a small ``ridge`` towards the current neutral keeps points
+        seen from one direction only in place). Sets and returns the ``(K, 3)`` neutral.
+        """
+        L = self.lifter
+        uv, _, mask = self.split(points)
+        cam = self.camera.to(uv)
+        f = cam[0, 0]
+        x = (uv[..., 0] - cam[0, 2]) / f
+        y = -(uv[..., 1] - cam[1, 2]) / f
+        for _ in range(max(1, int(rounds))):
+            sol = self.solve(points)
+            w, pose = sol["weights"], sol["pose"]
+            k = max(min(8, w.shape[0]), int(round(fraction * w.shape[0])))
+            sel = torch.argsort(w.sum(-1), stable=True)[:k]
+            w, pose, xs, ys, m = w[sel], pose[sel], x[sel], y[sel], mask[sel].to(uv.dtype)
+            R = axis_angle_to_matrix(pose[:, :3])
+            expr = torch.einsum("tn,nkc->tkc", w.to(L.deltas), L.deltas)
+            c = torch.einsum("tij,tkj->tki", R, expr) + pose[:, None, 3:]
+            P = torch.einsum("tij,kj->tki", R, L.neutral) + c
+            m = m / (-P[..., 2]).clamp_min(1e-9).pow(2)
+            a1 = R[:, None, 0] + xs[..., None] * R[:, None, 2]
+            a2 = R[:, None, 1] + ys[..., None] * R[:, None, 2]
+            r1 = -(c[..., 0] + xs * c[..., 2])
+            r2 = -(c[..., 1] + ys * c[..., 2])
+            A = (torch.einsum("tk,tki,tkj->kij", m, a1, a1)
+                 + torch.einsum("tk,tki,tkj->kij", m, a2, a2))
+            b = torch.einsum("tk,tki,tk->ki", m, a1, r1) + torch.einsum("tk,tki,tk->ki", m, a2, r2)
+            mu = ridge * A.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-12)
+            A = A + mu[:, None, None] * torch.eye(3, dtype=A.dtype)
+            N = torch.linalg.solve(A, (b + mu[:, None] * L.neutral)[..., None])[..., 0]
+            L.set_neutral(torch.where(torch.isfinite(N), N, L.neutral))
         return L.neutral
 
     def project_fitted(self, pose: Tensor, weights: Tensor) -> Tensor:

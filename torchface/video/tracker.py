@@ -99,7 +99,7 @@ class SequenceTracker:
     def __init__(self, source, rig, *, smooth=1.0, neutral_frame=None, neutral_frames=None,
                  solver="exact", lam=None, gamma=0.0, focal=None, fov=None, scheme=None,
                  iterations=3, chunk_size=256, calibration_frames=300, start=0, neutral=None,
-                 tracker=None, fit="joint", refit=False, estimate_focal=True,
+                 tracker=None, fit="joint", refit=True, estimate_focal=True,
                  basis="gain") -> None:
         if smooth < 0:
             raise ValueError(f"smooth must be >= 0, got {smooth}")
@@ -386,7 +386,7 @@ def track(
     chunk_size: int = 256,
     tracker=None,
     fit: str = "joint",
-    refit: bool = False,
+    refit: bool = True,
     estimate_focal: bool = True,
     basis: str = "gain",
     neutral=None,
@@ -417,7 +417,8 @@ def track(
         chunk_size: frames per solver batch.
         tracker: a landmark tracker for image sources (default ``FaceTracker()``).
         fit: ``"joint"`` (pose and weights fitted to the image together) or ``"alternate"``.
-        refit: undo the penalty's shrinkage on the support it chose (``False``: plain eq 9).
+        refit: choose the support with a stronger penalty (3 x ``lam``) and re-fit the weights
+            on it without the penalty (default); ``False``: the plain eq (9).
         estimate_focal: estimate the focal length when none is given (``False``:
             ``max(W, H)``).
         basis: for MediaPipe schemes, against the network's compression of some motions:
