@@ -147,18 +147,3 @@ def shape_gains(rig_deltas: Tensor, seen: Tensor, lo: float = 0.25, hi: float = 
     den = ((a * a).sum(-1) * big).sum(-1).clamp_min(1e-12)
     return (num / den).clamp(lo, hi)
 
-
-HYBRID = {"moving": 0.1}
-
-
-def hybrid_deltas(rig_deltas: Tensor, seen: Tensor, names) -> Tensor:
-    """Eye shapes scaled (:func:`shape_gains`); others as the network reports them where the
-    rig moves a point, the rig's own deltas elsewhere."""
-    gains = shape_gains(rig_deltas, seen)
-    out = rig_deltas * gains[:, None, None]
-    seen = seen.to(rig_deltas)
-    n = rig_deltas[..., :2].norm(dim=-1)
-    moving = (n > HYBRID["moving"] * n.amax(-1, keepdim=True))[..., None]
-    eye = torch.tensor([nm.startswith("eye") for nm in names], device=rig_deltas.device)
-    det = torch.where(moving, torch.cat([seen[..., :2], rig_deltas[..., 2:]], -1), out)
-    return torch.where(eye[:, None, None], out, det)

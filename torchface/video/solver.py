@@ -44,7 +44,7 @@ from torchface.video.schemes import SCHEMES
 __all__ = ["SequenceSolver", "correspondence"]
 
 FITS = ("joint", "alternate")
-BASES = ("rig", "detector", "gain", "hybrid")
+BASES = ("rig", "detector", "gain")
 
 
 def correspondence(rig, scheme: str):
@@ -121,7 +121,6 @@ class SequenceSolver:
         # refit_scale x lambda (tried on the known-truth clips: 1e-3 / 1 / 0.1 loses to the
         # plain fit, 0.1 / 3 / 0 wins; docs/tracking.md)
         self.refit_min, self.refit_select, self.refit_scale = 0.1, 3.0, 0.0
-        self.robust = 0.0
         self.triangulate = int(triangulate)
         self.max_iter = int(max_iter)
         self.tol = float(tol)
@@ -141,13 +140,8 @@ class SequenceSolver:
                 warnings.warn(f"basis {basis!r} unavailable ({exc}); using the rig's deltas",
                               stacklevel=3)
                 Dd, self.basis = D, "rig"
-            if self.basis == "hybrid":
-                from torchface.video.detector_basis import hybrid_deltas
-
-                self.lifter.deltas = hybrid_deltas(D, Dd, list(rig.names))
-            else:
-                self.lifter.deltas = Dd if self.basis == "detector" else (
-                    D * shape_gains(D, Dd)[:, None, None])
+            self.lifter.deltas = Dd if self.basis == "detector" else (
+                D * shape_gains(D, Dd)[:, None, None])
         width = float(rig.neutral[:, 0].max() - rig.neutral[:, 0].min())
         # a frontal face filling 40 % of the frame: the pose shown before any face was seen
         self.rest_pose = torch.tensor(
@@ -181,12 +175,10 @@ class SequenceSolver:
                             vertex_ids=self.vertex_ids, solver=self.solver, init=init)
         return w.detach()
 
-    def _pose(self, uv, mask, weights=None, init=None, iterations=None, robust=None):
+    def _pose(self, uv, mask, weights=None, init=None, iterations=None):
         L = self.lifter
         X = L.shape(weights).expand(uv.shape[0], -1, -1)
         w = L.rigidity[None] * mask.to(uv.dtype)
-        if robust is not None:
-            w = w * robust
         if iterations is None:
             iterations = L.pose_iterations if init is None else 2
         return solve_pose(X, uv, self.camera, weights=w, init=init, iterations=iterations)
@@ -223,15 +215,6 @@ class SequenceSolver:
                                                      device=Q.device)
         return solve_box_qp(Q, q, self.lower, upper, init=w0)
 
-    def _robust_weights(self, uv, mask, pose, w):
-        """``(B, K)`` Huber weights of the points' reprojection residuals (per frame,
-        scale from the rigid points' median residual)."""
-        e = (project(self.lifter.shape(w), pose, self.camera) - uv).norm(dim=-1)
-        rig = (self.lifter.rigidity > 0.5)[None] & mask
-        big = torch.where(rig, e, torch.full_like(e, float("nan")))
-        s = (self.robust * 1.4826 * big.nanmedian(-1, keepdim=True).values).nan_to_num(1.0)
-        return torch.where(e > s, s / e.clamp_min(1e-12), torch.ones_like(e))
-
     def _solve_joint(self, uv, mask, init=None):
         B = uv.shape[0]
         N = self.rig.num_shapes
@@ -243,14 +226,11 @@ class SequenceSolver:
             pose, w = init
             pose = self._pose(uv, mask, w, init=pose)
         upper = self.upper
-        rob = None
         # with the refit, the penalty only chooses the support: a stronger one
         lam = self.lam * (self.refit_select if self.refit else 1.0)
         for it in range(self.max_iter):
             w_new = self._weight_qp(uv, mask, pose, w, lam, upper)
-            if self.robust:
-                rob = self._robust_weights(uv, mask, pose, w_new)
-            pose = self._pose(uv, mask, w_new, init=pose, iterations=2, robust=rob)
+            pose = self._pose(uv, mask, w_new, init=pose, iterations=2)
             delta = float((w_new - w).abs().max()) if B else 0.0
             w = w_new
             if it and delta < self.tol:
