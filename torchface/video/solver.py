@@ -4,12 +4,17 @@ Two fits of the same model, the person's landmarks ``X(w) = N_p + D w`` (``N_p``
 neutral at the landmark vertices, ``D`` the rig's deltas there) seen through a pinhole camera:
 
 * ``fit="joint"`` (default): the reprojection error is minimised over head pose and weights
-  together. Each iteration is one Levenberg-Marquardt step of the pose on the current face,
-  then the exact box-QP of eq (9) on the image residual linearised in the weights (the
-  projection's Jacobian times the deltas, the residual scaled by each point's depth so it is
-  in rig units and ``lambda`` keeps its meaning); it stops when no frame's weights move by
-  more than ``tol`` (or after ``max_iter``). All frames of a batch at once, each warm-started
-  from the previous batch's last frame where given.
+  together by Gauss-Newton: each iteration linearises the image residual (scaled by each
+  point's depth, so it is in rig units and ``lambda`` keeps its meaning) in the pose and the
+  weights, eliminates the pose step (the Schur complement of its 6 x 6 normal equations),
+  solves the **exact box-QP of eq (9)** on what remains, and takes the pose step that goes
+  with those weights. One objective for both, every point counted alike; it stops when no
+  frame's weights move by more than ``tol`` (or after ``max_iter``). All frames of a batch at
+  once, each warm-started from ``init`` where given.
+* ``fit="blocks"``: the same residual, minimised block by block: a rigidity-weighted
+  Levenberg-Marquardt step of the pose on the current face, then the weights' box-QP with
+  the pose held (the previous default; slower, and its rigidity weights give the pose its
+  own objective, so brows and pitch settle elsewhere).
 * ``fit="alternate"``: the earlier fixed alternation: pose on the current face, lift the
   landmarks to 3D at the face's depth (:class:`~torchface.video.lift.Lifter`), eq (9) on that
   3D sketch, ``iterations`` times.
@@ -36,6 +41,7 @@ from torchface.video.lift import (
     axis_angle_to_matrix,
     camera_matrix,
     estimate_neutral,
+    matrix_to_axis_angle,
     project,
     solve_pose,
 )
@@ -43,7 +49,7 @@ from torchface.video.schemes import SCHEMES
 
 __all__ = ["SequenceSolver", "correspondence"]
 
-FITS = ("joint", "alternate")
+FITS = ("joint", "blocks", "alternate")
 BASES = ("rig", "detector", "gain")
 
 
@@ -70,7 +76,7 @@ class SequenceSolver:
         camera: ``(3, 3)`` intrinsics (overrides ``focal``).
         lam, gamma, lower, upper, solver: eq (9) (:func:`~torchface.core.fit.fit_weights`).
         iterations: pose/expression alternations per frame (``fit="alternate"``).
-        fit: ``"joint"`` or ``"alternate"``.
+        fit: ``"joint"``, ``"blocks"`` or ``"alternate"``.
         refit: choose the support at ``3 lam``, re-fit the weights on it without the penalty
             (``False``: plain eq 9).
         triangulate: rounds of :meth:`triangulate_neutral` after the neutral's estimate
@@ -122,6 +128,7 @@ class SequenceSolver:
         # plain fit, 0.1 / 3 / 0 wins; docs/tracking.md)
         self.refit_min, self.refit_select, self.refit_scale = 0.1, 3.0, 0.0
         self.triangulate = int(triangulate)
+        self.joint_step = fit == "joint"
         self.max_iter = int(max_iter)
         self.tol = float(tol)
         self.uses_z = scheme.startswith("mediapipe")
@@ -183,8 +190,13 @@ class SequenceSolver:
             iterations = L.pose_iterations if init is None else 2
         return solve_pose(X, uv, self.camera, weights=w, init=init, iterations=iterations)
 
-    def _weight_qp(self, uv, mask, pose, w0, lam, upper):
-        """The box-QP of the weights on the image residual linearised at ``(pose, w0)``."""
+    def _weight_qp(self, uv, mask, pose, w0, lam, upper, joint=False):
+        """The box-QP of the weights on the image residual linearised at ``(pose, w0)``.
+
+        ``joint=True``: one Gauss-Newton step of pose and weights together: the residual is
+        linearised in the pose as well, the pose step eliminated (its normal equations solved
+        for any weights: the Schur complement), the box-QP solved on what remains, and the
+        pose step recovered from the weights; returns ``(weights, pose)``."""
         from torchface.core.solvers import solve_box_qp
 
         L = self.lifter
@@ -204,6 +216,19 @@ class SequenceSolver:
         m = mask.to(uv.dtype)[..., None]
         A = torch.cat([Jx * m, Jy * m], 1)  # (B, 2K, N)
         e = torch.cat([(px - x) * d * m[..., 0], (py - y) * d * m[..., 0]], 1)  # (B, 2K)
+        if joint:
+            # d(residual)/d(rotation update, translation), residual in rig units
+            a = P - pose[:, None, 3:]
+            ax, ay, az = a.unbind(-1)
+            one, zero = torch.ones_like(px), torch.zeros_like(px)
+            Jpx = torch.stack([px * ay, az - px * ax, -ay, one, zero, px], -1)
+            Jpy = torch.stack([py * ay - az, -py * ax, ax, zero, one, py], -1)
+            Jp = torch.cat([Jpx * m, Jpy * m], 1)  # (B, 2K, 6)
+            Hpp = Jp.transpose(-1, -2) @ Jp
+            Hpp = Hpp + 1e-6 * torch.diag_embed(Hpp.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12))
+            Gp = torch.linalg.solve(Hpp, Jp.transpose(-1, -2) @ torch.cat([A, e[..., None]], -1))
+            A = A - Jp @ Gp[..., :-1]
+            e = e - (Jp @ Gp[..., -1:]).squeeze(-1)
         b = e - (A @ w0[..., None]).squeeze(-1)
         n = mask.sum(-1).clamp_min(1).to(uv.dtype)[:, None, None]
         # 1.5: two of three coordinates are seen; keeps lambda on the scale of a 3D sketch
@@ -213,7 +238,12 @@ class SequenceSolver:
         if self.gamma:
             Q = Q + 2 * lam * self.gamma * torch.eye(Q.shape[-1], dtype=Q.dtype,
                                                      device=Q.device)
-        return solve_box_qp(Q, q, self.lower, upper, init=w0)
+        w = solve_box_qp(Q, q, self.lower, upper, init=w0)
+        if not joint:
+            return w
+        step = -(Gp[..., -1] + (Gp[..., :-1] @ (w - w0)[..., None]).squeeze(-1))
+        R_new = axis_angle_to_matrix(step[:, :3]) @ R
+        return w, torch.cat([matrix_to_axis_angle(R_new), pose[:, 3:] + step[:, 3:]], -1)
 
     def _solve_joint(self, uv, mask, init=None):
         B = uv.shape[0]
@@ -229,8 +259,11 @@ class SequenceSolver:
         # with the refit, the penalty only chooses the support: a stronger one
         lam = self.lam * (self.refit_select if self.refit else 1.0)
         for it in range(self.max_iter):
-            w_new = self._weight_qp(uv, mask, pose, w, lam, upper)
-            pose = self._pose(uv, mask, w_new, init=pose, iterations=2)
+            if self.joint_step:
+                w_new, pose = self._weight_qp(uv, mask, pose, w, lam, upper, joint=True)
+            else:
+                w_new = self._weight_qp(uv, mask, pose, w, lam, upper)
+                pose = self._pose(uv, mask, w_new, init=pose, iterations=2)
             delta = float((w_new - w).abs().max()) if B else 0.0
             w = w_new
             if it and delta < self.tol:
@@ -241,8 +274,13 @@ class SequenceSolver:
             support = torch.where(w > self.refit_min, torch.full_like(w, hi), torch.zeros_like(w))
             w = torch.minimum(w, support)
             for _ in range(2):
-                w = self._weight_qp(uv, mask, pose, w, self.refit_scale * self.lam, support)
-                pose = self._pose(uv, mask, w, init=pose, iterations=2)
+                if self.joint_step:
+                    w, pose = self._weight_qp(uv, mask, pose, w, self.refit_scale * self.lam,
+                                              support, joint=True)
+                else:
+                    w = self._weight_qp(uv, mask, pose, w, self.refit_scale * self.lam,
+                                        support)
+                    pose = self._pose(uv, mask, w, init=pose, iterations=2)
         return pose, w
 
     def _solve_alternate(self, uv, z, mask):
@@ -277,7 +315,7 @@ class SequenceSolver:
         uv, z, mask = self.split(points)
         L = self.lifter
         with torch.no_grad():
-            if self.fit_mode == "joint":
+            if self.fit_mode in ("joint", "blocks"):
                 pose, w = self._solve_joint(uv, mask, init)
             else:
                 pose, w = self._solve_alternate(uv, z, mask)

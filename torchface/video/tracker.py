@@ -416,7 +416,8 @@ def track(
         calibration_frames: how many leading frames the neutral (and focal) is estimated from.
         chunk_size: frames per solver batch.
         tracker: a landmark tracker for image sources (default ``FaceTracker()``).
-        fit: ``"joint"`` (pose and weights fitted to the image together) or ``"alternate"``.
+        fit: ``"joint"`` (pose and weights fitted to the image together, Gauss-Newton),
+            ``"blocks"`` (the same, pose and weights in turn) or ``"alternate"``.
         refit: choose the support with a stronger penalty (3 x ``lam``) and re-fit the weights
             on it without the penalty (default); ``False``: the plain eq (9).
         estimate_focal: estimate the focal length when none is given (``False``:
