@@ -278,3 +278,56 @@ def test_neutral_frames_range(ict_rig, short):
     assert nf is not None and int(nf.min()) >= 0 and int(nf.max()) < 20
     with pytest.raises(ValueError, match="neutral_frames"):
         track(lt, ict_rig, neutral_frames=(20, 5))
+
+
+# ------------------------------------------------------------------ issue 10, second pass
+def _false(rig, result):
+    inactive = [i for i, n in enumerate(rig.names) if n not in ACTIVE]
+    return float(result.weights.double().numpy()[:, inactive].mean())
+
+
+def test_support_then_refit_beats_plain_eq9(ict_rig, short):
+    """The refit (support at 3 lambda, re-fitted without the penalty) activates fewer
+    inactive shapes than the plain eq (9), and reads the active ones no worse."""
+    W, _, lt = short
+    refit = track(lt, ict_rig, estimate_focal=False)
+    plain = track(lt, ict_rig, estimate_focal=False, refit=False)
+    assert _false(ict_rig, refit) < 0.5 * _false(ict_rig, plain), (
+        _false(ict_rig, refit), _false(ict_rig, plain))
+    assert _mae(ict_rig, refit, W) < _mae(ict_rig, plain, W), (
+        _mae(ict_rig, refit, W), _mae(ict_rig, plain, W))
+
+
+def test_joint_gauss_newton_beats_block_fit(ict_rig, short):
+    """Pose and weights in one Gauss-Newton step (fit="joint") against the same residual
+    minimised block by block (fit="blocks")."""
+    W, pose, lt = short
+    joint = track(lt, ict_rig, estimate_focal=False)
+    blocks = track(lt, ict_rig, estimate_focal=False, fit="blocks")
+    assert _mae(ict_rig, joint, W) < _mae(ict_rig, blocks, W), (
+        _mae(ict_rig, joint, W), _mae(ict_rig, blocks, W))
+
+
+def test_triangulated_neutral_recovers_depth(ict_rig, short, person):
+    """A neutral whose depths are off (as the network's z is at the eyes) is put right by
+    triangulating the landmarks over the head's motion."""
+    from torchface.video.solver import SequenceSolver
+
+    _, _, lt = short
+    sol = SequenceSolver(ict_rig, "ibug68", lt.image_size)
+    truth = torch.as_tensor(person, dtype=ict_rig.dtype)[sol.vertex_ids]
+    off = truth.clone()
+    g = torch.Generator().manual_seed(0)
+    width = float(truth[:, 0].max() - truth[:, 0].min())
+    off[:, 2] += 0.08 * width * torch.randn(truth.shape[0], generator=g, dtype=truth.dtype)
+    sol.lifter.set_neutral(off)
+    pts = torch.as_tensor(lt.landmarks)
+
+    def depth_error(n):
+        # the pose's gauge: compare relief (centred depth) only
+        dz = (n[:, 2] - n[:, 2].mean()) - (truth[:, 2] - truth[:, 2].mean())
+        return float(dz.abs().mean())
+
+    before = depth_error(sol.lifter.neutral)
+    after = depth_error(sol.triangulate_neutral(pts, rounds=2))
+    assert after < 0.7 * before, (before, after)
