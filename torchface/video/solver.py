@@ -446,10 +446,7 @@ class SequenceSolver:
             self.triangulate_neutral(points[idx], rounds=self.triangulate)
         return L.neutral
 
-    tri_depth_only = False
-    tri_fraction = 0.5
-
-    def triangulate_neutral(self, points: Tensor, rounds: int = 2, fraction: float | None = None,
+    def triangulate_neutral(self, points: Tensor, rounds: int = 2, fraction: float = 0.5,
                             ridge: float = 1e-3) -> Tensor:
         r"""Refine the person's neutral by triangulation over frames ``points (T, P, D)``.
 
@@ -470,7 +467,6 @@ class SequenceSolver:
         f = cam[0, 0]
         x = (uv[..., 0] - cam[0, 2]) / f
         y = -(uv[..., 1] - cam[1, 2]) / f
-        fraction = self.tri_fraction if fraction is None else fraction
         for _ in range(max(1, int(rounds))):
             sol = self.solve(points)
             w, pose = sol["weights"], sol["pose"]
@@ -492,11 +488,6 @@ class SequenceSolver:
             mu = ridge * A.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-12)
             A = A + mu[:, None, None] * torch.eye(3, dtype=A.dtype)
             N = torch.linalg.solve(A, (b + mu[:, None] * L.neutral)[..., None])[..., 0]
-            if self.tri_depth_only:
-                # only the depth moves: x, y stay the robust estimate's; the best z given them
-                a3 = A[..., 2, 2].clamp_min(1e-12)
-                z = (b[..., 2] + mu * L.neutral[:, 2] - (A[..., 2, :2] * L.neutral[:, :2]).sum(-1)) / a3
-                N = torch.cat([L.neutral[:, :2], z[:, None]], -1)
             L.set_neutral(torch.where(torch.isfinite(N), N, L.neutral))
         return L.neutral
 
