@@ -193,6 +193,13 @@ class SequenceSolver:
             iterations = L.pose_iterations if init is None else 2
         return solve_pose(X, uv, self.camera, weights=w, init=init, iterations=iterations)
 
+    def _deltas_t(self, like: Tensor) -> Tensor:
+        """The basis as ``(K, 3, N)`` (cached per basis tensor)."""
+        D = self.lifter.deltas
+        if getattr(self, "_dt_src", None) is not D or self._dt.dtype != like.dtype:
+            self._dt_src, self._dt = D, D.permute(1, 2, 0).contiguous().to(like)
+        return self._dt
+
     def _weight_qp(self, uv, mask, pose, w0, lam, upper, joint=False):
         """The box-QP of the weights on the image residual linearised at ``(pose, w0)``.
 
@@ -212,32 +219,37 @@ class SequenceSolver:
         P = X @ R.transpose(-1, -2) + pose[:, None, 3:]
         d = (-P[..., 2]).clamp_min(1e-9)
         px, py = P[..., 0] / d, P[..., 1] / d
-        # d proj / d P, times the depth (the residual in rig units at the point's depth)
-        RD = torch.einsum("bij,nkj->bkin", R, L.deltas.to(uv))  # (B, K, 3, N)
-        Jx = RD[:, :, 0] + px[..., None] * RD[:, :, 2]
-        Jy = RD[:, :, 1] + py[..., None] * RD[:, :, 2]
-        m = mask.to(uv.dtype)[..., None]
-        A = torch.cat([Jx * m, Jy * m], 1)  # (B, 2K, N)
-        e = torch.cat([(px - x) * d * m[..., 0], (py - y) * d * m[..., 0]], 1)  # (B, 2K)
+        m = mask.to(uv.dtype)
+        # d proj / d P, times the depth (the residual in rig units at the point's depth), as
+        # a row per point applied to that point's deltas: J_x = (R_0 + px R_2) D_k, ...
+        Dt = self._deltas_t(uv)  # (K, 3, N)
+        cx = (R[:, None, 0] + px[..., None] * R[:, None, 2]) * m[..., None]
+        cy = (R[:, None, 1] + py[..., None] * R[:, None, 2]) * m[..., None]
+        Jx = torch.einsum("bkj,kjn->bkn", cx, Dt)
+        Jy = torch.einsum("bkj,kjn->bkn", cy, Dt)
+        ex, ey = (px - x) * d * m, (py - y) * d * m
+        H = Jx.transpose(-1, -2) @ Jx + Jy.transpose(-1, -2) @ Jy  # (B, N, N)
+        g = (Jx.transpose(-1, -2) @ ex[..., None] + Jy.transpose(-1, -2) @ ey[..., None])
         if joint:
             # d(residual)/d(rotation update, translation), residual in rig units
             a = P - pose[:, None, 3:]
             ax, ay, az = a.unbind(-1)
             one, zero = torch.ones_like(px), torch.zeros_like(px)
-            Jpx = torch.stack([px * ay, az - px * ax, -ay, one, zero, px], -1)
-            Jpy = torch.stack([py * ay - az, -py * ax, ax, zero, one, py], -1)
-            Jp = torch.cat([Jpx * m, Jpy * m], 1)  # (B, 2K, 6)
-            Hpp = Jp.transpose(-1, -2) @ Jp
+            Jpx = torch.stack([px * ay, az - px * ax, -ay, one, zero, px], -1) * m[..., None]
+            Jpy = torch.stack([py * ay - az, -py * ax, ax, zero, one, py], -1) * m[..., None]
+            Hpp = Jpx.transpose(-1, -2) @ Jpx + Jpy.transpose(-1, -2) @ Jpy
             Hpp = Hpp + 1e-6 * torch.diag_embed(Hpp.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12))
-            Gp = torch.linalg.solve(Hpp, Jp.transpose(-1, -2) @ torch.cat([A, e[..., None]], -1))
-            A = A - Jp @ Gp[..., :-1]
-            e = e - (Jp @ Gp[..., -1:]).squeeze(-1)
-        b = e - (A @ w0[..., None]).squeeze(-1)
+            C = Jpx.transpose(-1, -2) @ Jx + Jpy.transpose(-1, -2) @ Jy  # (B, 6, N)
+            gp = Jpx.transpose(-1, -2) @ ex[..., None] + Jpy.transpose(-1, -2) @ ey[..., None]
+            Gp = torch.linalg.solve(Hpp, torch.cat([C, gp], -1))  # (B, 6, N + 1)
+            # the Schur complement: the weights' problem with the pose step optimal for them
+            H = H - C.transpose(-1, -2) @ Gp[..., :-1]
+            g = g - C.transpose(-1, -2) @ Gp[..., -1:]
         n = mask.sum(-1).clamp_min(1).to(uv.dtype)[:, None, None]
         # 1.5: two of three coordinates are seen; keeps lambda on the scale of a 3D sketch
         scale = 1.5 / (n * self._s2)
-        Q = 2 * scale * (A.transpose(-1, -2) @ A)
-        q = 2 * scale[..., 0] * (A.transpose(-1, -2) @ b[..., None]).squeeze(-1) + lam
+        Q = 2 * scale * H
+        q = 2 * scale[..., 0] * (g[..., 0] - (H @ w0[..., None])[..., 0]) + lam
         if self.gamma:
             Q = Q + 2 * lam * self.gamma * torch.eye(Q.shape[-1], dtype=Q.dtype,
                                                      device=Q.device)
