@@ -454,7 +454,7 @@ class SequenceSolver:
         _, used, act = self.neutral_from(points[idx], quantile=quantile)
         self.neutral_frames = idx[used] + first_index
         self.neutral_activation = act
-        if self.triangulate:
+        if self.triangulate and idx.numel() >= 8:  # depth needs a few views of the head
             self.triangulate_neutral(points[idx], rounds=self.triangulate)
         return L.neutral
 
