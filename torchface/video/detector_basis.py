@@ -146,4 +146,3 @@ def shape_gains(rig_deltas: Tensor, seen: Tensor, lo: float = 0.25, hi: float = 
     num = ((a * b).sum(-1) * big).sum(-1)
     den = ((a * a).sum(-1) * big).sum(-1).clamp_min(1e-12)
     return (num / den).clamp(lo, hi)
-
