@@ -4,19 +4,28 @@ Two fits of the same model, the person's landmarks ``X(w) = N_p + D w`` (``N_p``
 neutral at the landmark vertices, ``D`` the rig's deltas there) seen through a pinhole camera:
 
 * ``fit="joint"`` (default): the reprojection error is minimised over head pose and weights
-  together. Each iteration is one Levenberg-Marquardt step of the pose on the current face,
-  then the exact box-QP of eq (9) on the image residual linearised in the weights (the
-  projection's Jacobian times the deltas, the residual scaled by each point's depth so it is
-  in rig units and ``lambda`` keeps its meaning); it stops when no frame's weights move by
-  more than ``tol`` (or after ``max_iter``). All frames of a batch at once, each warm-started
-  from the previous batch's last frame where given.
+  together by Gauss-Newton: each iteration linearises the image residual (scaled by each
+  point's depth, so it is in rig units and ``lambda`` keeps its meaning) in the pose and the
+  weights, eliminates the pose step (the Schur complement of its 6 x 6 normal equations),
+  solves the **exact box-QP of eq (9)** on what remains, and takes the pose step that goes
+  with those weights. One objective for both, every point counted alike; it stops when no
+  frame's weights move by more than ``tol`` (or after ``max_iter``). All frames of a batch at
+  once, each warm-started from ``init`` where given.
+* ``fit="blocks"``: the same residual, minimised block by block: a rigidity-weighted
+  Levenberg-Marquardt step of the pose on the current face, then the weights' box-QP with
+  the pose held (the previous default; slower, and its rigidity weights give the pose its
+  own objective, so brows and pitch settle elsewhere).
 * ``fit="alternate"``: the earlier fixed alternation: pose on the current face, lift the
   landmarks to 3D at the face's depth (:class:`~torchface.video.lift.Lifter`), eq (9) on that
   3D sketch, ``iterations`` times.
 
-Against the L1 penalty's shrinkage, ``refit=True`` re-solves each frame's weights on
-the support the penalty chose with a penalty a tenth as large; ``refit=False`` is the plain
-eq (9).
+Against the L1 penalty's shrinkage, ``refit=True`` (default) chooses each frame's support
+with a penalty three times ``lambda`` (fewer false activations) and re-solves the weights on
+that support without the penalty (no shrinkage); ``refit=False`` is the paper's plain eq (9).
+
+The person's neutral is refined by triangulation (:meth:`SequenceSolver.triangulate_neutral`)
+after the robust estimate, so each landmark's depth is the one that explains how it moves as
+the head turns, not the network's reported ``z``.
 
 Points whose image position is NaN are missing: they take no part in that frame's pose or fit.
 """
@@ -32,6 +41,7 @@ from torchface.video.lift import (
     axis_angle_to_matrix,
     camera_matrix,
     estimate_neutral,
+    matrix_to_axis_angle,
     project,
     solve_pose,
 )
@@ -39,7 +49,7 @@ from torchface.video.schemes import SCHEMES
 
 __all__ = ["SequenceSolver", "correspondence"]
 
-FITS = ("joint", "alternate")
+FITS = ("joint", "blocks", "alternate")
 BASES = ("rig", "detector", "gain")
 
 
@@ -66,8 +76,11 @@ class SequenceSolver:
         camera: ``(3, 3)`` intrinsics (overrides ``focal``).
         lam, gamma, lower, upper, solver: eq (9) (:func:`~torchface.core.fit.fit_weights`).
         iterations: pose/expression alternations per frame (``fit="alternate"``).
-        fit: ``"joint"`` or ``"alternate"``.
-        refit: re-fit the weights on their support with a tenth of the penalty.
+        fit: ``"joint"``, ``"blocks"`` or ``"alternate"``.
+        refit: choose the support at ``3 lam``, re-fit the weights on it without the penalty
+            (``False``: plain eq 9).
+        triangulate: rounds of :meth:`triangulate_neutral` after the neutral's estimate
+            (joint fit; 0: off).
         max_iter, tol: the joint fit's iteration cap and weight-change tolerance.
         basis: ``"rig"`` (the rig's deltas at the landmarks) or ``"detector"`` (the same
             shapes as the landmark network reports them,
@@ -81,8 +94,9 @@ class SequenceSolver:
 
     def __init__(self, rig, scheme: str, image_size, *, focal=None, camera=None, lam=None,
                  gamma=0.0, lower=0.0, upper=1.0, solver="exact", iterations: int = 3,
-                 fit: str = "joint", refit: bool = False, max_iter: int = 12,
-                 tol: float = 2e-3, basis: str = "gain", models_dir=None) -> None:
+                 fit: str = "joint", refit: bool = True, max_iter: int = 12,
+                 tol: float = 2e-3, basis: str = "gain", models_dir=None,
+                 triangulate: int = 2) -> None:
         from torchface.core.fit import default_lambda
 
         if fit not in FITS:
@@ -109,6 +123,15 @@ class SequenceSolver:
         self.iterations = max(1, int(iterations))
         self.fit_mode = fit
         self.refit = bool(refit)
+        # refit: support = weights over refit_min at refit_select x lambda, then refitted at
+        # refit_scale x lambda (tried on the known-truth clips: 1e-3 / 1 / 0.1 loses to the
+        # plain fit, 0.1 / 3 / 0 wins; docs/tracking.md)
+        self.refit_min, self.refit_select, self.refit_scale = 0.1, 3.0, 0.0
+        # the lifted neutral's depth is the network's z for MediaPipe schemes (refined by
+        # triangulation), the rig's own for 2D schemes (kept: triangulating it costs MAE on
+        # the tests' 2D track, 0.034 -> 0.052)
+        self.triangulate = int(triangulate) if scheme.startswith("mediapipe") else 0
+        self.joint_step = fit == "joint"
         self.max_iter = int(max_iter)
         self.tol = float(tol)
         self.uses_z = scheme.startswith("mediapipe")
@@ -170,8 +193,20 @@ class SequenceSolver:
             iterations = L.pose_iterations if init is None else 2
         return solve_pose(X, uv, self.camera, weights=w, init=init, iterations=iterations)
 
-    def _weight_qp(self, uv, mask, pose, w0, lam, upper):
-        """The box-QP of the weights on the image residual linearised at ``(pose, w0)``."""
+    def _deltas_t(self, like: Tensor) -> Tensor:
+        """The basis as ``(K, 3, N)`` (cached per basis tensor)."""
+        D = self.lifter.deltas
+        if getattr(self, "_dt_src", None) is not D or self._dt.dtype != like.dtype:
+            self._dt_src, self._dt = D, D.permute(1, 2, 0).contiguous().to(like)
+        return self._dt
+
+    def _weight_qp(self, uv, mask, pose, w0, lam, upper, joint=False):
+        """The box-QP of the weights on the image residual linearised at ``(pose, w0)``.
+
+        ``joint=True``: one Gauss-Newton step of pose and weights together: the residual is
+        linearised in the pose as well, the pose step eliminated (its normal equations solved
+        for any weights: the Schur complement), the box-QP solved on what remains, and the
+        pose step recovered from the weights; returns ``(weights, pose)``."""
         from torchface.core.solvers import solve_box_qp
 
         L = self.lifter
@@ -184,23 +219,46 @@ class SequenceSolver:
         P = X @ R.transpose(-1, -2) + pose[:, None, 3:]
         d = (-P[..., 2]).clamp_min(1e-9)
         px, py = P[..., 0] / d, P[..., 1] / d
-        # d proj / d P, times the depth (the residual in rig units at the point's depth)
-        RD = torch.einsum("bij,nkj->bkin", R, L.deltas.to(uv))  # (B, K, 3, N)
-        Jx = RD[:, :, 0] + px[..., None] * RD[:, :, 2]
-        Jy = RD[:, :, 1] + py[..., None] * RD[:, :, 2]
-        m = mask.to(uv.dtype)[..., None]
-        A = torch.cat([Jx * m, Jy * m], 1)  # (B, 2K, N)
-        e = torch.cat([(px - x) * d * m[..., 0], (py - y) * d * m[..., 0]], 1)  # (B, 2K)
-        b = e - (A @ w0[..., None]).squeeze(-1)
+        m = mask.to(uv.dtype)
+        # d proj / d P, times the depth (the residual in rig units at the point's depth), as
+        # a row per point applied to that point's deltas: J_x = (R_0 + px R_2) D_k, ...
+        Dt = self._deltas_t(uv)  # (K, 3, N)
+        cx = (R[:, None, 0] + px[..., None] * R[:, None, 2]) * m[..., None]
+        cy = (R[:, None, 1] + py[..., None] * R[:, None, 2]) * m[..., None]
+        Jx = torch.einsum("bkj,kjn->bkn", cx, Dt)
+        Jy = torch.einsum("bkj,kjn->bkn", cy, Dt)
+        ex, ey = (px - x) * d * m, (py - y) * d * m
+        H = Jx.transpose(-1, -2) @ Jx + Jy.transpose(-1, -2) @ Jy  # (B, N, N)
+        g = (Jx.transpose(-1, -2) @ ex[..., None] + Jy.transpose(-1, -2) @ ey[..., None])
+        if joint:
+            # d(residual)/d(rotation update, translation), residual in rig units
+            a = P - pose[:, None, 3:]
+            ax, ay, az = a.unbind(-1)
+            one, zero = torch.ones_like(px), torch.zeros_like(px)
+            Jpx = torch.stack([px * ay, az - px * ax, -ay, one, zero, px], -1) * m[..., None]
+            Jpy = torch.stack([py * ay - az, -py * ax, ax, zero, one, py], -1) * m[..., None]
+            Hpp = Jpx.transpose(-1, -2) @ Jpx + Jpy.transpose(-1, -2) @ Jpy
+            Hpp = Hpp + 1e-6 * torch.diag_embed(Hpp.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12))
+            C = Jpx.transpose(-1, -2) @ Jx + Jpy.transpose(-1, -2) @ Jy  # (B, 6, N)
+            gp = Jpx.transpose(-1, -2) @ ex[..., None] + Jpy.transpose(-1, -2) @ ey[..., None]
+            Gp = torch.linalg.solve(Hpp, torch.cat([C, gp], -1))  # (B, 6, N + 1)
+            # the Schur complement: the weights' problem with the pose step optimal for them
+            H = H - C.transpose(-1, -2) @ Gp[..., :-1]
+            g = g - C.transpose(-1, -2) @ Gp[..., -1:]
         n = mask.sum(-1).clamp_min(1).to(uv.dtype)[:, None, None]
         # 1.5: two of three coordinates are seen; keeps lambda on the scale of a 3D sketch
         scale = 1.5 / (n * self._s2)
-        Q = 2 * scale * (A.transpose(-1, -2) @ A)
-        q = 2 * scale[..., 0] * (A.transpose(-1, -2) @ b[..., None]).squeeze(-1) + lam
+        Q = 2 * scale * H
+        q = 2 * scale[..., 0] * (g[..., 0] - (H @ w0[..., None])[..., 0]) + lam
         if self.gamma:
             Q = Q + 2 * lam * self.gamma * torch.eye(Q.shape[-1], dtype=Q.dtype,
                                                      device=Q.device)
-        return solve_box_qp(Q, q, self.lower, upper, init=w0)
+        w = solve_box_qp(Q, q, self.lower, upper, init=w0)
+        if not joint:
+            return w
+        step = -(Gp[..., -1] + (Gp[..., :-1] @ (w - w0)[..., None]).squeeze(-1))
+        R_new = axis_angle_to_matrix(step[:, :3]) @ R
+        return w, torch.cat([matrix_to_axis_angle(R_new), pose[:, 3:] + step[:, 3:]], -1)
 
     def _solve_joint(self, uv, mask, init=None):
         B = uv.shape[0]
@@ -213,9 +271,14 @@ class SequenceSolver:
             pose, w = init
             pose = self._pose(uv, mask, w, init=pose)
         upper = self.upper
+        # with the refit, the penalty only chooses the support: a stronger one
+        lam = self.lam * (self.refit_select if self.refit else 1.0)
         for it in range(self.max_iter):
-            w_new = self._weight_qp(uv, mask, pose, w, self.lam, upper)
-            pose = self._pose(uv, mask, w_new, init=pose, iterations=2)
+            if self.joint_step:
+                w_new, pose = self._weight_qp(uv, mask, pose, w, lam, upper, joint=True)
+            else:
+                w_new = self._weight_qp(uv, mask, pose, w, lam, upper)
+                pose = self._pose(uv, mask, w_new, init=pose, iterations=2)
             delta = float((w_new - w).abs().max()) if B else 0.0
             w = w_new
             if it and delta < self.tol:
@@ -223,10 +286,16 @@ class SequenceSolver:
         if self.refit:
             # the penalty picked the support; its shrinkage of the weights is undone
             hi = self.upper if self.upper is not None else float("inf")
-            support = torch.where(w > 1e-3, torch.full_like(w, hi), torch.zeros_like(w))
+            support = torch.where(w > self.refit_min, torch.full_like(w, hi), torch.zeros_like(w))
+            w = torch.minimum(w, support)
             for _ in range(2):
-                w = self._weight_qp(uv, mask, pose, w, 0.1 * self.lam, support)
-                pose = self._pose(uv, mask, w, init=pose, iterations=2)
+                if self.joint_step:
+                    w, pose = self._weight_qp(uv, mask, pose, w, self.refit_scale * self.lam,
+                                              support, joint=True)
+                else:
+                    w = self._weight_qp(uv, mask, pose, w, self.refit_scale * self.lam,
+                                        support)
+                    pose = self._pose(uv, mask, w, init=pose, iterations=2)
         return pose, w
 
     def _solve_alternate(self, uv, z, mask):
@@ -261,7 +330,7 @@ class SequenceSolver:
         uv, z, mask = self.split(points)
         L = self.lifter
         with torch.no_grad():
-            if self.fit_mode == "joint":
+            if self.fit_mode in ("joint", "blocks"):
                 pose, w = self._solve_joint(uv, mask, init)
             else:
                 pose, w = self._solve_alternate(uv, z, mask)
@@ -385,6 +454,53 @@ class SequenceSolver:
         _, used, act = self.neutral_from(points[idx], quantile=quantile)
         self.neutral_frames = idx[used] + first_index
         self.neutral_activation = act
+        if self.triangulate and idx.numel() >= 8:  # depth needs a few views of the head
+            self.triangulate_neutral(points[idx], rounds=self.triangulate)
+        return L.neutral
+
+    def triangulate_neutral(self, points: Tensor, rounds: int = 2, fraction: float = 0.5,
+                            ridge: float = 1e-3) -> Tensor:
+        r"""Refine the person's neutral by triangulation over frames ``points (T, P, D)``.
+
+        The lifted neutral takes each point's depth from the network's ``z`` (or the rig);
+        a point whose reported depth is off (an eye contour drawn on the eyeball rather than
+        the lid) then moves in the image as the head turns in a way no pose explains, and
+        the weights absorb it (``eyeLookIn`` following yaw). Here each round fits pose and
+        weights, takes the least expressive ``fraction`` of the frames, and solves for each
+        landmark's rig-frame position ``N_k`` that best reprojects, with the fitted pose and
+        expression held (``proj(R (N_k + D_k w) + t) = x``, linear in ``N_k`` once
+        multiplied out by the depth; each frame's rows divided by its depth so the error is
+        the reprojection error; a small ``ridge`` towards the current neutral keeps points
+        seen from one direction only in place). Sets and returns the ``(K, 3)`` neutral.
+        """
+        L = self.lifter
+        uv, _, mask = self.split(points)
+        cam = self.camera.to(uv)
+        f = cam[0, 0]
+        x = (uv[..., 0] - cam[0, 2]) / f
+        y = -(uv[..., 1] - cam[1, 2]) / f
+        for _ in range(max(1, int(rounds))):
+            sol = self.solve(points)
+            w, pose = sol["weights"], sol["pose"]
+            k = max(min(8, w.shape[0]), int(round(fraction * w.shape[0])))
+            sel = torch.argsort(w.sum(-1), stable=True)[:k]
+            w, pose, xs, ys, m = w[sel], pose[sel], x[sel], y[sel], mask[sel].to(uv.dtype)
+            R = axis_angle_to_matrix(pose[:, :3])
+            expr = torch.einsum("tn,nkc->tkc", w.to(L.deltas), L.deltas)
+            c = torch.einsum("tij,tkj->tki", R, expr) + pose[:, None, 3:]
+            P = torch.einsum("tij,kj->tki", R, L.neutral) + c
+            m = m / (-P[..., 2]).clamp_min(1e-9).pow(2)
+            a1 = R[:, None, 0] + xs[..., None] * R[:, None, 2]
+            a2 = R[:, None, 1] + ys[..., None] * R[:, None, 2]
+            r1 = -(c[..., 0] + xs * c[..., 2])
+            r2 = -(c[..., 1] + ys * c[..., 2])
+            A = (torch.einsum("tk,tki,tkj->kij", m, a1, a1)
+                 + torch.einsum("tk,tki,tkj->kij", m, a2, a2))
+            b = torch.einsum("tk,tki,tk->ki", m, a1, r1) + torch.einsum("tk,tki,tk->ki", m, a2, r2)
+            mu = ridge * A.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-12)
+            A = A + mu[:, None, None] * torch.eye(3, dtype=A.dtype)
+            N = torch.linalg.solve(A, (b + mu[:, None] * L.neutral)[..., None])[..., 0]
+            L.set_neutral(torch.where(torch.isfinite(N), N, L.neutral))
         return L.neutral
 
     def project_fitted(self, pose: Tensor, weights: Tensor) -> Tensor:
