@@ -72,9 +72,12 @@ def test_box_qp_is_exact_on_random_problems():
         assert ((w == 0) | (w == 1)).any() and (w >= 0).all() and (w <= 1).all()
 
 
-def test_frame_fit_matches_the_sequence_solver(feat_media, models_dir, builtin_rig):
-    """Live's NumPy fit of one frame is the solver's joint fit warm-started from the previous
-    frame, on the same landmarks of a real clip (float64 here, float32 there)."""
+@pytest.mark.parametrize("options", [{}, {"fit": "blocks", "refit": False}],
+                         ids=["joint-refit", "blocks"])
+def test_frame_fit_matches_the_sequence_solver(feat_media, models_dir, builtin_rig, options):
+    """Live's NumPy fit of one frame is the solver's fit (the default Gauss-Newton joint fit
+    with its refit, and the block fit) warm-started from the previous frame, on the same
+    landmarks of a real clip (float64 here, float32 there)."""
     import torch
 
     from torchface.video.detector import FaceTracker
@@ -83,7 +86,7 @@ def test_frame_fit_matches_the_sequence_solver(feat_media, models_dir, builtin_r
 
     tracker = FaceTracker(model="478")
     pts = torch.from_numpy(np.stack([tracker(f).landmarks for f in _clip_frames(feat_media, 14)]))
-    sol = SequenceSolver(builtin_rig, "mediapipe468", (640, 360))
+    sol = SequenceSolver(builtin_rig, "mediapipe468", (640, 360), **options)
     sol.calibrate(pts[:8], torch.ones(8, dtype=torch.bool))
     fit = FrameFit(sol)
     r = sol.solve(pts[8:9])

@@ -3,18 +3,23 @@ r"""One frame's joint fit of head pose and weights, in NumPy, for live tracking.
 :class:`~torchface.video.solver.SequenceSolver` fits batches of frames with torch; for one
 frame its tensors are tiny (``K`` landmarks, ``N`` shapes) and the time goes to the per-call
 overhead of torch's small operations (about 25 ms a frame on one core, against a frame budget
-of 33 ms). :class:`FrameFit` runs the *same* fit (``fit="joint"``) for a single frame started
-from the previous frame's result, on the solver's own data (the person's neutral, the
-detector-gain deltas, the rigidity weights, the camera, lambda, gamma and the bounds), in
-float64 NumPy with OpenCV's Rodrigues formula:
+of 33 ms). :class:`FrameFit` runs the *same* fit (``fit="joint"`` or ``"blocks"``, with the
+solver's refit setting) for a single frame started from the previous frame's result, on the
+solver's own data
+(the person's neutral, the detector-gain deltas, the rigidity weights, the camera, lambda,
+gamma and the bounds), in float64 NumPy with OpenCV's Rodrigues formula:
 
-* the pose: Levenberg-Marquardt on a left-multiplicative rotation update, 2 steps a round
-  (:func:`~torchface.video.lift.solve_pose` for one frame);
-* the weights: the exact box-QP of eq (9) on the image residual linearised at the current pose
-  and weights (each point's residual scaled by its depth, so lambda keeps its meaning), solved
-  by block principal pivoting started from the previous weights' active set
-  (:func:`~torchface.core.solvers.solve_box_qp`'s method for one problem);
-* rounds until no weight moves by more than the solver's ``tol`` (at most ``max_iter``).
+* ``fit="joint"`` (the default): rounds of one Gauss-Newton step of pose and weights together:
+  the image residual (each point's scaled by its depth, so lambda keeps its meaning) is
+  linearised in both, the pose step is eliminated through the Schur complement of its 6x6
+  normal equations, the exact box-QP of eq (9) is solved on what remains, by block principal
+  pivoting started from the previous weights' active set (:func:`box_qp`, the method of
+  :func:`~torchface.core.solvers.solve_box_qp` for one problem), and the pose step follows;
+* ``fit="blocks"``: the weights' box-QP at the current pose, then 2 Levenberg-Marquardt steps
+  of the pose (:func:`~torchface.video.lift.solve_pose` for one frame);
+* rounds until no weight moves by more than the solver's ``tol`` (at most ``max_iter``); with
+  ``refit`` the penalty (3 x lambda) only picks the support, whose weights are then fitted
+  again without it (2 more rounds), as the solver does.
 
 On the py-feat clips it agrees with ``SequenceSolver.solve(points, init=...)`` to about 1e-3
 in the weights (float32 there, float64 here) at about a tenth of the time.
@@ -107,16 +112,18 @@ class FrameFit:
     """The joint pose-and-weights fit of one frame on a solver's data (module docstring).
 
     Args:
-        solver: a :class:`~torchface.video.solver.SequenceSolver` (``fit="joint"``); its
+        solver: a :class:`~torchface.video.solver.SequenceSolver` (``fit="joint"`` or
+            ``"blocks"``, its ``refit`` as set); its
             current neutral is read at construction and by :meth:`sync`.
 
     Raises:
-        ValueError: a solver with ``refit=True`` or ``fit="alternate"`` (not this fit).
+        ValueError: a solver with ``fit="alternate"`` (not this fit).
     """
 
     def __init__(self, solver) -> None:
-        if solver.fit_mode != "joint" or solver.refit:
-            raise ValueError("FrameFit reproduces fit='joint' without refit only")
+        if solver.fit_mode not in ("joint", "blocks"):
+            raise ValueError(f"FrameFit reproduces fit='joint' or 'blocks', not "
+                             f"{solver.fit_mode!r}")
         self.solver = solver
         L = solver.lifter
         self.deltas = L.deltas.double().cpu().numpy()  # (N, K, 3), detector gains applied
@@ -183,8 +190,10 @@ class FrameFit:
                 lam = min(lam * 10, 1e7)
         return R, t
 
-    def _weights(self, x, mask, R, t, w0):
-        """The box-QP of eq (9) linearised at ``(R, t, w0)``."""
+    def _weights(self, x, mask, R, t, w0, lam, upper, joint=False):
+        """The box-QP of eq (9) linearised at ``(R, t, w0)``; ``joint=True``: one
+        Gauss-Newton step of pose and weights together (the pose step eliminated through the
+        Schur complement of its 6x6 normal equations), returning ``(w, R, t)``."""
         sol = self.solver
         P = self.shape(w0) @ R.T + t
         d = np.maximum(-P[:, 2], 1e-9)
@@ -200,14 +209,40 @@ class FrameFit:
         Jy = ay[:, :1] * Dk[0] + ay[:, 1:2] * Dk[1] + ay[:, 2:] * Dk[2]
         A = np.concatenate([Jx, Jy])  # (2K, N)
         e = np.concatenate([(px - x[:, 0]) * d * m, (py - x[:, 1]) * d * m])
+        H, g = _mm(A.T, A), _mm(A.T, e[:, None])[:, 0]
+        if joint:
+            # d(residual)/d(rotation update, translation), residual in rig units
+            bx, by, bz = (P - t).T
+            one, zero = np.ones_like(px), np.zeros_like(px)
+            Jp = np.concatenate([
+                np.stack([px * by, bz - px * bx, -by, one, zero, px], 1) * m[:, None],
+                np.stack([py * by - bz, -py * bx, bx, zero, one, py], 1) * m[:, None]])
+            Hpp = Jp.T @ Jp
+            Hpp = Hpp + 1e-6 * np.diag(np.maximum(np.diag(Hpp), 1e-12))
+            C = _mm(Jp.T, A)  # (6, N)
+            Gp = np.linalg.solve(Hpp, np.concatenate([C, (Jp.T @ e)[:, None]], 1))
+            # the Schur complement: the weights' problem with the pose step optimal for them
+            H = H - C.T @ Gp[:, :-1]
+            g = g - C.T @ Gp[:, -1]
         scale = 1.5 / (max(float(m.sum()), 1.0) * self._s2)
-        AtA = _mm(A.T, A)
         # the residual linearised at w0 is A (w - w0) + e
-        Q = 2 * scale * AtA
-        q = 2 * scale * (_mm(A.T, e) - AtA @ w0) + sol.lam
+        Q = 2 * scale * H
+        q = 2 * scale * (g - H @ w0) + lam
         if sol.gamma:
-            Q = Q + 2 * sol.lam * sol.gamma * np.eye(N)
-        return box_qp(Q, q, self.lower, self.upper, w0)
+            Q = Q + 2 * lam * sol.gamma * np.eye(N)
+        w = box_qp(Q, q, self.lower, upper, w0)
+        if not joint:
+            return w
+        step = -(Gp[:, -1] + Gp[:, :-1] @ (w - w0))
+        return w, _rotation(step[:3]) @ R, t + step[3:]
+
+    def _step(self, x, mask, sw, R, t, w, lam, upper):
+        """One round of the solver's fit: the joint Gauss-Newton step, or (``fit="blocks"``)
+        the weights' box-QP then two LM steps of the pose."""
+        if self.solver.joint_step:
+            return self._weights(x, mask, R, t, w, lam, upper, joint=True)
+        w = self._weights(x, mask, R, t, w, lam, upper)
+        return (w, *self._pose(self.shape(w), x, sw, R, t, 2))
 
     def solve(self, uv: np.ndarray, pose: np.ndarray, weights: np.ndarray):
         """Pose and weights of one frame, from the previous frame's.
@@ -231,13 +266,20 @@ class FrameFit:
         R, t = _rotation(pose[:3]), np.asarray(pose[3:], np.float64).copy()
         w = np.clip(np.asarray(weights, np.float64), self.lower, self.upper)
         R, t = self._pose(self.shape(w), x, sw, R, t, 2)
+        # with the refit, the penalty only chooses the support: a stronger one
+        lam = sol.lam * (sol.refit_select if sol.refit else 1.0)
         for it in range(sol.max_iter):
-            w_new = self._weights(x, mask, R, t, w)
-            R, t = self._pose(self.shape(w_new), x, sw, R, t, 2)
+            w_new, R, t = self._step(x, mask, sw, R, t, w, lam, self.upper)
             delta = float(np.abs(w_new - w).max(initial=0.0))
             w = w_new
             if it and delta < sol.tol:
                 break
+        if sol.refit:
+            # the penalty picked the support; its shrinkage of the weights is undone
+            support = np.where(w > sol.refit_min, self.upper, 0.0)
+            w = np.minimum(w, support)
+            for _ in range(2):
+                w, R, t = self._step(x, mask, sw, R, t, w, sol.refit_scale * sol.lam, support)
         pose = np.concatenate([_rvec(R), t])
         return pose, w, self.residual(uv, mask, pose, w)
 
