@@ -14,6 +14,17 @@ ICT_HEAD = ICT_DIR / "ict_head.npz"
 ICT_MINI = ICT_DIR / "FaceXModel-mini"
 
 
+# fixtures that cost seconds to build: every test that uses one is a `slow` test (the quick
+# loop, `python -m pytest -q -m "not slow"`, leaves them out; the full suite runs them)
+SLOW_FIXTURES = {"remeshed_case"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
 def _need(path: Path) -> Path:
     if not path.exists():
         pytest.skip(f"test data {path} is absent (it lives in ../shared/data, see its README)")

@@ -21,6 +21,7 @@ def sketches(ict_rig):
     return [(S[i], W[i]) for i in range(3)]
 
 
+@pytest.mark.slow
 def test_landmarks_both_rebuilds_give_sensible_full_mesh_rms(ict_rig, sketches):
     lm = ict_rig.landmarks["ibug68"]
     assert lm.numel() == 68
@@ -62,6 +63,7 @@ def test_landmarks_both_rebuilds_give_sensible_full_mesh_rms(ict_rig, sketches):
     assert sum(ratios) / len(ratios) < 0.8  # about 0.55-0.65 over seeds 0-3
 
 
+@pytest.mark.slow
 def test_suggested_gamma_on_landmarks_keeps_the_expression(ict_rig):
     """On 68 landmarks with the Laplacian rebuild, the suggested gamma's face is the sketch's
     expression, not a nearly neutral one (issue 13): the suggestion is made on the weights'

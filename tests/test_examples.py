@@ -55,6 +55,7 @@ def test_sketch_to_expression_builtin(tmp_path, capsys):
     assert (tmp_path / "optimized.obj").exists() and "optimized.obj" in out
 
 
+@pytest.mark.slow
 def test_sketch_to_expression_ict_folder(ict_mini_path, tmp_path, capsys):
     out = _run("sketch_to_expression.py", ["--rig", str(ict_mini_path), "--landmarks",
                                            "--expressions", "jawOpen", "mouthSmile_L",

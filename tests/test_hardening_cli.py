@@ -325,6 +325,7 @@ def test_identical_points_are_not_a_face(capsys, tmp_path, short_track):
     assert not found[10:13].any() and found[:10].all() and found[13:].all()
 
 
+@pytest.mark.slow
 def test_openface_csv_needs_and_takes_image_size(capsys, tmp_path, feat_media):
     csv = feat_media / "OpenFace_Test.csv"
     code, _, err = _run(capsys, "track", csv, "--out", tmp_path / "a", "--no-preview")
@@ -420,6 +421,7 @@ def test_two_runs_one_folder_kill_and_resume(capsys, rig, tmp_path):
     assert not (out / LOCK_NAME).exists()
 
 
+@pytest.mark.slow
 def test_resume_refuses_edited_or_damaged(capsys, tmp_path, short_track):
     from torchface.export.csv import read_weights_csv
 

@@ -92,6 +92,7 @@ def test_one_space_many_sketches_and_a_fixed_gamma(ict_rig, case):
     assert np.abs(res2.weights.double().numpy() - w2).mean() <= 0.05
 
 
+@pytest.mark.slow
 def test_same_topology_skips_registration(ict, ict_rig):
     # the rig's own mesh as a new identity in mm, rotated: no landmarks needed
     target = _target(ict, 2, subdivisions=0, num_vertices=10**6)  # decimates nothing

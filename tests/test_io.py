@@ -8,6 +8,7 @@ from torchface.io.obj import read_obj, write_obj
 from torchface.io.rigs import load_rig, save_rig
 
 
+@pytest.mark.slow
 def test_ict_folder_matches_npz(ict_rig, ict_mini_path):
     names = ["jawOpen", "mouthSmile_L", "eyeBlink_R"]
     rig = load_rig(ict_mini_path, expressions=names)
@@ -20,6 +21,7 @@ def test_ict_folder_matches_npz(ict_rig, ict_mini_path):
     assert head.num_vertices == 26719
 
 
+@pytest.mark.slow
 def test_partial_ict_folder_loads_what_it_has(ict_mini_path):
     # the mini kit lists all 53 expressions but ships three OBJs: those load, with a warning
     with pytest.warns(UserWarning, match="partial kit: 50 of the 53"):
@@ -46,6 +48,7 @@ def _obj_folder(tmp_path, ict_rig, names):
     return sub
 
 
+@pytest.mark.slow
 def test_obj_folder(ict_rig, tmp_path):
     names = ["jawOpen", "eyeBlink_L"]
     sub = _obj_folder(tmp_path, ict_rig, names)
@@ -106,6 +109,7 @@ def _folder(tmp_path, ict_rig, names, neutral_name="neutral.obj", scale=1.0):
     return sub
 
 
+@pytest.mark.slow
 def test_obj_folder_capital_neutral_metres_and_landmark_list(ict_rig, tmp_path):
     names = ["jawOpen", "eyeBlink_L", "mouthSmile_R"]
     sub = _folder(tmp_path, ict_rig, names, "Neutral.OBJ", scale=0.01)
@@ -126,6 +130,7 @@ def test_obj_folder_capital_neutral_metres_and_landmark_list(ict_rig, tmp_path):
         load_rig(tmp_path)
 
 
+@pytest.mark.slow
 def test_obj_folder_refuses_what_would_load_wrongly(ict_rig, tmp_path):
     _folder(tmp_path, ict_rig, ["jawOpen", "eyeBlink_L"])
     (tmp_path / "landmarks.json").write_text(json.dumps([1, 2, 3]))

@@ -103,6 +103,7 @@ def test_fuzz_npz(tmp_path):
     assert seen == {"error", "loaded"}
 
 
+@pytest.mark.slow
 def test_fuzz_obj_folder(tmp_path):
     rng = np.random.default_rng(13)
     texts = {"Neutral.obj": _obj_text(NEUTRAL),

@@ -111,6 +111,7 @@ def test_frame_fit_matches_the_sequence_solver(feat_media, models_dir, builtin_r
         FrameFit(SequenceSolver(builtin_rig, "mediapipe468", (640, 360), fit="alternate"))
 
 
+@pytest.mark.slow
 def test_live_tracking_is_causal(feat_media, models_dir, builtin_rig):
     """Past results do not change when later frames do (also across the re-calibration)."""
     from torchface.video.live import LiveTracker
@@ -136,6 +137,7 @@ def test_live_tracking_is_causal(feat_media, models_dir, builtin_rig):
     assert all(0.5 <= r.score <= 1 and np.isfinite(r.residual_px) for r in a)
 
 
+@pytest.mark.slow
 def test_file_played_in_real_time(feat_media):
     from torchface.video.live import LiveSource
 
@@ -159,6 +161,7 @@ def test_file_played_in_real_time(feat_media):
         LiveSource("missing.mp4")
 
 
+@pytest.mark.slow
 def test_track_live_cli(tmp_path, capsys, feat_media, models_dir):
     from torchface.cli import main
     from torchface.export.csv import read_weights_csv

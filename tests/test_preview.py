@@ -202,6 +202,7 @@ def test_progress_lines_without_a_terminal():
     assert silent.getvalue() == ""
 
 
+@pytest.mark.slow
 def test_track_prints_progress_to_a_log(tmp_path, capsys, builtin_rig):
     """`torchface track` on a landmark file with stderr captured (not a terminal)."""
     from torchface.cli import main

@@ -127,7 +127,9 @@ def test_gradcheck_wrt_sketch(ict_rig64, sketches):
     assert torch.autograd.gradcheck(f, (S,), eps=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("where, gamma", [("landmarks", 0.0), ("landmarks", 14.0), ("full", 14.0)])
+@pytest.mark.parametrize("where, gamma", [pytest.param("landmarks", 0.0, marks=pytest.mark.slow),
+                                          pytest.param("landmarks", 14.0, marks=pytest.mark.slow),
+                                          ("full", 14.0)])
 def test_lbfgs_matches_exact(ict_rig64, sketches, where, gamma):
     rig = ict_rig64
     vertices = rig.landmarks["ibug68"] if where == "landmarks" else None

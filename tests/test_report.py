@@ -51,6 +51,7 @@ def test_report_is_self_contained(tmp_path):
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="chromium is absent (apt-get install chromium)")
+@pytest.mark.slow
 def test_slider_in_headless_chromium(tmp_path):
     page = _report(tmp_path)
     probe = """<script>

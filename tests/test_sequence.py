@@ -65,6 +65,7 @@ def _mae(rig, result, W):
     return float(np.abs(result.weights.double().numpy() - W)[:, act].mean())
 
 
+@pytest.mark.slow
 def test_known_truth_accuracy_and_smoothing(ict_rig, synthetic):
     W, pose, path, _ = synthetic
     raw = track(path, ict_rig, smooth=0)
@@ -85,6 +86,7 @@ def test_known_truth_accuracy_and_smoothing(ict_rig, synthetic):
     assert smooth.names == ict_rig.names and smooth.fps == 30.0
 
 
+@pytest.mark.slow
 def test_neutral_frame_and_person_neutral(ict_rig, synthetic, person):
     W, _, _, lt = synthetic
     res = track(lt, ict_rig, neutral_frame=0)
@@ -107,6 +109,7 @@ def test_neutral_frame_and_person_neutral(ict_rig, synthetic, person):
     assert err_person < 0.8 * err_rig, (err_person, err_rig)
 
 
+@pytest.mark.slow
 def test_gaps_flagged_held_and_interpolated(ict_rig, synthetic):
     from torchface.video import LandmarkTrack
 
@@ -137,6 +140,7 @@ def test_gaps_flagged_held_and_interpolated(ict_rig, synthetic):
     assert np.allclose(w2[150:], w2[149])
 
 
+@pytest.mark.slow
 def test_streaming_matches_whole_sequence(ict_rig, synthetic):
     _, _, _, lt = synthetic
     whole = track(lt, ict_rig, smooth=1.0)
@@ -235,6 +239,7 @@ def test_joint_fit_beats_alternation(ict_rig, short):
     assert joint.info.focal_source == "default" and float(joint.camera[0, 0]) == 1280.0
 
 
+@pytest.mark.slow
 def test_missing_points_are_not_missing_frames(ict_rig, short):
     from torchface.video import LandmarkTrack
 
@@ -248,6 +253,7 @@ def test_missing_points_are_not_missing_frames(ict_rig, short):
     assert _mae(ict_rig, res, W) < _mae(ict_rig, full, W) + 0.01
 
 
+@pytest.mark.slow
 def test_focal_given_estimated_or_from_file(ict_rig, synthetic):
     from torchface.video import LandmarkTrack
     from torchface.video.tracker import focal_from_fov

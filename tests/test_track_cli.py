@@ -153,6 +153,7 @@ def test_track_real_video(tmp_path, capsys, feat_media, ict_face_path):
     assert np.isfinite(data["weights"]).all() and np.isfinite(data["pose"]).all()
 
 
+@pytest.mark.slow
 def test_track_video_without_face(tmp_path, capsys, feat_media, ict_face_path):
     _need_models()
     from torchface.export.csv import read_weights_csv

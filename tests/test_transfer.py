@@ -33,6 +33,7 @@ def test_onto_the_source_itself_is_the_identity(ict_rig64):
     assert (out.deltas - ict_rig64.deltas).abs().max() < 1e-9
 
 
+@pytest.mark.slow
 def test_new_identity_keeps_the_source_character(ict_rig64, ict_face_path):
     for seed in (0, 1):
         ident = _identity(ict_rig64, ict_face_path, seed)
@@ -53,6 +54,7 @@ def test_new_identity_keeps_the_source_character(ict_rig64, ict_face_path):
         assert np.median(np.linalg.norm(q_src - q_new, axis=(-2, -1))) < 0.05
 
 
+@pytest.mark.slow
 def test_any_frame_and_units(ict_rig64, ict_face_path):
     ident = _identity(ict_rig64, ict_face_path, 3)
     R = Rotation.from_rotvec([0.4, -0.3, 0.2]).as_matrix()
