@@ -183,3 +183,13 @@ def test_track_face_then_no_face(tmp_path, capsys, feat_media, ict_face_path):
     # weights are held after the face leaves, not invented
     last = np.flatnonzero(found)[-1]
     assert np.allclose(data["weights"][last + 1:], data["weights"][last], atol=1e-5)
+
+
+def test_fit_choices_are_the_solvers():
+    from torchface.cli import build_parser
+    from torchface.video.solver import FITS
+
+    for fit in FITS:
+        assert build_parser().parse_args(["track", "x.npz", "--out", "o", "--fit", fit]).fit == fit
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["track", "x.npz", "--out", "o", "--fit", "newton"])

@@ -69,9 +69,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", choices=("auto", "478", "468"), default="auto",
                         help="landmark network for videos/images (default: 478 points where "
                              "installed, else 468)")
-    parser.add_argument("--fit", choices=("joint", "alternate"), default="joint",
-                        help="pose and weights fitted to the image together (default) or the "
-                             "older fixed alternation")
+    parser.add_argument("--fit", choices=("joint", "blocks", "alternate"), default="joint",
+                        help="joint: pose and weights in one Gauss-Newton step (default); "
+                             "blocks: the weights' box-QP and the pose in turn; alternate: the "
+                             "older fixed alternation of PnP and a 3-D fit")
     parser.add_argument("--no-refit", action="store_true",
                         help="plain eq (9): keep the L1 penalty's shrinkage")
     parser.add_argument("--scheme", choices=("ibug68", "mediapipe468", "mediapipe478"),
