@@ -73,6 +73,8 @@ class BlendshapeRig(nn.Module):
     * ``deltas`` ``(N, V, 3)``: ``d_i = S_i - S0``.
     * ``faces`` ``(F, 3)``: triangles, 0-based (``(0, 3)`` for a point set such as a subset).
     * ``landmarks``: a ``dict`` name -> ``(K,)`` vertex indices, e.g. ``"ibug68"``.
+    * ``identity_modes`` ``(C, V, 3)`` or ``None``: the rig's identity (PCA) modes where it has
+      them (ICT: 20), a new person being ``neutral + sum_c coef_c * identity_modes[c]``.
 
     Args:
         neutral: ``(V, 3)`` array or tensor.
@@ -81,6 +83,7 @@ class BlendshapeRig(nn.Module):
         names: ``N`` unique shape names (default ``shape0..``).
         landmarks: mapping name -> vertex indices.
         units: length unit of the vertex positions (documentation; ``"cm"`` for ICT).
+        identity_modes: ``(C, V, 3)`` identity modes (offsets from the neutral) or ``None``.
 
     Raises:
         ValueError: wrong shapes, no shapes, NaN/Inf, duplicate names, indices out of range.
@@ -94,6 +97,7 @@ class BlendshapeRig(nn.Module):
     neutral: Tensor
     deltas: Tensor
     faces: Tensor
+    identity_modes: Tensor | None
 
     def __init__(
         self,
@@ -103,6 +107,7 @@ class BlendshapeRig(nn.Module):
         names: Sequence[str] | None = None,
         landmarks: Mapping[str, object] | None = None,
         units: str = "unknown",
+        identity_modes=None,
     ) -> None:
         super().__init__()
         neutral = _as_tensor(neutral)
@@ -149,6 +154,23 @@ class BlendshapeRig(nn.Module):
         for key, idx in (landmarks or {}).items():
             self.add_landmarks(key, idx)
         self._cache: dict = {}
+        self.register_buffer("identity_modes", None)
+        if identity_modes is not None:
+            self.set_identity_modes(identity_modes)
+
+    def set_identity_modes(self, modes) -> None:
+        """Attach ``(C, V, 3)`` identity modes (offsets from the neutral; ``None`` drops
+        them). A buffer: they follow ``.to(device, dtype)``."""
+        if modes is None:
+            self.identity_modes = None
+            return
+        m = _as_tensor(modes).to(device=self.neutral.device, dtype=self.neutral.dtype)
+        if m.ndim != 3 or m.shape[1:] != self.neutral.shape or m.shape[0] == 0:
+            raise ValueError(f"identity_modes must be (C, V, 3) with V = {self.num_vertices}, "
+                             f"C > 0, got {tuple(m.shape)}")
+        if not torch.isfinite(m).all():
+            raise ValueError("identity_modes have NaN or Inf")
+        self.identity_modes = m
 
     # -- derived data ----------------------------------------------------------------------
     def cached(self, kind: str, key: Hashable, build: Callable[[], T]) -> T:
@@ -187,6 +209,7 @@ class BlendshapeRig(nn.Module):
                 self.names,
                 self.landmarks,
                 self.units,
+                None if self.identity_modes is None else self.identity_modes.to(dtype),
             ),
         )
 
@@ -271,8 +294,10 @@ class BlendshapeRig(nn.Module):
             r = remap[v]
             if (r >= 0).all():
                 landmarks[k] = r
+        modes = None if self.identity_modes is None else self.identity_modes[:, ids]
         return BlendshapeRig(
-            self.neutral[ids], self.deltas[:, ids], faces, self.names, landmarks, self.units
+            self.neutral[ids], self.deltas[:, ids], faces, self.names, landmarks, self.units,
+            modes,
         )
 
     def select_shapes(self, names: Sequence[str]) -> BlendshapeRig:
@@ -285,7 +310,8 @@ class BlendshapeRig(nn.Module):
         """
         idx = [self.index(n) for n in names]
         return BlendshapeRig(
-            self.neutral, self.deltas[idx], self.faces, list(names), self.landmarks, self.units
+            self.neutral, self.deltas[idx], self.faces, list(names), self.landmarks, self.units,
+            self.identity_modes,
         )
 
     def _apply(self, fn, recurse=True):
@@ -296,5 +322,7 @@ class BlendshapeRig(nn.Module):
         lms = ", ".join(f"{k}:{v.numel()}" for k, v in self.landmarks.items())
         return (
             f"vertices={self.num_vertices}, shapes={self.num_shapes}, faces={self.faces.shape[0]}, "
-            f"units={self.units!r}, landmarks=[{lms}], dtype={self.dtype}, device={self.device}"
+            f"units={self.units!r}, landmarks=[{lms}], "
+            f"identity_modes={0 if self.identity_modes is None else len(self.identity_modes)}, "
+            f"dtype={self.dtype}, device={self.device}"
         )

@@ -126,7 +126,8 @@ def vertex_index_array(p, item, a) -> np.ndarray:
     return a.astype(np.int64)
 
 
-def build_rig(p, neutral, deltas, faces, names, landmarks, units) -> BlendshapeRig:
+def build_rig(p, neutral, deltas, faces, names, landmarks, units,
+              identity_modes=None) -> BlendshapeRig:
     """The rig of arrays a loader read from ``p``, checked (float64 while checking; every
     problem one ``ValueError`` that names ``p``)."""
     neutral = numeric_array(p, "neutral", neutral)
@@ -142,6 +143,14 @@ def build_rig(p, neutral, deltas, faces, names, landmarks, units) -> BlendshapeR
         faces = vertex_index_array(p, "faces", faces)
         if faces.ndim != 2 or faces.shape[-1] != 3:
             raise ValueError(f"{p}: faces must be (F, 3) triangles, got {faces.shape}")
+    if identity_modes is not None:
+        identity_modes = numeric_array(p, "identity_modes", identity_modes)
+        if identity_modes.ndim != 3 or identity_modes.shape[1:] != neutral.shape:
+            raise ValueError(f"{p}: identity_modes must be (C, V, 3) with V = "
+                             f"{neutral.shape[0]}, got {identity_modes.shape}")
+        # an empty (0, V, 3) array (ict_head.npz) is a rig without modes
+        identity_modes = (torch.from_numpy(identity_modes.astype(np.float64))
+                          if identity_modes.shape[0] else None)
     lms = {}
     for k, v in landmarks.items():
         v = vertex_index_array(p, f"landmarks {k!r}", v)
@@ -159,6 +168,7 @@ def build_rig(p, neutral, deltas, faces, names, landmarks, units) -> BlendshapeR
             names,
             lms,
             units,
+            identity_modes,
         )
     except ValueError as exc:
         raise ValueError(f"{p}: {exc}") from None

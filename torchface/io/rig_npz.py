@@ -1,5 +1,6 @@
 """Our rig ``.npz``: the keys of ``ict_face.npz`` (``neutral (V,3)``, ``deltas (N,V,3)``,
-``names (N,)``, ``faces (F,3)``, optional ``landmarks_<scheme> (K,)``, optional ``units``).
+``names (N,)``, ``faces (F,3)``, optional ``landmarks_<scheme> (K,)``, optional ``units``,
+optional ``identity_modes (C,V,3)``: the rig's identity modes, kept on the rig).
 
 The archive's members are sized from their headers before anything is decompressed
 (:data:`~torchface.io.rig_checks.MAX_RIG_BYTES`), and nothing is unpickled.
@@ -104,4 +105,5 @@ def load_npz_rig(p: Path) -> BlendshapeRig:
             units = "cm" if "centimetre" in str(meta.get("units", "")) else meta.get("units")
         except (ValueError, TypeError, AttributeError):
             units = None
-    return build_rig(p, neutral, deltas, faces, names, landmarks, str(units or "unknown"))
+    return build_rig(p, neutral, deltas, faces, names, landmarks, str(units or "unknown"),
+                     arrays.get("identity_modes"))

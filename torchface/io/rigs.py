@@ -3,7 +3,8 @@
 Formats read by :func:`load_rig`:
 
 * our ``.npz`` (the keys of ``ict_face.npz``: ``neutral (V,3)``, ``deltas (N,V,3)``, ``names (N,)``,
-  ``faces (F,3)``, optional ``landmarks_<scheme> (K,)``, optional ``units``);
+  ``faces (F,3)``, optional ``landmarks_<scheme> (K,)``, optional ``units``, optional
+  ``identity_modes (C,V,3)``, kept as ``rig.identity_modes``);
 * glTF 2.0 (``.glb`` / ``.gltf``): a mesh's morph targets (:mod:`torchface.io.gltf`);
 * an ICT FaceKit ``FaceXModel`` folder in the kit's own layout (``generic_neutral_mesh.obj``,
   ``vertex_indices.json``, one OBJ per expression; a partial kit loads the expressions present);
@@ -152,7 +153,8 @@ def save_rig(rig: BlendshapeRig, path) -> Path:
     """Write ``rig`` as our ``.npz`` (readable by :func:`load_rig` and ``numpy.load``).
 
     Keys: ``neutral`` ``(V,3)`` float32, ``deltas`` ``(N,V,3)`` float32, ``names``, ``faces``
-    ``(F,3)`` int32, ``landmarks_<name>`` ``(K,)`` int32, ``units``. Returns the path.
+    ``(F,3)`` int32, ``landmarks_<name>`` ``(K,)`` int32, ``units``, ``identity_modes``
+    ``(C,V,3)`` float32 where the rig has them. Returns the path.
     """
     path = Path(path)
     if path.suffix != ".npz":
@@ -167,5 +169,7 @@ def save_rig(rig: BlendshapeRig, path) -> Path:
     }
     for k, v in rig.landmarks.items():
         arrays[f"landmarks_{k}"] = v.detach().cpu().numpy().astype(np.int32)
+    if rig.identity_modes is not None:
+        arrays["identity_modes"] = rig.identity_modes.detach().cpu().float().numpy()
     np.savez_compressed(path, **arrays)
     return path
