@@ -295,9 +295,14 @@ TAKES = [  # (seed, focal in px): short, medium and long lenses at 640 x 480
     (2, 600.0),
     (3, 1300.0),
 ]
+#: --no-rest: a take that never rests (seed 7, 90 frames, f = 900 px): these shapes held
+#: throughout under the random events, so the clip holds no neutral face
+HELD = {"mouthSmile_L": 0.5, "mouthSmile_R": 0.5, "browInnerUp_L": 0.5, "browInnerUp_R": 0.5,
+        "eyeSquint_L": 0.4, "eyeSquint_R": 0.4, "mouthFrown_L": 0.3, "mouthFrown_R": 0.3}
+NO_REST_TAKE = (7, 900.0)
 
 
-def run(takes, frames, track_kw, workdir, *, model="auto", quiet=False):
+def run(takes, frames, track_kw, workdir, *, model="auto", quiet=False, held=None):
     from torchface.video import FaceTracker, detect_landmarks, read_landmarks, write_landmarks
     from torchface.video.tracker import track
 
@@ -307,10 +312,12 @@ def run(takes, frames, track_kw, workdir, *, model="auto", quiet=False):
     results = []
     for seed, focal in takes:
         rng = np.random.default_rng(seed)
-        W, events = schedule(names, frames, rng)
+        W, events = schedule(names, frames, rng, rest=0 if held else 20)
+        for shape, v in (held or {}).items():
+            W[:, names.index(shape)] = np.maximum(W[:, names.index(shape)], v)
         angles = head_motion(frames, rng)
         R = euler_to_matrix(angles)
-        video = Path(workdir) / f"take{seed}.mp4"
+        video = Path(workdir) / ("noneutral.mp4" if held else f"take{seed}.mp4")
         t0 = time.perf_counter()
         if not video.exists():
             pose_true = render_take(video, head, W, R, focal=focal)
@@ -328,7 +335,8 @@ def run(takes, frames, track_kw, workdir, *, model="auto", quiet=False):
         s = score(names, W, res.weights.double().numpy(), pose_true,
                   res.pose.double().numpy(), res.face_found.numpy())
         s.update(seed=seed, focal=focal, render_s=t1 - t0, track_s=t2 - t1,
-                 focal_used=float(res.camera[0, 0]), scheme=res.scheme, events=events)
+                 focal_used=float(res.camera[0, 0]), scheme=res.scheme, events=events,
+                 neutral_activation=res.info.neutral_activation)
         if not quiet:
             print(json.dumps({k: v for k, v in s.items() if k != "events"}), flush=True)
         results.append(s)
@@ -365,6 +373,9 @@ def main() -> None:
                     help="landmark network (default: 478 where installed)")
     ap.add_argument("--workdir", default=None, help="keep the rendered clips here")
     ap.add_argument("--out", default=None, help="append the table rows to this markdown file")
+    ap.add_argument("--no-rest", action="store_true",
+                    help="instead: the take without a neutral face (HELD shapes held "
+                         "throughout, 90 frames)")
     ap.add_argument("--real", default=None, metavar="MP4",
                     help="instead: the real-clip check on WolfgangLanger_Pexels.mp4")
     ap.add_argument("--still", default=None, help="with --real: write frames + avatar PNG")
@@ -376,12 +387,16 @@ def main() -> None:
         return
     kw = json.loads(args.track_kw)
     label = args.label or (f"`{args.track_kw}`" if kw else "defaults")
+    takes, frames, held = TAKES[:args.takes], args.frames, None
+    if args.no_rest:
+        takes, frames, held = [NO_REST_TAKE], 90, HELD
+        label += " (no rest)"
     if args.workdir:
         Path(args.workdir).mkdir(parents=True, exist_ok=True)
-        results = run(TAKES[:args.takes], args.frames, kw, args.workdir, model=args.model)
+        results = run(takes, frames, kw, args.workdir, model=args.model, held=held)
     else:
         with tempfile.TemporaryDirectory() as tmp:
-            results = run(TAKES[:args.takes], args.frames, kw, tmp, model=args.model)
+            results = run(takes, frames, kw, tmp, model=args.model, held=held)
     lines = table(results, label)
     print("\n".join(header() + lines))
     if args.out:

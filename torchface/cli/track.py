@@ -66,6 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frames A..B-1 show the neutral face")
     parser.add_argument("--neutral", default=None, metavar="FILE",
                         help="the person's neutral from an earlier run (its track_state.npz)")
+    parser.add_argument("--neutral-model", choices=("free", "identity"), default="free",
+                        help="the person's neutral: each landmark free (default), or within "
+                             "the rig's identity modes (rigs that have them, e.g. ICT's)")
     parser.add_argument("--model", choices=("auto", "478", "468"), default="auto",
                         help="landmark network for videos/images (default: 478 points where "
                              "installed, else 468)")

@@ -27,7 +27,8 @@ def _settings(args) -> dict:
             "focal": -1.0 if args.focal is None else float(args.focal),
             "iterations": int(args.iterations),
             "fov": -1.0 if getattr(args, "fov", None) is None else float(args.fov),
-            "fit": getattr(args, "fit", "joint"), "refit": not getattr(args, "no_refit", False)}
+            "fit": getattr(args, "fit", "joint"), "refit": not getattr(args, "no_refit", False),
+            "neutral_model": getattr(args, "neutral_model", "free")}
 
 
 def _neutral_options(args, rig) -> dict:
@@ -192,6 +193,7 @@ def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra):
                                 scheme=args.scheme, chunk_size=args.chunk, start=start,
                                 iterations=args.iterations, fov=args.fov, fit=args.fit,
                                 refit=not args.no_refit,
+                                neutral_model=getattr(args, "neutral_model", "free"),
                                 estimate_focal=not args.no_focal_estimate,
                                 tracker=tracker,
                                 **{"neutral": neutral, **extra}, progress=None, info=info):

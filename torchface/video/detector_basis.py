@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["detector_deltas", "shape_gains"]
+__all__ = ["detector_deltas", "detector_neutral_offset", "shape_gains"]
 
 _MEMORY: dict = {}
 VERSION = "detector-basis-v1"
@@ -111,6 +111,69 @@ def detector_deltas(rig, scheme: str, point_ids, vertex_ids, *, models_dir=None,
     if cache:
         _store(key, disk, result)
     return result.to(rig_d)
+
+
+def detector_neutral_offset(rig, scheme: str, point_ids, vertex_ids, *, models_dir=None,
+                            cache: bool = True) -> Tensor:
+    """``(K, 3)`` where the network reports the rig's own neutral landmarks, minus the rig's
+    landmark vertices, in rig units: the network's static offset on this rig's face (in the
+    image plane of a frontal render; depth 0). What a fit of the rig's identity modes to a
+    person's neutral starts from (:meth:`~torchface.video.solver.SequenceSolver.identity_neutral`),
+    so the network's offset is not asked of the modes.
+
+    Raises: as :func:`detector_deltas`.
+    """
+    from torchface.video.detector import Roi, landmark_model
+    from torchface.video.models import model_sha256
+    from torchface.video.schemes import (
+        EYE_CORNERS,
+        FACE_POINTS,
+        SCHEME_MODEL,
+        _face_frame,
+        _full_ibug68,
+        default_cache_dir,
+        render_neutral,
+    )
+
+    if scheme not in SCHEME_MODEL:
+        raise ValueError(f"no landmark network for scheme {scheme!r}")
+    if rig.faces.numel() == 0:
+        raise ValueError("the rig has no triangles: it cannot be rendered")
+    pts = np.asarray(torch.as_tensor(point_ids).cpu(), np.int64)
+    verts = np.asarray(torch.as_tensor(vertex_ids).cpu(), np.int64)
+    file = "mesh" if scheme == "mediapipe468" else "landmarker"
+    key = "offset_" + _cache_key(rig, pts, verts, model_sha256(file, models_dir))
+    disk = default_cache_dir() / f"neutral_offset_{scheme}_{key[7:]}.npy"
+    found = _cached(key, disk) if cache else None
+    if found is not None:
+        return found.to(rig.neutral)
+    neutral = rig.neutral.detach().cpu().double().numpy()
+    ibug = _full_ibug68(rig)
+    rot, _, _ = _face_frame(neutral, None if ibug is None else ibug.cpu().numpy())
+    model = landmark_model(models_dir, SCHEME_MODEL[scheme])
+    a, b = EYE_CORNERS[scheme]
+    image, to_pixels, _, face_px = render_neutral(rig)
+    if ibug is not None:
+        p = to_pixels(neutral[ibug.cpu().numpy()])[:, :2]
+        roi = Roi.from_points(p, p[36], p[45])
+    else:
+        s = image.shape[0]
+        roi = Roi(center=(s / 2, s / 2), size=face_px * 1.6, angle=0.0)
+    for _ in range(3):
+        lm, _ = model.run(image, roi)
+        roi = Roi.from_points(lm[:FACE_POINTS, :2], lm[a, :2], lm[b, :2])
+    at = neutral[verts]
+    eps = 1e-3
+    p0 = to_pixels(at)
+    px_per_unit = np.linalg.norm(to_pixels(at + eps * rot[0])[:, :2] - p0[:, :2], axis=1) / eps
+    duv = (lm[pts, :2] - p0[:, :2]).astype(np.float64)
+    canon = np.zeros((len(pts), 3))
+    canon[:, 0] = duv[:, 0] / px_per_unit
+    canon[:, 1] = -duv[:, 1] / px_per_unit
+    result = torch.from_numpy(canon @ rot)
+    if cache:
+        _store(key, disk, result)
+    return result.to(rig.neutral)
 
 
 def _cache_key(rig, pts: np.ndarray, verts: np.ndarray, model_sha: str) -> str:

@@ -51,6 +51,7 @@ __all__ = ["SequenceSolver", "correspondence"]
 
 FITS = ("joint", "blocks", "alternate")
 BASES = ("rig", "detector", "gain")
+NEUTRAL_MODELS = ("free", "identity")
 
 
 def correspondence(rig, scheme: str):
@@ -87,22 +88,37 @@ class SequenceSolver:
             :func:`~torchface.video.detector_basis.detector_deltas`; MediaPipe schemes only)
             or ``"gain"`` (the rig's deltas, each shape scaled by how far the network reports
             it moving, :func:`~torchface.video.detector_basis.shape_gains`).
+        neutral_model: how the person's neutral may differ from the rig's: ``"free"`` (every
+            landmark on its own) or ``"identity"`` (only within the span of the rig's
+            identity modes, ``rig.identity_modes``, ridge-regularised: see
+            :meth:`identity_neutral`).
+        identity_ridge: the ridge of ``neutral_model="identity"``, relative to the modes'
+            mean squared size at the landmarks.
 
     Raises:
-        ValueError: an unknown scheme or fit, a rig without the scheme's landmarks.
+        ValueError: an unknown scheme, fit or neutral model, a rig without the scheme's
+            landmarks, ``neutral_model="identity"`` on a rig without identity modes.
     """
 
     def __init__(self, rig, scheme: str, image_size, *, focal=None, camera=None, lam=None,
                  gamma=0.0, lower=0.0, upper=1.0, solver="exact", iterations: int = 3,
                  fit: str = "joint", refit: bool = True, max_iter: int = 12,
                  tol: float = 2e-3, basis: str = "gain", models_dir=None,
-                 triangulate: int = 2) -> None:
+                 triangulate: int = 2, neutral_model: str = "free",
+                 identity_ridge: float = 0.1, identity_offset: bool = True,
+                 identity_residual: float = 0.0) -> None:
         from torchface.core.fit import default_lambda
 
         if fit not in FITS:
             raise ValueError(f"unknown fit {fit!r}; expected one of {FITS}")
         if basis not in BASES:
             raise ValueError(f"unknown basis {basis!r}; expected one of {BASES}")
+        if neutral_model not in NEUTRAL_MODELS:
+            raise ValueError(f"unknown neutral model {neutral_model!r}; expected one of "
+                             f"{NEUTRAL_MODELS}")
+        if neutral_model == "identity" and getattr(rig, "identity_modes", None) is None:
+            raise ValueError("neutral_model='identity' needs a rig with identity modes "
+                             "(rig.identity_modes; e.g. ict_face.npz's)")
         self.rig = rig
         self.scheme = scheme
         self.image_size = (int(image_size[0]), int(image_size[1]))
@@ -115,6 +131,27 @@ class SequenceSolver:
         else:
             self.camera = camera_matrix(self.image_size, focal, dtype=rig.dtype)
         self.lifter = Lifter(rig, self.vertex_ids.to(rig.device), self.camera)
+        self.neutral_model = neutral_model
+        self.identity_ridge = float(identity_ridge)
+        self.identity_residual = float(identity_residual)
+        self.identity_coefficients = None
+        if neutral_model == "identity":
+            self._modes = rig.identity_modes[:, self.vertex_ids.to(rig.device)].to(rig.dtype)
+            # the modes start from where the network reports the rig's own neutral
+            self._id_base = self.lifter.rig_neutral.clone()
+            if scheme.startswith("mediapipe") and identity_offset:
+                from torchface.video.detector_basis import detector_neutral_offset
+
+                try:
+                    self._id_base = self._id_base + detector_neutral_offset(
+                        rig, scheme, self.point_ids, self.vertex_ids,
+                        models_dir=models_dir).to(self._id_base)
+                except (FileNotFoundError, ValueError, RuntimeError) as exc:
+                    import warnings
+
+                    warnings.warn(f"the network's offset on the rig is unavailable ({exc}); "
+                                  "the identity modes start from the rig's neutral",
+                                  stacklevel=2)
         K = self.point_ids.numel()
         self.lam = default_lambda(K) if lam is None else float(lam)
         self.gamma = float(gamma)
@@ -376,7 +413,7 @@ class SequenceSolver:
             used = torch.argsort(activation, stable=True)[:k]
             act = float(activation[used].mean()) if act is None else act
             est = bare[used].nanmedian(0).values
-            L.set_neutral(torch.where(torch.isfinite(est), est, L.neutral))
+            self._set_estimate(torch.where(torch.isfinite(est), est, L.neutral))
         return L.neutral, used, act
 
     def rigid_residual(self, points: Tensor, rounds: int = 2) -> float:
@@ -428,7 +465,8 @@ class SequenceSolver:
             L.set_neutral(L.rig_neutral)
             pose = self._pose(uv, mask)
             lifted = L.lift(uv, pose, None, z)[0]
-            L.set_neutral(torch.where(mask[0, :, None], lifted, L.rig_neutral))
+            self._set_estimate(torch.where(mask[0, :, None], lifted, L.rig_neutral),
+                               mask[0])
             return L.neutral
         sel = valid.clone()
         if neutral_frames is not None:
@@ -448,7 +486,7 @@ class SequenceSolver:
             for _ in range(2):
                 sol = self.solve(points[idx])
                 lifted = L.lift(uv, sol["pose"], sol["weights"], z)
-                L.set_neutral(estimate_neutral(lifted, sol["weights"].sum(-1)))
+                self._set_estimate(estimate_neutral(lifted, sol["weights"].sum(-1)))
             return L.neutral
         quantile = 0.5 if neutral_frames is not None else 0.25
         _, used, act = self.neutral_from(points[idx], quantile=quantile)
@@ -457,6 +495,67 @@ class SequenceSolver:
         if self.triangulate and idx.numel() >= 8:  # depth needs a few views of the head
             self.triangulate_neutral(points[idx], rounds=self.triangulate)
         return L.neutral
+
+    def _set_estimate(self, est: Tensor, seen: Tensor | None = None) -> None:
+        """Use the frames' neutral estimate ``est (K, 3)``, within the identity modes' span
+        for ``neutral_model="identity"``."""
+        if self.neutral_model == "identity":
+            est = self.identity_neutral(est, seen)
+        self.lifter.set_neutral(est)
+
+    def identity_neutral(self, estimate: Tensor, seen: Tensor | None = None) -> Tensor:
+        r"""The neutral within the span of the rig's identity modes nearest ``estimate``.
+
+        ``N = N_rig + sum_c a_c M_c + t`` at the landmark vertices (``M`` the rig's identity
+        modes, ``t`` a free translation: the pose fixes the face's place only up to what the
+        estimate took along), with ``a, t = argmin sum_k ||N_k - estimate_k||^2 + mu ||a||^2``
+        over the points ``seen`` (default all), ``mu = identity_ridge`` times the modes'
+        mean squared size summed over those points (the prior ``a ~ N(0, 1)`` of a PCA model
+        with a residual of about ``sqrt(identity_ridge)`` of a mode's size per coordinate).
+        What the estimate holds outside the modes' span (a held smile, a detector's offset)
+        is left out, so a clip without a rest does not read its expression as the person.
+        Sets :attr:`identity_coefficients`; returns ``(K, 3)``.
+        """
+        L = self.lifter
+        M = self._modes.to(estimate)  # (C, K, 3)
+        C, K = M.shape[0], M.shape[1]
+        m = (torch.ones(K, dtype=torch.bool) if seen is None else seen.bool().cpu())
+        m = m & torch.isfinite(estimate).all(-1).cpu()
+        base = self._id_base.to(estimate)
+        r = (estimate - base)[m].reshape(-1)  # (3k,)
+        A = M[:, m].reshape(C, -1).T  # (3k, C)
+        # nuisance columns, unpenalised: what the pose and the camera absorb anyway
+        # (translation, a small rotation, a scale, a depth scale: the lifted depth scales
+        # with the focal length assumed)
+        b0 = base[m] - base[m].mean(0)
+        k = int(m.sum())
+        eye = torch.eye(3, dtype=A.dtype)
+        cols = [eye.repeat(k, 1)]  # translation
+        for j in range(3):  # rotation: omega_j x b0
+            cols.append(torch.linalg.cross(eye[j].expand_as(b0), b0).reshape(-1, 1))
+        cols.append(b0.reshape(-1, 1))  # scale
+        cols.append((b0 * eye[2]).reshape(-1, 1))  # depth scale
+        G = torch.cat(cols, 1)
+        A = torch.cat([A, G], 1)
+        H = A.T @ A
+        mu = self.identity_ridge * float(M[:, m].pow(2).sum() / C)
+        H = H + torch.diag(torch.cat([torch.full((C,), mu, dtype=A.dtype),
+                                      torch.full((G.shape[1],), 1e-9 * mu, dtype=A.dtype)]))
+        x = torch.linalg.solve(H, A.T @ r)
+        self.identity_coefficients = x[:C]
+        fitted = torch.einsum("c,ckd->kd", x[:C], M)
+        out = base + fitted
+        # the nuisance part at every point (also those not seen)
+        ball = base - base[m].mean(0)
+        g = x[C:]
+        nuis = g[:3] + torch.linalg.cross(g[3:6].expand_as(ball), ball) + g[6] * ball \
+            + g[7] * ball * eye[2]
+        out = out + nuis
+        if self.identity_residual:
+            # what the modes leave of the estimate, partly kept (a texture's own offsets from
+            # the mesh, painted brows, are no identity the modes know)
+            out = torch.where(m[:, None], out + self.identity_residual * (estimate - out), out)
+        return out.to(L.rig_neutral)
 
     def triangulate_neutral(self, points: Tensor, rounds: int = 2, fraction: float = 0.5,
                             ridge: float = 1e-3) -> Tensor:
@@ -500,7 +599,7 @@ class SequenceSolver:
             mu = ridge * A.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-12)
             A = A + mu[:, None, None] * torch.eye(3, dtype=A.dtype)
             N = torch.linalg.solve(A, (b + mu[:, None] * L.neutral)[..., None])[..., 0]
-            L.set_neutral(torch.where(torch.isfinite(N), N, L.neutral))
+            self._set_estimate(torch.where(torch.isfinite(N), N, L.neutral))
         return L.neutral
 
     def project_fitted(self, pose: Tensor, weights: Tensor) -> Tensor:

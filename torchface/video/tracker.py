@@ -100,7 +100,7 @@ class SequenceTracker:
                  solver="exact", lam=None, gamma=0.0, focal=None, fov=None, scheme=None,
                  iterations=3, chunk_size=256, calibration_frames=300, start=0, neutral=None,
                  tracker=None, fit="joint", refit=True, estimate_focal=True,
-                 basis="gain") -> None:
+                 basis="gain", neutral_model="free") -> None:
         if smooth < 0:
             raise ValueError(f"smooth must be >= 0, got {smooth}")
         if chunk_size < 1:
@@ -130,7 +130,8 @@ class SequenceTracker:
             camera, origin = self.stream.camera, "file"
         self.solver = SequenceSolver(rig, scheme, size, focal=focal, camera=camera, lam=lam,
                                      gamma=gamma, solver=solver, iterations=iterations,
-                                     fit=fit, refit=refit, basis=basis)
+                                     fit=fit, refit=refit, basis=basis,
+                                     neutral_model=neutral_model)
         self._estimate = origin == "default" and bool(estimate_focal) and neutral is None
         self.margin = smoothing_margin(self.smooth)
         self.info = TrackInfo(fps=self.stream.fps, image_size=size, scheme=scheme,
@@ -389,6 +390,7 @@ def track(
     refit: bool = True,
     estimate_focal: bool = True,
     basis: str = "gain",
+    neutral_model: str = "free",
     neutral=None,
     progress: bool | None = False,
 ) -> TrackResult:
@@ -427,6 +429,10 @@ def track(
             a render of the rig), ``"detector"`` (the motion the network reports, point by
             point) or ``"rig"`` (the rig's own deltas); see
             :mod:`torchface.video.detector_basis`.
+        neutral_model: ``"free"`` (default: each landmark of the person's neutral on its own)
+            or ``"identity"`` (the neutral within the span of the rig's identity modes,
+            ridge-regularised; rigs with ``identity_modes`` only, e.g. ICT's 20):
+            :meth:`~torchface.video.solver.SequenceSolver.identity_neutral`.
         neutral: ``(K, 3)`` the person's neutral landmarks from an earlier run (e.g.
             ``TrackResult.neutral`` of a clip of the same person at rest).
         progress: ``None``: a progress bar on a terminal, plain lines on a non-terminal
@@ -450,7 +456,7 @@ def track(
         solver=solver, lam=lam, gamma=gamma, focal=focal, fov=fov, scheme=scheme,
         iterations=iterations, chunk_size=chunk_size, calibration_frames=calibration_frames,
         tracker=tracker, fit=fit, refit=refit, estimate_focal=estimate_focal, basis=basis,
-        neutral=neutral,
+        neutral_model=neutral_model, neutral=neutral,
         progress=progress, info=info))
     sol: SequenceSolver = info["solver"]
     if chunks and not any(bool(c.face_found.any()) for c in chunks):
