@@ -20,6 +20,7 @@ Usage::
     python benchmarks/track_known_truth.py                      # defaults, 2 takes
     python benchmarks/track_known_truth.py --takes 3 --frames 150 --out results.md
     python benchmarks/track_known_truth.py --track-kw '{"focal": 900}'
+    python benchmarks/track_known_truth.py --no-rest   # a take that never rests (HELD)
 """
 
 from __future__ import annotations

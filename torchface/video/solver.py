@@ -25,7 +25,9 @@ that support without the penalty (no shrinkage); ``refit=False`` is the paper's 
 
 The person's neutral is refined by triangulation (:meth:`SequenceSolver.triangulate_neutral`)
 after the robust estimate, so each landmark's depth is the one that explains how it moves as
-the head turns, not the network's reported ``z``.
+the head turns, not the network's reported ``z``. With ``neutral_model="identity"`` each
+estimate of it is kept within the span of the rig's identity modes
+(:meth:`SequenceSolver.identity_neutral`).
 
 Points whose image position is NaN are missing: they take no part in that frame's pose or fit.
 """
