@@ -43,69 +43,28 @@ def detector_deltas(rig, scheme: str, point_ids, vertex_ids, *, models_dir=None,
         ValueError: a scheme without a network, a rig without triangles.
         ModelNotInstalledError: the network is missing.
     """
-    from torchface.video.detector import Roi, landmark_model
-    from torchface.video.models import model_sha256
-    from torchface.video.schemes import (
-        EYE_CORNERS,
-        FACE_POINTS,
-        SCHEME_MODEL,
-        _face_frame,
-        _full_ibug68,
-        default_cache_dir,
-        render_neutral,
-    )
-
-    if scheme not in SCHEME_MODEL:
-        raise ValueError(f"no landmark network for scheme {scheme!r}")
-    if rig.faces.numel() == 0:
-        raise ValueError("the rig has no triangles: it cannot be rendered")
-    pts = np.asarray(torch.as_tensor(point_ids).cpu(), np.int64)
-    verts = np.asarray(torch.as_tensor(vertex_ids).cpu(), np.int64)
-    file = "mesh" if scheme == "mediapipe468" else "landmarker"
-    key = _cache_key(rig, pts, verts, model_sha256(file, models_dir))
-    disk = default_cache_dir() / f"basis_{scheme}_{key}.npy"
+    pts, verts, sha = _inputs(rig, scheme, point_ids, vertex_ids, models_dir)
+    key = _cache_key(rig, pts, verts, sha)
+    disk = _cache_dir() / f"basis_{scheme}_{key}.npy"
     rig_d = rig.deltas[:, torch.as_tensor(verts, device=rig.device)]
     found = _cached(key, disk) if cache else None
     if found is not None:
         return found.to(rig_d)
 
-    neutral = rig.neutral.detach().cpu().double().numpy()
-    ibug = _full_ibug68(rig)
-    rot, _, _ = _face_frame(neutral, None if ibug is None else ibug.cpu().numpy())
-    model = landmark_model(models_dir, SCHEME_MODEL[scheme])
-    a, b = EYE_CORNERS[scheme]
-
-    def detect(image, roi, passes):
-        for _ in range(passes):
-            lm, score = model.run(image, roi)
-            roi = Roi.from_points(lm[:FACE_POINTS, :2], lm[a, :2], lm[b, :2])
-        return lm, score, roi
-
-    image, to_pixels, _, face_px = render_neutral(rig)
-    if ibug is not None:
-        p = to_pixels(neutral[ibug.cpu().numpy()])[:, :2]
-        roi = Roi.from_points(p, p[36], p[45])
-    else:
-        s = image.shape[0]
-        roi = Roi(center=(s / 2, s / 2), size=face_px * 1.6, angle=0.0)
-    base, _, roi = detect(image, roi, 3)
-    # pixels per rig unit at each landmark vertex (from the render's own projection)
-    at = neutral[verts]
-    eps = 1e-3
-    p0 = to_pixels(at)
-    px_per_unit = np.linalg.norm(to_pixels(at + eps * rot[0])[:, :2] - p0[:, :2], axis=1) / eps
+    view = _NeutralView(rig, scheme, verts, models_dir)
+    neutral, rot = view.neutral, view.rot
     out = rig_d.detach().cpu().double().clone().numpy()
     canon_rig = out @ rot.T  # (N, K, 3) in the render's frame: right, up, towards the viewer
+    from torchface.video.schemes import render_neutral
+
     for i in range(rig.num_shapes):
         shown = neutral + rig.deltas[i].detach().cpu().double().numpy()
         img, _, _, _ = render_neutral(rig, vertices=shown)
-        lm, score, _ = detect(img, roi, 2)
+        lm, score, _ = view.detect(img, view.roi, 2)
         if score < 0.5:
             continue
-        duv = (lm[pts, :2] - base[pts, :2]).astype(np.float64)
         canon = canon_rig[i].copy()
-        canon[:, 0] = duv[:, 0] / px_per_unit
-        canon[:, 1] = -duv[:, 1] / px_per_unit
+        canon[:, :2] = view.to_rig_plane(lm[pts, :2] - view.base[pts, :2])
         out[i] = canon @ rot
     result = torch.from_numpy(out)
     if cache:
@@ -123,17 +82,25 @@ def detector_neutral_offset(rig, scheme: str, point_ids, vertex_ids, *, models_d
 
     Raises: as :func:`detector_deltas`.
     """
-    from torchface.video.detector import Roi, landmark_model
+    pts, verts, sha = _inputs(rig, scheme, point_ids, vertex_ids, models_dir)
+    key = "offset_" + _cache_key(rig, pts, verts, sha)
+    disk = _cache_dir() / f"neutral_offset_{scheme}_{key[7:]}.npy"
+    found = _cached(key, disk) if cache else None
+    if found is not None:
+        return found.to(rig.neutral)
+    view = _NeutralView(rig, scheme, verts, models_dir)
+    canon = np.zeros((len(pts), 3))
+    canon[:, :2] = view.to_rig_plane(view.base[pts, :2] - view.p0[:, :2])
+    result = torch.from_numpy(canon @ view.rot)
+    if cache:
+        _store(key, disk, result)
+    return result.to(rig.neutral)
+
+
+def _inputs(rig, scheme: str, point_ids, vertex_ids, models_dir):
+    """Check a rig and scheme for the network; ``(point ids, vertex ids, model sha256)``."""
     from torchface.video.models import model_sha256
-    from torchface.video.schemes import (
-        EYE_CORNERS,
-        FACE_POINTS,
-        SCHEME_MODEL,
-        _face_frame,
-        _full_ibug68,
-        default_cache_dir,
-        render_neutral,
-    )
+    from torchface.video.schemes import SCHEME_MODEL
 
     if scheme not in SCHEME_MODEL:
         raise ValueError(f"no landmark network for scheme {scheme!r}")
@@ -142,38 +109,65 @@ def detector_neutral_offset(rig, scheme: str, point_ids, vertex_ids, *, models_d
     pts = np.asarray(torch.as_tensor(point_ids).cpu(), np.int64)
     verts = np.asarray(torch.as_tensor(vertex_ids).cpu(), np.int64)
     file = "mesh" if scheme == "mediapipe468" else "landmarker"
-    key = "offset_" + _cache_key(rig, pts, verts, model_sha256(file, models_dir))
-    disk = default_cache_dir() / f"neutral_offset_{scheme}_{key[7:]}.npy"
-    found = _cached(key, disk) if cache else None
-    if found is not None:
-        return found.to(rig.neutral)
-    neutral = rig.neutral.detach().cpu().double().numpy()
-    ibug = _full_ibug68(rig)
-    rot, _, _ = _face_frame(neutral, None if ibug is None else ibug.cpu().numpy())
-    model = landmark_model(models_dir, SCHEME_MODEL[scheme])
-    a, b = EYE_CORNERS[scheme]
-    image, to_pixels, _, face_px = render_neutral(rig)
-    if ibug is not None:
-        p = to_pixels(neutral[ibug.cpu().numpy()])[:, :2]
-        roi = Roi.from_points(p, p[36], p[45])
-    else:
-        s = image.shape[0]
-        roi = Roi(center=(s / 2, s / 2), size=face_px * 1.6, angle=0.0)
-    for _ in range(3):
-        lm, _ = model.run(image, roi)
-        roi = Roi.from_points(lm[:FACE_POINTS, :2], lm[a, :2], lm[b, :2])
-    at = neutral[verts]
-    eps = 1e-3
-    p0 = to_pixels(at)
-    px_per_unit = np.linalg.norm(to_pixels(at + eps * rot[0])[:, :2] - p0[:, :2], axis=1) / eps
-    duv = (lm[pts, :2] - p0[:, :2]).astype(np.float64)
-    canon = np.zeros((len(pts), 3))
-    canon[:, 0] = duv[:, 0] / px_per_unit
-    canon[:, 1] = -duv[:, 1] / px_per_unit
-    result = torch.from_numpy(canon @ rot)
-    if cache:
-        _store(key, disk, result)
-    return result.to(rig.neutral)
+    return pts, verts, model_sha256(file, models_dir)
+
+
+def _cache_dir():
+    from torchface.video.schemes import default_cache_dir
+
+    return default_cache_dir()
+
+
+class _NeutralView:
+    """The rig's neutral rendered frontally and run through the network: its landmarks
+    (``base``, with the crop ``roi`` they settle on), the render's frame ``rot`` and the
+    pixels-per-rig-unit scale at each landmark vertex (``to_rig_plane``)."""
+
+    def __init__(self, rig, scheme: str, verts: np.ndarray, models_dir) -> None:
+        from torchface.video.detector import Roi, landmark_model
+        from torchface.video.schemes import (
+            EYE_CORNERS,
+            SCHEME_MODEL,
+            _face_frame,
+            _full_ibug68,
+            render_neutral,
+        )
+
+        self._roi_cls = Roi
+        self.neutral = neutral = rig.neutral.detach().cpu().double().numpy()
+        ibug = _full_ibug68(rig)
+        self.rot, _, _ = _face_frame(neutral, None if ibug is None else ibug.cpu().numpy())
+        self.model = landmark_model(models_dir, SCHEME_MODEL[scheme])
+        self.corners = EYE_CORNERS[scheme]
+        image, to_pixels, _, face_px = render_neutral(rig)
+        if ibug is not None:
+            p = to_pixels(neutral[ibug.cpu().numpy()])[:, :2]
+            roi = Roi.from_points(p, p[36], p[45])
+        else:
+            s = image.shape[0]
+            roi = Roi(center=(s / 2, s / 2), size=face_px * 1.6, angle=0.0)
+        self.base, _, self.roi = self.detect(image, roi, 3)
+        at = neutral[verts]
+        eps = 1e-3
+        self.p0 = to_pixels(at)
+        self.px_per_unit = np.linalg.norm(to_pixels(at + eps * self.rot[0])[:, :2]
+                                          - self.p0[:, :2], axis=1) / eps
+
+    def detect(self, image, roi, passes: int):
+        """Run the network ``passes`` times, each on the crop the last one found."""
+        from torchface.video.schemes import FACE_POINTS
+
+        a, b = self.corners
+        for _ in range(passes):
+            lm, score = self.model.run(image, roi)
+            roi = self._roi_cls.from_points(lm[:FACE_POINTS, :2], lm[a, :2], lm[b, :2])
+        return lm, score, roi
+
+    def to_rig_plane(self, duv: np.ndarray) -> np.ndarray:
+        """``(K, 2)`` image motion (pixels, ``v`` down) -> the render frame's right and up,
+        rig units."""
+        duv = np.asarray(duv, np.float64)
+        return np.stack([duv[:, 0] / self.px_per_unit, -duv[:, 1] / self.px_per_unit], 1)
 
 
 def _cache_key(rig, pts: np.ndarray, verts: np.ndarray, model_sha: str) -> str:
