@@ -3,6 +3,9 @@ real ICT rig: modes carried by the loader, the projection, and a clip that never
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -12,29 +15,12 @@ from torchface.synthetic import synthesize_landmarks
 from torchface.video.solver import SequenceSolver
 from torchface.video.tracker import track
 
-ACTIVE = ["jawOpen", "mouthSmile_L", "mouthSmile_R", "eyeBlink_L", "eyeBlink_R",
-          "browInnerUp_L", "browInnerUp_R", "mouthPucker"]
+sys.path.insert(0, str(Path(__file__).parent))
+from test_sequence import truth_curves  # noqa: E402
+
 #: held throughout the no-rest clip (the clip has no neutral face)
 HELD = {"mouthSmile_L": 0.5, "mouthSmile_R": 0.5, "browInnerUp_L": 0.4, "browInnerUp_R": 0.4}
 T = 120
-
-
-def _curves(rig, held=None, seed=0):
-    g = np.random.default_rng(seed)
-    t = np.arange(T) / 30.0
-    W = np.zeros((T, rig.num_shapes))
-    for j, name in enumerate(ACTIVE):
-        f = 0.25 + (0.1 * j) % 0.4
-        W[:, rig.index(name)] = 0.8 * np.clip(np.sin(2 * np.pi * f * t + g.uniform(0, 6.3)),
-                                              0, None) ** 2
-    W[:20] = 0
-    for name, v in (held or {}).items():
-        W[:, rig.index(name)] = np.maximum(W[:, rig.index(name)], v)
-    pose = np.stack([0.15 * np.sin(2 * np.pi * 0.13 * t), 0.3 * np.sin(2 * np.pi * 0.1 * t + 1),
-                     0.08 * np.sin(2 * np.pi * 0.17 * t), 3 * np.sin(2 * np.pi * 0.07 * t),
-                     2 * np.sin(2 * np.pi * 0.09 * t), -60 + 5 * np.sin(2 * np.pi * 0.05 * t)],
-                    1)
-    return W, pose
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +101,7 @@ def test_identity_neutral_projection(ict_rig, person, coefficients):
 def test_no_rest_clip_identity_neutral_beats_free(ict_rig, person):
     """A clip holding a smile and raised brows throughout: the free neutral takes the held
     expression for the person's face; within the identity modes much less of it."""
-    W, pose = _curves(ict_rig, HELD)
+    W, pose = truth_curves(ict_rig, T=T, held=HELD)
     lt = synthesize_landmarks(ict_rig, W, pose, noise_px=1.5, neutral=person, seed=2)
     free = track(lt, ict_rig)
     ident = track(lt, ict_rig, neutral_model="identity")
@@ -125,7 +111,7 @@ def test_no_rest_clip_identity_neutral_beats_free(ict_rig, person):
     w_id, w_free = ident.weights.double().numpy(), free.weights.double().numpy()
     assert w_id[:, held].mean() > w_free[:, held].mean() + 0.1
     # and with a rest in the clip it costs (almost) nothing
-    W0, _ = _curves(ict_rig)
+    W0, _ = truth_curves(ict_rig, T=T)
     lt0 = synthesize_landmarks(ict_rig, W0, pose, noise_px=1.5, neutral=person, seed=2)
     m_free = _mae(ict_rig, track(lt0, ict_rig), W0)
     m_id = _mae(ict_rig, track(lt0, ict_rig, neutral_model="identity"), W0)

@@ -19,8 +19,9 @@ ACTIVE = ["jawOpen", "mouthSmile_L", "mouthSmile_R", "eyeBlink_L", "eyeBlink_R",
 T = 180
 
 
-def truth_curves(rig, T=T, fps=30.0, seed=0):
-    """Smooth weight bumps with rests between them, a neutral start, a moving head."""
+def truth_curves(rig, T=T, fps=30.0, seed=0, held=None):
+    """Smooth weight bumps with rests between them, a neutral start, a moving head; ``held``
+    (name -> weight): shapes never below that weight (a clip without a rest)."""
     g = np.random.default_rng(seed)
     t = np.arange(T) / fps
     W = np.zeros((T, rig.num_shapes))
@@ -29,6 +30,8 @@ def truth_curves(rig, T=T, fps=30.0, seed=0):
         W[:, rig.index(name)] = 0.8 * np.clip(np.sin(2 * np.pi * f * t + g.uniform(0, 6.3)),
                                               0, None) ** 2
     W[:20] = 0
+    for name, v in (held or {}).items():
+        W[:, rig.index(name)] = np.maximum(W[:, rig.index(name)], v)
     pose = np.stack([0.15 * np.sin(2 * np.pi * 0.13 * t), 0.3 * np.sin(2 * np.pi * 0.1 * t + 1),
                      0.08 * np.sin(2 * np.pi * 0.17 * t), 3 * np.sin(2 * np.pi * 0.07 * t),
                      2 * np.sin(2 * np.pi * 0.09 * t), -60 + 5 * np.sin(2 * np.pi * 0.05 * t)],
