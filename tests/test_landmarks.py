@@ -144,14 +144,20 @@ def test_landmark_files_roundtrip(tmp_path):
     back3 = read_landmarks(write_landmarks(tmp_path / "ib.npz", ib2))
     assert back3.image_size is None
 
-    # npz without valid: frames of zeros / NaN count as missing
+    # npz without valid: frames of zeros or all NaN count as missing; a NaN point is a
+    # missing point, not a missing face
     lm2 = lm[:, :68, :2].copy()
     lm2[1] = 0
     lm2[4, 3] = np.nan
+    lm2[5] = np.nan
     np.savez(tmp_path / "novalid.npz", landmarks=lm2, scheme="ibug68", fps=30,
              image_size=(640, 480))
     got = read_landmarks(tmp_path / "novalid.npz")
-    np.testing.assert_array_equal(got.valid, [1, 0, 1, 1, 0, 1, 1])
+    np.testing.assert_array_equal(got.valid, [1, 0, 1, 1, 1, 0, 1])
+    from torchface.video.landmark_stream import open_landmark_stream
+
+    lazy = open_landmark_stream(tmp_path / "novalid.npz")
+    np.testing.assert_array_equal(lazy.valid, got.valid)
 
 
 def test_landmark_file_errors(tmp_path):

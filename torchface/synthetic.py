@@ -314,28 +314,39 @@ def synthesize_landmarks(
     neutral=None,
     fps: float = 30.0,
     seed: int = 0,
+    scheme: str = "ibug68",
 ):
-    r"""The 68 iBUG landmarks a pinhole camera sees of a rig driven by known weights and pose.
+    r"""The 2D landmarks a pinhole camera sees of a rig driven by known weights and pose.
 
-    For tests and demos with known truth: ``u = proj(R (S0 + D w)_ibug + t) + noise``.
+    For tests and demos with known truth: ``u = proj(R (S0 + D w)_k + t) + noise`` at the
+    scheme's rig vertices ``k``.
 
     Args:
         rig: a rig with ``ibug68`` landmarks.
         weights: ``(T, N)``; pose: ``(T, 6)`` (:mod:`torchface.geometry.camera` convention).
         image_size: ``(W, H)``; focal: pixels (default ``max(W, H)``).
         noise_px: standard deviation of Gaussian pixel noise.
-        neutral: ``(V, 3)`` or ``(68, 3)`` the person's neutral (default the rig's): a
-            different identity, so that tracking has to find the person's own neutral.
+        neutral: ``(V, 3)`` (or at the scheme's vertices) the person's neutral (default the
+            rig's): a different identity, so that tracking has to find the person's own
+            neutral.
         fps: frame rate recorded in the track; seed: noise seed.
+        scheme: ``"ibug68"`` or a MediaPipe scheme (its points without a rig vertex, and
+            ``z``, are NaN: 2D landmarks of a 3D scheme).
 
     Returns:
-        :class:`torchface.video.LandmarkTrack` (``ibug68``, all frames valid).
+        :class:`torchface.video.LandmarkTrack` (``scheme``, ``x, y`` only, all frames valid).
+
+    Raises:
+        ValueError: an unknown scheme, or a rig without its landmarks.
     """
     from torchface.geometry.camera import camera_matrix, project
     from torchface.video.landmark_files import LandmarkTrack
-    from torchface.video.schemes import scheme_vertices
+    from torchface.video.schemes import SCHEMES, scheme_vertices
 
-    ids = scheme_vertices(rig, "ibug68")[1].to(rig.device)
+    if scheme not in SCHEMES:
+        raise ValueError(f"unknown landmark scheme {scheme!r}; expected one of {sorted(SCHEMES)}")
+    pts, ids = scheme_vertices(rig, scheme)
+    ids = ids.to(rig.device)
     W = torch.as_tensor(weights, dtype=torch.float64)
     P = torch.as_tensor(pose, dtype=torch.float64)
     base = rig.neutral.double() if neutral is None else torch.as_tensor(neutral).double()
@@ -346,8 +357,9 @@ def synthesize_landmarks(
     if noise_px > 0:
         g = torch.Generator().manual_seed(int(seed))
         uv = uv + noise_px * torch.randn(uv.shape, generator=g, dtype=torch.float64)
-    return LandmarkTrack(uv.numpy().astype(np.float32), "ibug68", fps, tuple(image_size),
-                         np.ones(uv.shape[0], bool))
+    out = np.full((uv.shape[0], SCHEMES[scheme], 2), np.nan, np.float32)
+    out[:, np.asarray(pts.cpu())] = uv.numpy()
+    return LandmarkTrack(out, scheme, fps, tuple(image_size), np.ones(uv.shape[0], bool))
 
 
 def known_au_sketches(

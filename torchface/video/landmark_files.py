@@ -139,7 +139,10 @@ def _read_npz(path: Path, fps, image_size) -> LandmarkTrack:
         if "valid" in data.files:
             valid = np.asarray(data["valid"])
         elif lm.ndim == 3:
-            valid = np.isfinite(lm).all(axis=(1, 2)) & (np.abs(lm).sum(axis=(1, 2)) > 0)
+            # a face where some point has a finite, non-zero x, y (NaN: a missing point)
+            xy = lm[..., :2]
+            valid = (np.isfinite(xy).all(-1).any(-1)
+                     & (np.nansum(np.abs(xy), axis=(1, 2)) > 0))
         else:
             valid = np.ones(len(lm), bool)
         extra = {k: np.asarray(data[k]) for k in ("scores", "times", "camera")

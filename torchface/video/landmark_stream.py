@@ -109,7 +109,9 @@ def _check_block(path, first: int, block: np.ndarray, valid: np.ndarray, size) -
     """Update ``valid`` for frames ``first..``; refuse far-off points; count degenerate ones."""
     n = block.shape[0]
     sl = slice(first, first + n)
-    ok = valid[sl] & np.isfinite(block).all(axis=(1, 2))
+    # a frame has a face when some point has a finite x, y (a NaN point is a missing point)
+    seen = np.isfinite(block[..., :2]).all(-1)
+    ok = valid[sl] & seen.any(-1)
     if ok.any():
         b = block[ok].astype(np.float64)
         far = FAR_FACTOR * max(size)
@@ -122,7 +124,7 @@ def _check_block(path, first: int, block: np.ndarray, valid: np.ndarray, size) -
                 f"landmark file {path}: frame {frame}, point {k}: {'xy'[c]} = "
                 f"{xy[f, k, c]:.4g} px, more than {FAR_FACTOR:g} image sizes outside the "
                 f"{size[0]}x{size[1]} image (wrong units or a damaged file)")
-        spread = (xy.max(1) - xy.min(1)).max(-1)
+        spread = (np.nanmax(xy, 1) - np.nanmin(xy, 1)).max(-1)  # every frame has a point
         degen = spread < DEGENERATE_PX
         idx = np.flatnonzero(ok)
         ok[idx[degen]] = False
@@ -229,7 +231,8 @@ def _open_npz(path: Path, fps, image_size) -> LandmarkStream:
     for first, block in _npz_blocks(path, extra, 0):
         if "valid" not in names:
             # no `valid` member: all-zero frames are frames without a face (as read_landmarks)
-            valid[first:first + len(block)] &= np.abs(block).sum(axis=(1, 2)) > 0
+            valid[first:first + len(block)] &= np.nansum(np.abs(block[..., :2]),
+                                                         axis=(1, 2)) > 0
         degenerate += _check_block(path, first, block, valid, image_size)
     return LandmarkStream(path, "npz", scheme, fps, image_size, T, valid, degenerate, shape[2],
                           extra)

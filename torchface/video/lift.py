@@ -203,7 +203,8 @@ def back_project(
         pose: ``(B, 6)``.
         camera: ``(3, 3)``.
         depth_points: ``(K, 3)`` or ``(B, K, 3)`` rig-frame model points giving the depth.
-        z: ``(B, K)`` model depths in pixel units, or ``None``.
+        z: ``(B, K)`` model depths in pixel units (NaN: none for that point, which then
+            takes the model's depth), or ``None``.
 
     Returns:
         ``(B, K, 3)`` rig-frame positions (rig units) of the landmarks.
@@ -215,9 +216,14 @@ def back_project(
     if z is None:
         d = d_model
     else:
+        # a NaN z (a point without one, or a missing point) takes the model's depth and
+        # takes no part in the mean
+        z = z.to(image_points)
+        has = torch.isfinite(z)
         d_mean = d_model.mean(-1, keepdim=True)
-        zc = z.to(image_points) - z.to(image_points).mean(-1, keepdim=True)
-        d = d_mean + zc * d_mean / cam[0, 0]
+        z0 = torch.where(has, z, torch.zeros_like(z))
+        z_mean = z0.sum(-1, keepdim=True) / has.sum(-1, keepdim=True).clamp_min(1)
+        d = torch.where(has, d_mean + (z0 - z_mean) * d_mean / cam[0, 0], d_model)
     P = torch.cat([x * d[..., None], -d[..., None]], -1)
     R = axis_angle_to_matrix(pose[..., :3])
     return (P - pose[..., None, 3:]) @ R  # R^T applied to row vectors

@@ -156,8 +156,8 @@ class SequenceTracker:
         valid = np.zeros(len(items), bool)
         for j, (_, _, p) in enumerate(items):
             if p is not None:
-                P[j] = p[:, :self._dim] if p.shape[-1] >= self._dim else np.pad(
-                    p, ((0, 0), (0, self._dim - p.shape[-1])))
+                # a 2D track of a 3D scheme: no z (NaN), not a flat face at z = 0
+                P[j, :, :p.shape[-1]] = p[:, :self._dim]
                 valid[j] = True
         return P, valid
 
