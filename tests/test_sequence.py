@@ -340,3 +340,69 @@ def test_triangulated_neutral_recovers_depth(ict_rig, short, person):
     before = depth_error(sol.lifter.neutral)
     after = depth_error(sol.triangulate_neutral(pts, rounds=2))
     assert after < 0.7 * before, (before, after)
+
+
+# ------------------------------------------------------------------- issue 10, third pass
+def _rotation_error_deg(pose_est, pose_true):
+    from torchface.geometry.camera import axis_angle_to_matrix
+
+    Re = axis_angle_to_matrix(torch.as_tensor(pose_est[:, :3], dtype=torch.float64))
+    Rt = axis_angle_to_matrix(torch.as_tensor(pose_true[:, :3], dtype=torch.float64))
+    c = (((Re @ Rt.transpose(-1, -2)).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    return np.degrees(torch.arccos(c).numpy())
+
+
+@pytest.fixture(scope="module")
+def mediapipe_2d(ict_rig, person):
+    """The person's face seen as 2D landmarks of the 478-point scheme (x, y only; the points
+    without a rig vertex NaN), 0.5 px noise, 90 frames."""
+    W, pose = truth_curves(ict_rig, T=90)
+    lt = synthesize_landmarks(ict_rig, W, pose, noise_px=0.5, neutral=person, seed=3,
+                              scheme="mediapipe478")
+    return W, pose, lt
+
+
+def test_2d_landmarks_of_a_3d_scheme(ict_rig, mediapipe_2d):
+    """x, y of a MediaPipe scheme without z (another tracker's output, a CSV): each point
+    takes the rig's depth. (They used to read as z = 0, a flat face: rotation error 4-50
+    degrees on the known-truth takes.)"""
+    W, pose, lt = mediapipe_2d
+    assert lt.landmarks.shape[-1] == 2 and np.isnan(lt.landmarks).any()
+    # exact projections, not a network's: the rig's own deltas
+    res = track(lt, ict_rig, estimate_focal=False, basis="rig")
+    err = _rotation_error_deg(res.pose.double().numpy(), pose)
+    assert err.mean() < 1.5, err.mean()
+    assert _mae(ict_rig, res, W) < 0.1, _mae(ict_rig, res, W)
+    # the same points with a NaN z column are read the same
+    from torchface.video import LandmarkTrack
+
+    nan_z = np.concatenate([lt.landmarks, np.full(lt.landmarks.shape[:2] + (1,), np.nan,
+                                                  np.float32)], -1)
+    res3 = track(LandmarkTrack(nan_z, lt.scheme, lt.fps, lt.image_size, lt.valid), ict_rig,
+                 estimate_focal=False, basis="rig")
+    assert torch.allclose(res3.weights, res.weights, atol=1e-5)
+
+
+def test_gram_hessian_reaches_the_exact_fit(ict_rig, mediapipe_2d):
+    """The default Gauss-Newton matrix from the basis' precomputed Gram matrices
+    (hessian="gram") converges to the same fit as the one summed over every point."""
+    from torchface.video.solver import SequenceSolver
+
+    _, _, lt = mediapipe_2d
+    pts = torch.as_tensor(lt.landmarks)
+    out = {}
+    for h in ("exact", "gram"):
+        sol = SequenceSolver(ict_rig, "mediapipe478", lt.image_size, hessian=h)
+        out[h] = sol.solve(pts)
+    dw = (out["gram"]["weights"] - out["exact"]["weights"]).abs()
+    assert float(dw.max()) < 5e-3 and float(dw.mean()) < 1e-4, (float(dw.max()),
+                                                                 float(dw.mean()))
+    assert torch.allclose(out["gram"]["pose"], out["exact"]["pose"], atol=1e-3)
+    # a frame with missing points is summed over the points seen
+    holed = pts.clone()
+    holed[::3, :120] = float("nan")
+    a = SequenceSolver(ict_rig, "mediapipe478", lt.image_size, hessian="gram").solve(holed)
+    b = SequenceSolver(ict_rig, "mediapipe478", lt.image_size, hessian="exact").solve(holed)
+    assert float((a["weights"] - b["weights"]).abs().max()) < 5e-3
+    with pytest.raises(ValueError, match="hessian"):
+        SequenceSolver(ict_rig, "mediapipe478", lt.image_size, hessian="approx")

@@ -135,6 +135,11 @@ class NeutralEstimation:
                 self._set_estimate(estimate_neutral(lifted, sol["weights"].sum(-1)))
             return L.neutral
         quantile = 0.5 if neutral_frames is not None else 0.25
+        cap = getattr(self, "calibration_solve_frames", 0)
+        if cap and idx.numel() > cap:
+            # the neutral's estimate and triangulation fit every frame they use several times
+            # over: at most ``cap`` of them, evenly spread, carry the same information
+            idx = idx[torch.linspace(0, idx.numel() - 1, cap).round().long()]
         _, used, act = self.neutral_from(points[idx], quantile=quantile)
         self.neutral_frames = idx[used] + first_index
         self.neutral_activation = act

@@ -54,6 +54,7 @@ __all__ = ["SequenceSolver", "correspondence"]
 FITS = ("joint", "blocks", "alternate")
 BASES = ("rig", "detector", "gain")
 NEUTRAL_MODELS = ("free", "identity")
+HESSIANS = ("gram", "exact")
 
 
 def correspondence(rig, scheme: str):
@@ -108,11 +109,18 @@ class SequenceSolver(NeutralEstimation):
                  tol: float = 2e-3, basis: str = "gain", models_dir=None,
                  triangulate: int = 2, neutral_model: str = "free",
                  identity_ridge: float = 0.1, identity_offset: bool = True,
-                 identity_residual: float = 0.0) -> None:
+                 identity_residual: float = 0.0, hessian: str = "gram") -> None:
         from torchface.core.fit import default_lambda
 
         if fit not in FITS:
             raise ValueError(f"unknown fit {fit!r}; expected one of {FITS}")
+        if hessian not in HESSIANS:
+            raise ValueError(f"unknown hessian {hessian!r}; expected one of {HESSIANS}")
+        self.hessian = hessian
+        #: Levenberg-Marquardt damping of the weights' block (relative to its diagonal): it does
+        #: not move the fit's fixed point, and keeps the box-QP well conditioned where the
+        #: pose and a shape explain the same motion (and the Gram expansion's small error)
+        self.damping = 1e-2
         if basis not in BASES:
             raise ValueError(f"unknown basis {basis!r}; expected one of {BASES}")
         if neutral_model not in NEUTRAL_MODELS:
@@ -170,6 +178,9 @@ class SequenceSolver(NeutralEstimation):
         # triangulation), the rig's own for 2D schemes (kept: triangulating it costs MAE on
         # the tests' 2D track, 0.034 -> 0.052)
         self.triangulate = int(triangulate) if scheme.startswith("mediapipe") else 0
+        #: frames of the calibration window the joint fit's neutral estimate solves (evenly
+        #: spread; 0: all)
+        self.calibration_solve_frames = 120
         self.joint_step = fit == "joint"
         self.max_iter = int(max_iter)
         self.tol = float(tol)
@@ -205,12 +216,17 @@ class SequenceSolver(NeutralEstimation):
     # ---------------------------------------------------------------------------- pieces
     def split(self, points: Tensor):
         """``(B, P, D)`` scheme points -> ``uv (B, K, 2)``, ``z (B, K) | None``,
-        ``mask (B, K)`` bool (finite points), with NaN points zeroed."""
+        ``mask (B, K)`` bool (finite points), with NaN points' ``uv`` zeroed; ``z`` is NaN
+        where a point has none (or is missing), ``None`` where no point has one."""
         pts = points[:, self.point_ids].to(self.rig.dtype)
         mask = torch.isfinite(pts[..., :2]).all(-1)
-        pts = torch.nan_to_num(pts)
-        uv = pts[..., :2]
-        z = pts[..., 2] if (self.uses_z and pts.shape[-1] > 2) else None
+        uv = torch.nan_to_num(pts[..., :2])
+        z = None
+        if self.uses_z and pts.shape[-1] > 2:
+            # a NaN z (2D landmarks of a 3D scheme) is no depth: that point takes the rig's
+            z = torch.where(mask, pts[..., 2], torch.full_like(pts[..., 2], float("nan")))
+            if not bool(torch.isfinite(z).any()):
+                z = None
         return uv, z, mask
 
     def _fit3d(self, sketch: Tensor, init=None, lam=None, upper=None) -> Tensor:
@@ -233,11 +249,70 @@ class SequenceSolver(NeutralEstimation):
         return solve_pose(X, uv, self.camera, weights=w, init=init, iterations=iterations)
 
     def _deltas_t(self, like: Tensor) -> Tensor:
-        """The basis as ``(K, 3, N)`` (cached per basis tensor)."""
+        """The basis as ``(K, 3, N)`` (cached per basis tensor, with what
+        :meth:`_weight_gram` precomputes from it)."""
         D = self.lifter.deltas
         if getattr(self, "_dt_src", None) is not D or self._dt.dtype != like.dtype:
-            self._dt_src, self._dt = D, D.permute(1, 2, 0).contiguous().to(like)
+            Dt = D.permute(1, 2, 0).contiguous().to(like)
+            # phi: 1 and the rig's landmark positions (centred, scaled): the functions of the
+            # point a perspective ray's slope is fitted by; G[l, i, j] = sum_k phi_l(k)
+            # D_k[i]^T D_k[j], the basis' Gram matrices weighted by them
+            X = self.lifter.rig_neutral.to(like)
+            X = (X - X.mean(0)) / X.std(0).clamp_min(1e-9)
+            phi = torch.cat([torch.ones_like(X[:, :1]), X], 1)  # (K, 4)
+            threads = torch.get_num_threads()
+            try:  # one thread: the same sums (and fits) whatever the caller's thread count
+                torch.set_num_threads(1)
+                self._phi_pinv = torch.linalg.pinv(phi.double()).to(like)  # (4, K)
+                self._gram = torch.einsum("kl,kin,kjm->lijnm", phi.double(), Dt.double(),
+                                          Dt.double()).reshape(36, -1).to(like)  # (36, N^2)
+            finally:
+                torch.set_num_threads(threads)
+            self._dt_src, self._dt = D, Dt
         return self._dt
+
+    def _weight_gram(self, R: Tensor, px: Tensor, py: Tensor, m: Tensor) -> Tensor:
+        r"""``(B, N, N)``: the weights' block of the Gauss-Newton matrix,
+        ``H = sum_k D_k^T (c_xk c_xk^T + c_yk c_yk^T) D_k`` with the rows
+        ``c_xk = R_0 + p_xk R_2``, ``c_yk = R_1 + p_yk R_2`` (``p`` the point's ray slope).
+
+        ``hessian="exact"`` sums over the points (``2 B K N^2``). ``"gram"`` (default) expands
+        the rows' products, ``M_0 + p_x M_1 + p_y M_2 + (p_x^2 + p_y^2) M_3`` (``M`` 3 x 3
+        from ``R``), fits each slope term over the points by ``1, X, Y, Z`` of the rig's
+        landmark positions (least squares; what it leaves is second order in the face's
+        depth over its distance) and sums the basis' precomputed weighted Gram matrices:
+        ``36 B N^2``, about 25x less on 478 points. Frames with missing points are summed
+        exactly. The gradient is always exact, so the fit's fixed point is the same."""
+        Dt = self._dt
+        if self.hessian == "exact":
+            cx = (R[:, None, 0] + px[..., None] * R[:, None, 2]) * m[..., None]
+            cy = (R[:, None, 1] + py[..., None] * R[:, None, 2]) * m[..., None]
+            Jx = torch.einsum("bkj,kjn->bkn", cx, Dt)
+            Jy = torch.einsum("bkj,kjn->bkn", cy, Dt)
+            return Jx.transpose(-1, -2) @ Jx + Jy.transpose(-1, -2) @ Jy
+        B, N = R.shape[0], Dt.shape[-1]
+        r0, r1, r2 = R[:, 0], R[:, 1], R[:, 2]
+
+        def outer(u, v):
+            return u[:, :, None] * v[:, None, :]
+
+        M = torch.stack([outer(r0, r0) + outer(r1, r1), outer(r0, r2) + outer(r2, r0),
+                         outer(r1, r2) + outer(r2, r1), outer(r2, r2)], 1)  # (B, 4, 3, 3)
+        slopes = torch.stack([torch.ones_like(px), px, py, px * px + py * py], 1)  # (B, 4, K)
+        a = torch.bmm(slopes, self._phi_pinv.T.expand(B, -1, -1))  # (B, 4 terms, 4 functions)
+        a[:, 0] = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=a.dtype, device=a.device)
+        c = torch.einsum("btl,btij->blij", a, M).reshape(B, 1, 36)
+        # batched, so that each frame's sum runs in one thread (thread-count independent)
+        H = torch.bmm(c, self._gram.to(c).expand(B, -1, -1)).reshape(B, N, N)
+        partial = ~(m > 0).all(-1)
+        if bool(partial.any()):
+            cx = (R[partial, None, 0] + px[partial, :, None] * R[partial, None, 2])
+            cy = (R[partial, None, 1] + py[partial, :, None] * R[partial, None, 2])
+            mm = m[partial, :, None]
+            Jx = torch.einsum("bkj,kjn->bkn", cx * mm, Dt)
+            Jy = torch.einsum("bkj,kjn->bkn", cy * mm, Dt)
+            H[partial] = Jx.transpose(-1, -2) @ Jx + Jy.transpose(-1, -2) @ Jy
+        return H
 
     def _weight_qp(self, uv, mask, pose, w0, lam, upper, joint=False):
         """The box-QP of the weights on the image residual linearised at ``(pose, w0)``.
@@ -264,12 +339,18 @@ class SequenceSolver(NeutralEstimation):
         Dt = self._deltas_t(uv)  # (K, 3, N)
         cx = (R[:, None, 0] + px[..., None] * R[:, None, 2]) * m[..., None]
         cy = (R[:, None, 1] + py[..., None] * R[:, None, 2]) * m[..., None]
-        Jx = torch.einsum("bkj,kjn->bkn", cx, Dt)
-        Jy = torch.einsum("bkj,kjn->bkn", cy, Dt)
         ex, ey = (px - x) * d * m, (py - y) * d * m
-        H = Jx.transpose(-1, -2) @ Jx + Jy.transpose(-1, -2) @ Jy  # (B, N, N)
-        g = (Jx.transpose(-1, -2) @ ex[..., None] + Jy.transpose(-1, -2) @ ey[..., None])
+        H = self._weight_gram(R, px, py, m)  # (B, N, N)
+        if self.damping:
+            H = H + self.damping * torch.diag_embed(H.diagonal(dim1=-2, dim2=-1))
+        # J^T e: (1, 3K) @ (3K, N) per frame (a batched product, so each frame's sum runs in
+        # one thread: the same numbers whatever the thread count)
+        B, K, N = uv.shape[0], Dt.shape[0], Dt.shape[-1]
+        v = (cx * ex[..., None] + cy * ey[..., None]).reshape(B, 1, K * 3)
+        g = torch.bmm(v, Dt.reshape(K * 3, N).expand(B, -1, -1)).transpose(-1, -2)  # (B, N, 1)
         if joint:
+            Jx = torch.einsum("bkj,kjn->bkn", cx, Dt)  # (B, K, N)
+            Jy = torch.einsum("bkj,kjn->bkn", cy, Dt)
             # d(residual)/d(rotation update, translation), residual in rig units
             a = P - pose[:, None, 3:]
             ax, ay, az = a.unbind(-1)
