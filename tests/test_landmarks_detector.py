@@ -228,3 +228,67 @@ def test_detect_landmarks_folder_roundtrip(feat_media, models_dir, tmp_path):
     back = read_landmarks(write_landmarks(tmp_path / "lm.npz", track))
     np.testing.assert_array_equal(back.landmarks, track.landmarks)
     assert back.to_ibug68().landmarks.shape == (10, 68, 3)
+
+
+def test_prefetched_order_errors_and_early_stop():
+    """The landmark thread delivers the same items in order, hands its errors over where they
+    happened, and stops (closing its source) when the consumer stops."""
+    import threading
+    import time
+
+    from torchface.video.streams import prefetched
+
+    assert list(prefetched(iter(range(500)), 8)) == list(range(500))
+    assert list(prefetched(iter(range(5)), 0)) == list(range(5))
+
+    def failing():
+        yield from range(3)
+        raise RuntimeError("decoder broke")
+
+    got = []
+    with pytest.raises(RuntimeError, match="decoder broke"):
+        for x in prefetched(failing(), 4):
+            got.append(x)
+    assert got == [0, 1, 2]
+
+    made, closed = [], threading.Event()
+
+    def endless():
+        try:
+            i = 0
+            while True:
+                made.append(i)
+                yield i
+                i += 1
+        finally:
+            closed.set()
+
+    it = prefetched(endless(), 4)
+    assert [next(it) for _ in range(3)] == [0, 1, 2]
+    it.close()
+    assert closed.wait(2.0)
+    n = len(made)
+    time.sleep(0.1)
+    assert len(made) == n <= 3 + 4 + 2  # stopped: at most the queue's depth ahead
+
+
+@pytest.mark.slow
+def test_prefetched_video_track_is_the_same(feat_media, models_dir):
+    """Tracking a real clip with the landmark thread gives what tracking it in one thread
+    gives."""
+    from torchface import load_builtin_rig
+    from torchface.video.streams import LandmarkStream
+    from torchface.video.tracker import track
+
+    clip = feat_media / "face_noface.mov"
+    rig = load_builtin_rig()
+    res = track(str(clip), rig)
+    old = LandmarkStream.prefetch
+    try:
+        LandmarkStream.prefetch = 0
+        ref = track(str(clip), rig)
+    finally:
+        LandmarkStream.prefetch = old
+    assert torch.equal(res.face_found, ref.face_found)
+    assert torch.allclose(res.weights, ref.weights, atol=1e-6)
+    assert torch.allclose(res.landmarks.nan_to_num(), ref.landmarks.nan_to_num())

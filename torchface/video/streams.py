@@ -92,7 +92,7 @@ class LandmarkStream:
         valid = getattr(track, "valid", None)
         valid = np.ones(lm.shape[0], bool) if valid is None else np.asarray(valid, bool)
         # a frame is face-less only when nothing was seen: a NaN point is a missing point
-        valid = valid & np.isfinite(lm).all(-1).any(-1)
+        valid = valid & np.isfinite(lm[..., :2]).all(-1).any(-1)
         self.native = sch
         if scheme is not None and scheme != sch:
             lm = np.asarray(convert_scheme(lm, sch, scheme), dtype=np.float32)
@@ -130,6 +130,14 @@ class LandmarkStream:
                 p = self.track_landmarks[i] if self.track_valid[i] else None
                 yield i, i / self.fps, p
             return
+        yield from prefetched(self._detect(start), self.prefetch)
+
+    #: frames decoded and run through the tracker ahead of the consumer, in a background
+    #: thread, so the landmark network runs on one core while the solver uses another (only
+    #: landmarks wait: 1024 frames of 478 points are 6 MB); 0: in the consumer's thread
+    prefetch = 1024
+
+    def _detect(self, start: int) -> Iterator[tuple]:
         for i, t, image in self.frame_source.frames(start):
             face = self.tracker.process(image)
             if face is None:
@@ -137,3 +145,64 @@ class LandmarkStream:
                 continue
             lm = np.asarray(face.landmarks, dtype=np.float32)
             yield i, t, np.asarray(convert_scheme(lm, self.native, self.scheme), np.float32)
+
+
+class _Raised:
+    def __init__(self, exc: BaseException) -> None:
+        self.exc = exc
+
+
+def prefetched(items: Iterator, depth: int = 32) -> Iterator:
+    """``items`` produced in a background thread, up to ``depth`` ahead of the consumer.
+
+    The same items in the same order; an exception in the producer is raised in the consumer
+    at the point it happened. When the consumer stops early (closes the generator), the
+    producer stops after the item it is working on and ``items`` is closed. ``depth <= 0``
+    iterates ``items`` directly.
+    """
+    if depth <= 0:
+        yield from items
+        return
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=int(depth))
+    stop = threading.Event()
+    done = object()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work() -> None:
+        try:
+            for item in items:
+                if not put(item):
+                    break
+            else:
+                put(done)
+        except BaseException as exc:  # noqa: BLE001 - handed to the consumer
+            put(_Raised(exc))
+        finally:
+            close = getattr(items, "close", None)
+            if close is not None:
+                close()
+
+    thread = threading.Thread(target=work, name="torchface-landmarks", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = q.get()
+            if item is done:
+                return
+            if isinstance(item, _Raised):
+                raise item.exc
+            yield item
+    finally:
+        stop.set()
+        thread.join()
