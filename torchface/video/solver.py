@@ -349,8 +349,6 @@ class SequenceSolver(NeutralEstimation):
         v = (cx * ex[..., None] + cy * ey[..., None]).reshape(B, 1, K * 3)
         g = torch.bmm(v, Dt.reshape(K * 3, N).expand(B, -1, -1)).transpose(-1, -2)  # (B, N, 1)
         if joint:
-            Jx = torch.einsum("bkj,kjn->bkn", cx, Dt)  # (B, K, N)
-            Jy = torch.einsum("bkj,kjn->bkn", cy, Dt)
             # d(residual)/d(rotation update, translation), residual in rig units
             a = P - pose[:, None, 3:]
             ax, ay, az = a.unbind(-1)
@@ -359,7 +357,10 @@ class SequenceSolver(NeutralEstimation):
             Jpy = torch.stack([py * ay - az, -py * ax, ax, zero, one, py], -1) * m[..., None]
             Hpp = Jpx.transpose(-1, -2) @ Jpx + Jpy.transpose(-1, -2) @ Jpy
             Hpp = Hpp + 1e-6 * torch.diag_embed(Hpp.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12))
-            C = Jpx.transpose(-1, -2) @ Jx + Jpy.transpose(-1, -2) @ Jy  # (B, 6, N)
+            # the coupling C = J_p^T J = sum_k (J_px^T c_x + J_py^T c_y)_k D_k, one rig axis
+            # at a time: (B, 6, K) @ (K, N), batched
+            C = sum(torch.bmm((Jpx * cx[..., j:j + 1] + Jpy * cy[..., j:j + 1]).transpose(-1, -2),
+                              Dt[:, j].expand(B, -1, -1)) for j in range(3))  # (B, 6, N)
             gp = Jpx.transpose(-1, -2) @ ex[..., None] + Jpy.transpose(-1, -2) @ ey[..., None]
             Gp = torch.linalg.solve(Hpp, torch.cat([C, gp], -1))  # (B, 6, N + 1)
             # the Schur complement: the weights' problem with the pose step optimal for them
@@ -393,16 +394,23 @@ class SequenceSolver(NeutralEstimation):
         upper = self.upper
         # with the refit, the penalty only chooses the support: a stronger one
         lam = self.lam * (self.refit_select if self.refit else 1.0)
+        # frames still moving: each iteration steps only those (a frame whose weights moved
+        # less than tol after its second step is done; the others do not wait for it)
+        live = torch.arange(B)
         for it in range(self.max_iter):
-            if self.joint_step:
-                w_new, pose = self._weight_qp(uv, mask, pose, w, lam, upper, joint=True)
-            else:
-                w_new = self._weight_qp(uv, mask, pose, w, lam, upper)
-                pose = self._pose(uv, mask, w_new, init=pose, iterations=2)
-            delta = float((w_new - w).abs().max()) if B else 0.0
-            w = w_new
-            if it and delta < self.tol:
+            if live.numel() == 0:
                 break
+            u, mk, p0, w0 = uv[live], mask[live], pose[live], w[live]
+            if self.joint_step:
+                w_new, p_new = self._weight_qp(u, mk, p0, w0, lam, upper, joint=True)
+            else:
+                w_new = self._weight_qp(u, mk, p0, w0, lam, upper)
+                p_new = self._pose(u, mk, w_new, init=p0, iterations=2)
+            moved = (w_new - w0).abs().amax(-1)
+            w, pose = w.clone(), pose.clone()
+            w[live], pose[live] = w_new, p_new
+            if it:
+                live = live[moved >= self.tol]
         if self.refit:
             # the penalty picked the support; its shrinkage of the weights is undone
             hi = self.upper if self.upper is not None else float("inf")

@@ -317,6 +317,19 @@ class SequenceTracker:
             yield batch
 
     def __iter__(self) -> Iterator[TrackChunk]:
+        # images: the landmark network has a core of its own (LandmarkStream.prefetch), so
+        # torch takes one thread fewer while the run lasts (the results do not depend on it)
+        threads = torch.get_num_threads()
+        spare = self.stream.frame_source is not None and self.stream.prefetch > 0
+        if spare and threads > 1:
+            torch.set_num_threads(threads - 1)
+        try:
+            yield from self._run()
+        finally:
+            if spare and threads > 1:
+                torch.set_num_threads(threads)
+
+    def _run(self) -> Iterator[TrackChunk]:
         first = max(0, self.start - self.margin)
         sol = self.solver
         pending: list = []
