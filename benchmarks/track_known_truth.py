@@ -21,6 +21,7 @@ Usage::
     python benchmarks/track_known_truth.py --takes 3 --frames 150 --out results.md
     python benchmarks/track_known_truth.py --track-kw '{"focal": 900}'
     python benchmarks/track_known_truth.py --no-rest   # a take that never rests (HELD)
+    python benchmarks/track_known_truth.py --takes 3 --mediapipe-head  # MediaPipe's head beside
 """
 
 from __future__ import annotations
@@ -303,7 +304,23 @@ HELD = {"mouthSmile_L": 0.5, "mouthSmile_R": 0.5, "browInnerUp_L": 0.5, "browInn
 NO_REST_TAKE = (7, 900.0)
 
 
-def run(takes, frames, track_kw, workdir, *, model="auto", quiet=False, held=None):
+def mediapipe_head(names, lm_file):
+    """MediaPipe's own blendshape head on the take's landmarks, as the rig's weights:
+    ``(raw (T, N), neutral-subtracted (T, N))``. Its neutral is its own output over its least
+    active quarter of the frames (per shape median; no truth used), subtracted and clipped
+    at 0, as the issue's reference figure did with the clip's neutral frames."""
+    from torchface.video import read_landmarks
+    from torchface.video.mediapipe_blendshapes import MediaPipeBlendshapes, to_rig
+
+    lt = read_landmarks(lm_file)
+    raw = to_rig(MediaPipeBlendshapes()(lt.landmarks), names).astype(np.float64)
+    raw = np.nan_to_num(raw)
+    quiet = np.argsort(raw.sum(1), kind="stable")[:max(1, raw.shape[0] // 4)]
+    return raw, np.clip(raw - np.median(raw[quiet], 0), 0, 1)
+
+
+def run(takes, frames, track_kw, workdir, *, model="auto", quiet=False, held=None,
+        reference=False):
     from torchface.video import FaceTracker, detect_landmarks, read_landmarks, write_landmarks
     from torchface.video.tracker import track
 
@@ -341,6 +358,13 @@ def run(takes, frames, track_kw, workdir, *, model="auto", quiet=False, held=Non
         if not quiet:
             print(json.dumps({k: v for k, v in s.items() if k != "events"}), flush=True)
         results.append(s)
+        if reference:  # MediaPipe's head on the same landmarks (no pose: rotation not scored)
+            for label, Wm in zip(("MediaPipe head, raw", "MediaPipe head, neutral subtracted"),
+                                 mediapipe_head(names, lm_file), strict=True):
+                m = score(names, W, Wm, pose_true, pose_true, res.face_found.numpy())
+                m.update(seed=seed, focal=focal, focal_used=float("nan"), scheme=res.scheme,
+                         label=label, rot_err_deg=float("nan"))
+                results.append(m)
     return results
 
 
@@ -351,9 +375,12 @@ def table(results, label):
         cells = " | ".join(f"{g[k]['r']:.2f} / {g[k]['mae']:.3f} / {g[k]['gain']:.2f}"
                            if k in g else "-" for k in GROUPS)
         bias = ", ".join(f"{b:+.1f}" for b in s["yaw_pitch_roll_bias"])
-        lines.append(f"| {label} ({s['scheme'][9:] or '68'}) | {s['seed']} (f {s['focal']:.0f}, used {s['focal_used']:.0f})"
-                     f" | {s['mae_active']:.3f} | {s['r_mean']:.2f} | {cells} | "
-                     f"{s['false_activation']:.3f} | {s['rot_err_deg']:.2f} ({bias}) |")
+        rot = "-" if np.isnan(s["rot_err_deg"]) else f"{s['rot_err_deg']:.2f} ({bias})"
+        used = "-" if np.isnan(s["focal_used"]) else f"{s['focal_used']:.0f}"
+        name = s.get("label", label)
+        lines.append(f"| {name} ({s['scheme'][9:] or '68'}) | {s['seed']} (f {s['focal']:.0f}, "
+                     f"used {used}) | {s['mae_active']:.3f} | {s['r_mean']:.2f} | {cells} | "
+                     f"{s['false_activation']:.3f} | {rot} |")
     return lines
 
 
@@ -380,6 +407,9 @@ def main() -> None:
     ap.add_argument("--real", default=None, metavar="MP4",
                     help="instead: the real-clip check on WolfgangLanger_Pexels.mp4")
     ap.add_argument("--still", default=None, help="with --real: write frames + avatar PNG")
+    ap.add_argument("--mediapipe-head", action="store_true",
+                    help="also score MediaPipe's own blendshape head on the same landmarks "
+                         "(478 network; raw and with its neutral subtracted)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.real:
@@ -394,10 +424,12 @@ def main() -> None:
         label += " (no rest)"
     if args.workdir:
         Path(args.workdir).mkdir(parents=True, exist_ok=True)
-        results = run(takes, frames, kw, args.workdir, model=args.model, held=held)
+        results = run(takes, frames, kw, args.workdir, model=args.model, held=held,
+                      reference=args.mediapipe_head)
     else:
         with tempfile.TemporaryDirectory() as tmp:
-            results = run(takes, frames, kw, tmp, model=args.model, held=held)
+            results = run(takes, frames, kw, tmp, model=args.model, held=held,
+                          reference=args.mediapipe_head)
     lines = table(results, label)
     print("\n".join(header() + lines))
     if args.out:

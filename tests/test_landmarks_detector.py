@@ -292,3 +292,44 @@ def test_prefetched_video_track_is_the_same(feat_media, models_dir):
     assert torch.equal(res.face_found, ref.face_found)
     assert torch.allclose(res.weights, ref.weights, atol=1e-6)
     assert torch.allclose(res.landmarks.nan_to_num(), ref.landmarks.nan_to_num())
+
+
+def test_mediapipe_blendshape_head(feat_media, models_dir, ict_rig):
+    """MediaPipe's own blendshape head (the reference the known-truth benchmark scores beside
+    torchface): eyes shut in the crying of WolfgangLanger (frames 20-60) read as a blink,
+    open eyes later on do not; its names map onto the ICT rig's."""
+    from torchface.video.mediapipe_blendshapes import (
+        BLENDSHAPE_NAMES,
+        MediaPipeBlendshapes,
+        to_rig,
+    )
+
+    head = MediaPipeBlendshapes(models_dir)
+    clip = feat_media / "WolfgangLanger_Pexels.mp4"
+    shut = detect_landmarks(clip, models_dir=models_dir, progress=False, start=25, stop=45)
+    if shut.scheme != "mediapipe478":
+        pytest.skip("the 478-point network is not installed")
+    opened = detect_landmarks(clip, models_dir=models_dir, progress=False, start=220, stop=240)
+    blink = [BLENDSHAPE_NAMES.index("eyeBlinkLeft"), BLENDSHAPE_NAMES.index("eyeBlinkRight")]
+    s_shut, s_open = head(shut.landmarks), head(opened.landmarks)
+    assert s_shut.shape == (20, 52) and ((s_shut >= 0) & (s_shut <= 1)).all()
+    assert s_shut[:, blink].mean() > 0.5 > s_open[:, blink].mean() + 0.2, (
+        s_shut[:, blink].mean(), s_open[:, blink].mean())
+    one = head(shut.landmarks[0])
+    assert one.shape == (52,) and np.allclose(one, s_shut[0], atol=1e-5)
+    holed = shut.landmarks[:2].copy()
+    holed[0, 33] = np.nan
+    assert np.isnan(head(holed)[0]).all() and np.isfinite(head(holed)[1]).all()
+    w = to_rig(s_shut, list(ict_rig.names))
+    names = list(ict_rig.names)
+    assert np.allclose(w[:, names.index("eyeBlink_L")], s_shut[:, blink[0]])
+    assert np.allclose(w[:, names.index("cheekPuff_L")], w[:, names.index("cheekPuff_R")])
+    with pytest.raises(ValueError, match="478"):
+        head(np.zeros((3, 468, 2)))
+
+
+def test_blendshape_head_missing_says_what_to_install(tmp_path):
+    from torchface.video.mediapipe_blendshapes import MediaPipeBlendshapes
+
+    with pytest.raises(tfm.ModelNotInstalledError, match="torchface models install"):
+        MediaPipeBlendshapes(tmp_path)
