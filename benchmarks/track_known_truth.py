@@ -413,7 +413,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.real:
-        print(json.dumps(real_clip(args.real, args.still, args.model,
+        print(json.dumps(real_clip(args.real, args.still, args.model, args.mediapipe_head,
                                    **json.loads(args.track_kw))))
         return
     kw = json.loads(args.track_kw)
@@ -438,7 +438,7 @@ def main() -> None:
 
 
 
-def real_clip(path, still=None, model="auto", **track_kw):
+def real_clip(path, still=None, model="auto", reference=False, **track_kw):
     """The real-video check: eyeBlink while the eyes are shut (crying, frames 20-60) and
     mouthSmile in the crying (frames 20-100) against the laugh (300-450) of py-feat's
     ``WolfgangLanger_Pexels.mp4``; optionally a still (frames beside the avatar) as PNG."""
@@ -458,6 +458,15 @@ def real_clip(path, still=None, model="auto", **track_kw):
            "smile_laugh": float(laugh), "focal": float(res.camera[0, 0]),
            "scheme": res.scheme, "at_upper_bound": float((W >= 0.999).any(1).mean()),
            "neutral_activation": res.info.neutral_activation}
+    if reference and res.scheme == "mediapipe478":
+        # MediaPipe's own head on the same landmarks, the same frames
+        from torchface.video.mediapipe_blendshapes import MediaPipeBlendshapes, to_rig
+
+        M = np.nan_to_num(to_rig(MediaPipeBlendshapes()(res.landmarks.numpy()), rig.names))
+        out["mediapipe_head"] = {
+            "blink_eyes_shut": float(M[20:60][:, [i["eyeBlink_L"], i["eyeBlink_R"]]].mean()),
+            "smile_crying": float(M[20:100][:, smile].mean()),
+            "smile_laugh": float(M[300:450][:, smile].mean())}
     if still is not None:
         cap = cv2.VideoCapture(str(path))
         tiles = []
