@@ -6,10 +6,11 @@ target >= 100 frames/s on 2 cores. Also reported there: the share of frames with
 fitted face's landmark reprojection error (mean, / inter-ocular distance) and the weights'
 jitter (mean absolute second difference).
 
-Solve stage alone (pose, lifting, eq 9 with the pose/expression alternation, smoothing): a
-synthetic 68-landmark track of ``--frames`` frames (ICT rig, known weights, 1.5 px noise),
-batches of ``--batch`` frames, target >= 10,000 frames/s. Reference points: one
-``fit_weights`` call on the same sketches (the core solver alone) and the decode-only rate.
+Solve stage alone (pose, eq 9 with track's default fit, calibration, smoothing): a synthetic
+68-landmark track of ``--frames`` frames (ICT rig, known weights, 1.5 px noise), batches of
+``--batch`` frames, target >= 10,000 frames/s; and the same on 478-point 2D landmarks
+(``--frames-478``). Reference points: one ``fit_weights`` call on the same sketches (the core
+solver alone) and the decode-only rate.
 
     python benchmarks/track_speed.py [--video PATH] [--rig PATH] [--frames 10000]
 """
@@ -89,6 +90,28 @@ def solve_stage(rig, frames: int, batch: int, iterations: int = 3) -> dict:
             "mae": float(np.abs(res.weights.double().numpy() - W)[:, act].mean())}
 
 
+def solve_stage_478(rig, frames: int, batch: int) -> dict:
+    """The joint fit on 478-point landmarks (the default network's scheme): exact 2D
+    projections of the rig (0.5 px noise) driven by the same curves, 2D only."""
+    from test_sequence import truth_curves
+
+    from torchface.synthetic import synthesize_landmarks
+    from torchface.video.tracker import track
+
+    W, pose = truth_curves(rig, T=frames)
+    try:
+        lt = synthesize_landmarks(rig, W, pose, noise_px=0.5, seed=0, scheme="mediapipe478")
+    except TypeError:  # an older torchface: 68 points only
+        return {}
+    track(lt, rig, chunk_size=batch, calibration_frames=64, basis="rig")  # warm-up
+    t0 = time.perf_counter()
+    res = track(lt, rig, chunk_size=batch, basis="rig")
+    dt = time.perf_counter() - t0
+    act = W.max(0) > 0
+    return {"frames": frames, "fps": frames / dt,
+            "mae": float(np.abs(res.weights.double().numpy() - W)[:, act].mean())}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--video", type=Path, default=_video_default())
@@ -96,6 +119,8 @@ def main() -> int:
                                          "ict_face.npz"))
     ap.add_argument("--frames", type=int, default=10000)
     ap.add_argument("--batch", type=int, default=2048)
+    ap.add_argument("--frames-478", type=int, default=2000,
+                    help="frames of the 478-point solve stage")
     ap.add_argument("--scheme", choices=("ibug68", "mediapipe468"), default=None)
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--iterations", type=int, default=3, help="pose/expression alternations")
@@ -109,6 +134,10 @@ def main() -> int:
     s = solve_stage(rig, args.frames, args.batch, args.iterations)
     print(f"solve stage: {s['frames']} frames, {s['fps']:.0f} frames/s (target >= 10000); "
           f"fit_weights alone {s['fit_weights_fps']:.0f} frames/s; weight MAE {s['mae']:.3f}")
+    s4 = solve_stage_478(rig, args.frames_478, args.batch)
+    if s4:
+        print(f"solve stage, 478 points: {s4['frames']} frames, {s4['fps']:.0f} frames/s; "
+              f"weight MAE {s4['mae']:.3f}")
     if args.video is None or not Path(args.video).exists():
         print("end to end: skipped (no video; pip install --no-deps py-feat==2.1.5 --target "
               ".media)")

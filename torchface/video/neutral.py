@@ -135,6 +135,19 @@ class NeutralEstimation:
                 self._set_estimate(estimate_neutral(lifted, sol["weights"].sum(-1)))
             return L.neutral
         quantile = 0.5 if neutral_frames is not None else 0.25
+        tol = self.tol
+        # the neutral's rounds need the weights only to rank frames and take expression out:
+        # a looser stop (the same neutral on the known-truth takes, a sixth less time)
+        self.tol = max(tol, getattr(self, "calibration_tol", tol))
+        try:
+            return self._calibrate_joint(points, idx, first_index, quantile)
+        finally:
+            self.tol = tol
+
+    def _calibrate_joint(self, points, idx, first_index, quantile):
+        """The joint fit's neutral from frames ``idx`` of ``points``: the robust estimate,
+        then triangulation."""
+        L = self.lifter
         cap = getattr(self, "calibration_solve_frames", 0)
         if cap and idx.numel() > cap:
             # the neutral's estimate and triangulation fit every frame they use several times

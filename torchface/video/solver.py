@@ -181,6 +181,8 @@ class SequenceSolver(NeutralEstimation):
         #: frames of the calibration window the joint fit's neutral estimate solves (evenly
         #: spread; 0: all)
         self.calibration_solve_frames = 120
+        #: the joint fit's stopping tolerance while the neutral is estimated
+        self.calibration_tol = 1e-2
         self.joint_step = fit == "joint"
         self.max_iter = int(max_iter)
         self.tol = float(tol)
