@@ -63,7 +63,7 @@ def end_to_end(video: Path, rig, scheme: str | None) -> dict:
             res.reprojection_error(normalised=False), "jitter": res.jitter()}
 
 
-def solve_stage(rig, frames: int, batch: int, iterations: int = 3) -> dict:
+def solve_stage(rig, frames: int, batch: int, iterations: int = 3, fit: str = "joint") -> dict:
     from test_sequence import truth_curves
 
     from torchface.core.fit import fit_weights
@@ -72,9 +72,9 @@ def solve_stage(rig, frames: int, batch: int, iterations: int = 3) -> dict:
 
     W, pose = truth_curves(rig, T=frames)
     lt = synthesize_landmarks(rig, W, pose, noise_px=1.5, seed=0)
-    track(lt, rig, chunk_size=batch, calibration_frames=64)  # warm-up (caches)
+    track(lt, rig, chunk_size=batch, calibration_frames=64, fit=fit)  # warm-up (caches)
     t0 = time.perf_counter()
-    res = track(lt, rig, chunk_size=batch, iterations=iterations)
+    res = track(lt, rig, chunk_size=batch, iterations=iterations, fit=fit)
     dt = time.perf_counter() - t0
     ids = rig.landmarks["ibug68"]
     sketch = (rig.neutral[ids] + torch.einsum("tn,nkc->tkc", torch.as_tensor(W).float(),
@@ -124,6 +124,8 @@ def main() -> int:
     ap.add_argument("--scheme", choices=("ibug68", "mediapipe468"), default=None)
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--iterations", type=int, default=3, help="pose/expression alternations")
+    ap.add_argument("--fit", default="joint", choices=("joint", "blocks", "alternate"),
+                    help="the solve stage's fit (track's default: joint)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -131,8 +133,9 @@ def main() -> int:
 
     rig = load_rig(args.rig)
     print(f"torch threads: {torch.get_num_threads()}")
-    s = solve_stage(rig, args.frames, args.batch, args.iterations)
-    print(f"solve stage: {s['frames']} frames, {s['fps']:.0f} frames/s (target >= 10000); "
+    s = solve_stage(rig, args.frames, args.batch, args.iterations, args.fit)
+    print(f"solve stage ({args.fit}): {s['frames']} frames, {s['fps']:.0f} frames/s "
+          "(target >= 10000); "
           f"fit_weights alone {s['fit_weights_fps']:.0f} frames/s; weight MAE {s['mae']:.3f}")
     s4 = solve_stage_478(rig, args.frames_478, args.batch)
     if s4:
