@@ -29,7 +29,7 @@ RIG = ROOT.parent / "shared" / "data" / "ict-facekit" / "ict_face.npz"
 CLIP = ROOT / ".media" / "feat" / "tests" / "data" / "WolfgangLanger_Pexels.mp4"
 
 SOLVE = r"""
-import json, sys, time, torch
+import json, sys, timeit, torch
 torch.set_num_threads(1)
 from torchface import load_rig
 from torchface.video import read_landmarks
@@ -39,11 +39,9 @@ out = {}
 for path in sys.argv[2:]:
     lt = read_landmarks(path)
     track(lt, rig)  # warm-up (caches)
-    best = min(__import__("timeit").repeat(lambda: track(lt, rig), number=1, repeat=2))
+    best = min(timeit.repeat(lambda: track(lt, rig), number=1, repeat=2))
     out[path] = 1e3 * best / len(lt)
-import torchface
 print(json.dumps(out))
-print(torchface.__file__, file=sys.stderr)
 """
 
 

@@ -243,32 +243,29 @@ def installed_source(models_dir: str | os.PathLike | None = None) -> str | None:
     return "mixed"
 
 
-def models_installed(models_dir: str | os.PathLike | None = None) -> bool:
-    """``True`` when both model files are present and pass their hash check."""
+def _installed(names, models_dir) -> bool:
+    """``True`` when every model file of ``names`` is present and passes its hash check."""
     try:
-        for name in MODEL_FILES:
+        for name in names:
             model_path(name, models_dir)
     except (FileNotFoundError, ValueError):
         return False
     return True
 
 
+def models_installed(models_dir: str | os.PathLike | None = None) -> bool:
+    """``True`` when both model files are present and pass their hash check."""
+    return _installed(MODEL_FILES, models_dir)
+
+
 def landmarker_installed(models_dir: str | os.PathLike | None = None) -> bool:
     """``True`` when the 478-point landmark network is present and passes its hash check."""
-    try:
-        model_path(LANDMARKER_FILE, models_dir)
-    except (FileNotFoundError, ValueError):
-        return False
-    return True
+    return _installed((LANDMARKER_FILE,), models_dir)
 
 
 def blendshapes_installed(models_dir: str | os.PathLike | None = None) -> bool:
     """``True`` when MediaPipe's blendshape head is present and passes its hash check."""
-    try:
-        model_path(BLENDSHAPES_FILE, models_dir)
-    except (FileNotFoundError, ValueError):
-        return False
-    return True
+    return _installed((BLENDSHAPES_FILE,), models_dir)
 
 
 def extract_member(archive: zipfile.ZipFile, member: str, dest: Path, *, sha256: str | None,

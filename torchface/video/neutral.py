@@ -138,7 +138,7 @@ class NeutralEstimation:
         tol = self.tol
         # the neutral's rounds need the weights only to rank frames and take expression out:
         # a looser stop (the same neutral on the known-truth takes, a sixth less time)
-        self.tol = max(tol, getattr(self, "calibration_tol", tol))
+        self.tol = max(tol, self.calibration_tol)
         try:
             return self._calibrate_joint(points, idx, first_index, quantile)
         finally:
@@ -148,7 +148,7 @@ class NeutralEstimation:
         """The joint fit's neutral from frames ``idx`` of ``points``: the robust estimate,
         then triangulation."""
         L = self.lifter
-        cap = getattr(self, "calibration_solve_frames", 0)
+        cap = self.calibration_solve_frames
         if cap and idx.numel() > cap:
             # the neutral's estimate and triangulation fit every frame they use several times
             # over: at most ``cap`` of them, evenly spread, carry the same information

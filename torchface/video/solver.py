@@ -273,10 +273,12 @@ class SequenceSolver(NeutralEstimation):
             self._dt_src, self._dt = D, Dt
         return self._dt
 
-    def _weight_gram(self, R: Tensor, px: Tensor, py: Tensor, m: Tensor) -> Tensor:
+    def _weight_gram(self, R: Tensor, px: Tensor, py: Tensor, cx: Tensor, cy: Tensor,
+                     m: Tensor) -> Tensor:
         r"""``(B, N, N)``: the weights' block of the Gauss-Newton matrix,
         ``H = sum_k D_k^T (c_xk c_xk^T + c_yk c_yk^T) D_k`` with the rows
-        ``c_xk = R_0 + p_xk R_2``, ``c_yk = R_1 + p_yk R_2`` (``p`` the point's ray slope).
+        ``c_xk = R_0 + p_xk R_2``, ``c_yk = R_1 + p_yk R_2`` (``p`` the point's ray slope;
+        ``cx, cy (B, K, 3)`` those rows, masked by ``m``).
 
         ``hessian="exact"`` sums over the points (``2 B K N^2``). ``"gram"`` (default) expands
         the rows' products, ``M_0 + p_x M_1 + p_y M_2 + (p_x^2 + p_y^2) M_3`` (``M`` 3 x 3
@@ -286,12 +288,14 @@ class SequenceSolver(NeutralEstimation):
         ``36 B N^2``, about 25x less on 478 points. Frames with missing points are summed
         exactly. The gradient is always exact, so the fit's fixed point is the same."""
         Dt = self._dt
-        if self.hessian == "exact":
-            cx = (R[:, None, 0] + px[..., None] * R[:, None, 2]) * m[..., None]
-            cy = (R[:, None, 1] + py[..., None] * R[:, None, 2]) * m[..., None]
+
+        def exact(cx, cy):
             Jx = torch.einsum("bkj,kjn->bkn", cx, Dt)
             Jy = torch.einsum("bkj,kjn->bkn", cy, Dt)
             return Jx.transpose(-1, -2) @ Jx + Jy.transpose(-1, -2) @ Jy
+
+        if self.hessian == "exact":
+            return exact(cx, cy)
         B, N = R.shape[0], Dt.shape[-1]
         r0, r1, r2 = R[:, 0], R[:, 1], R[:, 2]
 
@@ -300,20 +304,17 @@ class SequenceSolver(NeutralEstimation):
 
         M = torch.stack([outer(r0, r0) + outer(r1, r1), outer(r0, r2) + outer(r2, r0),
                          outer(r1, r2) + outer(r2, r1), outer(r2, r2)], 1)  # (B, 4, 3, 3)
-        slopes = torch.stack([torch.ones_like(px), px, py, px * px + py * py], 1)  # (B, 4, K)
-        a = torch.bmm(slopes, self._phi_pinv.T.expand(B, -1, -1))  # (B, 4 terms, 4 functions)
-        a[:, 0] = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=a.dtype, device=a.device)
+        slopes = torch.stack([px, py, px * px + py * py], 1)  # (B, 3, K)
+        fitted = torch.bmm(slopes, self._phi_pinv.T.expand(B, -1, -1))  # (B, 3, 4 functions)
+        const = torch.zeros_like(fitted[:, :1])
+        const[..., 0] = 1.0  # M_0's weight is 1 at every point: exactly the function 1
+        a = torch.cat([const, fitted], 1)  # (B, 4 terms, 4 functions)
         c = torch.einsum("btl,btij->blij", a, M).reshape(B, 1, 36)
         # batched, so that each frame's sum runs in one thread (thread-count independent)
         H = torch.bmm(c, self._gram.to(c).expand(B, -1, -1)).reshape(B, N, N)
         partial = ~(m > 0).all(-1)
         if bool(partial.any()):
-            cx = (R[partial, None, 0] + px[partial, :, None] * R[partial, None, 2])
-            cy = (R[partial, None, 1] + py[partial, :, None] * R[partial, None, 2])
-            mm = m[partial, :, None]
-            Jx = torch.einsum("bkj,kjn->bkn", cx * mm, Dt)
-            Jy = torch.einsum("bkj,kjn->bkn", cy * mm, Dt)
-            H[partial] = Jx.transpose(-1, -2) @ Jx + Jy.transpose(-1, -2) @ Jy
+            H[partial] = exact(cx[partial], cy[partial])
         return H
 
     def _weight_qp(self, uv, mask, pose, w0, lam, upper, joint=False):
@@ -342,7 +343,7 @@ class SequenceSolver(NeutralEstimation):
         cx = (R[:, None, 0] + px[..., None] * R[:, None, 2]) * m[..., None]
         cy = (R[:, None, 1] + py[..., None] * R[:, None, 2]) * m[..., None]
         ex, ey = (px - x) * d * m, (py - y) * d * m
-        H = self._weight_gram(R, px, py, m)  # (B, N, N)
+        H = self._weight_gram(R, px, py, cx, cy, m)  # (B, N, N)
         if self.damping:
             H = H + self.damping * torch.diag_embed(H.diagonal(dim1=-2, dim2=-1))
         # J^T e: (1, 3K) @ (3K, N) per frame (a batched product, so each frame's sum runs in
@@ -399,6 +400,7 @@ class SequenceSolver(NeutralEstimation):
         # frames still moving: each iteration steps only those (a frame whose weights moved
         # less than tol after its second step is done; the others do not wait for it)
         live = torch.arange(B)
+        w, pose = w.clone(), pose.clone()  # stepped in place, frame by frame
         for it in range(self.max_iter):
             if live.numel() == 0:
                 break
@@ -409,7 +411,6 @@ class SequenceSolver(NeutralEstimation):
                 w_new = self._weight_qp(u, mk, p0, w0, lam, upper)
                 p_new = self._pose(u, mk, w_new, init=p0, iterations=2)
             moved = (w_new - w0).abs().amax(-1)
-            w, pose = w.clone(), pose.clone()
             w[live], pose[live] = w_new, p_new
             if it:
                 live = live[moved >= self.tol]

@@ -157,7 +157,8 @@ class SequenceTracker:
         for j, (_, _, p) in enumerate(items):
             if p is not None:
                 # a 2D track of a 3D scheme: no z (NaN), not a flat face at z = 0
-                P[j, :, :p.shape[-1]] = p[:, :self._dim]
+                n = min(p.shape[-1], self._dim)
+                P[j, :, :n] = p[:, :n]
                 valid[j] = True
         return P, valid
 
