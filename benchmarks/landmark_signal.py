@@ -99,13 +99,12 @@ def group_r(names, truth, est) -> dict:
     return out
 
 
-def plain_takes(workdir: Path, names, frames: int) -> tuple[list, list]:
-    """Render (where missing) and detect :data:`PLAIN_TAKES` of the ICT face rig in one plain
-    colour; ``(landmarks per take, truth per take)``."""
-    from torchface import load_rig
+def plain_takes(workdir: Path, rig, frames: int) -> tuple[list, list]:
+    """Render (where missing) and detect :data:`PLAIN_TAKES` of ``rig`` (the ICT face) in one
+    plain colour; ``(landmarks per take, truth per take)``."""
     from torchface.video import FaceTracker, detect_landmarks, read_landmarks, write_landmarks
 
-    rig = load_rig(KT.DATA / "ict_face.npz")
+    names = list(rig.names)
     colour = torch.tensor([0.78, 0.62, 0.52]).expand(rig.neutral.shape[0], 3).contiguous()
     workdir.mkdir(parents=True, exist_ok=True)
     points, truth = [], []
@@ -139,7 +138,8 @@ def main() -> None:
     from torchface import load_rig
     from torchface.video import read_landmarks
 
-    names = list(load_rig(KT.DATA / "ict_face.npz").names)
+    face_rig = load_rig(KT.DATA / "ict_face.npz")
+    names = list(face_rig.names)
     takes = TAKES[:args.takes]
     tracked = KT.run(takes, args.frames, {}, args.workdir, quiet=True)  # renders what is missing
     truth, points = [], []
@@ -176,7 +176,7 @@ def main() -> None:
         if g in summary else "-" for g in KT.GROUPS) + " |"
     extra = []
     if args.plain:
-        px, py = plain_takes(Path(args.workdir), names, args.frames)
+        px, py = plain_takes(Path(args.workdir), face_rig, args.frames)
         fx = np.concatenate([features(p, ref) for p in px])
         fy = np.concatenate(py)
         got: dict = {}

@@ -215,10 +215,6 @@ class NeutralEstimation:
         nuis = g[:3] + torch.linalg.cross(g[3:6].expand_as(ball), ball) + g[6] * ball \
             + g[7] * ball * eye[2]
         out = out + nuis
-        if self.identity_residual:
-            # what the modes leave of the estimate, partly kept (a texture's own offsets from
-            # the mesh, painted brows, are no identity the modes know)
-            out = torch.where(m[:, None], out + self.identity_residual * (estimate - out), out)
         return out.to(L.rig_neutral)
 
     def triangulate_neutral(self, points: Tensor, rounds: int = 2, fraction: float = 0.5,

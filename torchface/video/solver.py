@@ -97,6 +97,13 @@ class SequenceSolver(NeutralEstimation):
             :meth:`identity_neutral`).
         identity_ridge: the ridge of ``neutral_model="identity"``, relative to the modes'
             mean squared size at the landmarks.
+        identity_offset: with ``neutral_model="identity"`` on a MediaPipe scheme, start the
+            modes from where the network reports the rig's own neutral
+            (:func:`~torchface.video.detector_basis.detector_neutral_offset`) rather than
+            from the rig's neutral.
+        hessian: the weights' Gauss-Newton block, ``"gram"`` (from the basis' precomputed
+            Gram matrices; default) or ``"exact"`` (summed over the points): see
+            :meth:`_weight_gram`.
 
     Raises:
         ValueError: an unknown scheme, fit or neutral model, a rig without the scheme's
@@ -109,7 +116,7 @@ class SequenceSolver(NeutralEstimation):
                  tol: float = 2e-3, basis: str = "gain", models_dir=None,
                  triangulate: int = 2, neutral_model: str = "free",
                  identity_ridge: float = 0.1, identity_offset: bool = True,
-                 identity_residual: float = 0.0, hessian: str = "gram") -> None:
+                 hessian: str = "gram") -> None:
         from torchface.core.fit import default_lambda
 
         if fit not in FITS:
@@ -143,7 +150,6 @@ class SequenceSolver(NeutralEstimation):
         self.lifter = Lifter(rig, self.vertex_ids.to(rig.device), self.camera)
         self.neutral_model = neutral_model
         self.identity_ridge = float(identity_ridge)
-        self.identity_residual = float(identity_residual)
         self.identity_coefficients = None
         if neutral_model == "identity":
             self._modes = rig.identity_modes[:, self.vertex_ids.to(rig.device)].to(rig.dtype)
@@ -183,7 +189,6 @@ class SequenceSolver(NeutralEstimation):
         self.calibration_solve_frames = 120
         #: the joint fit's stopping tolerance while the neutral is estimated
         self.calibration_tol = 1e-2
-        self.joint_step = fit == "joint"
         self.max_iter = int(max_iter)
         self.tol = float(tol)
         self.uses_z = scheme.startswith("mediapipe")
@@ -214,6 +219,12 @@ class SequenceSolver(NeutralEstimation):
         """Use ``(3, 3)`` intrinsics from now on."""
         self.camera = torch.as_tensor(camera, dtype=self.rig.dtype).reshape(3, 3)
         self.lifter.camera = self.camera.to(self.lifter.rig_neutral)
+
+    @property
+    def joint_step(self) -> bool:
+        """Whether an iteration steps pose and weights together (``fit="joint"``) rather
+        than in turn (``"blocks"``)."""
+        return self.fit_mode == "joint"
 
     # ---------------------------------------------------------------------------- pieces
     def split(self, points: Tensor):
