@@ -42,8 +42,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import track_known_truth as KT  # noqa: E402
 
-#: the three takes of track_known_truth.py and five more (seed, focal length in px)
-TAKES = [*KT.TAKES, (4, 900.0), (5, 700.0), (6, 1100.0), (8, 800.0), (9, 1000.0)]
+#: the takes of track_known_truth.py (seed, focal length in px)
+TAKES = KT.TAKES
 #: --plain: takes of the tracked rig itself, plain skin colour (other seeds)
 PLAIN_TAKES = [(11, 900.0), (12, 700.0), (13, 1100.0), (14, 800.0), (15, 1000.0), (16, 600.0)]
 REST = 20  # the schedules' neutral frames at the start

@@ -17,7 +17,7 @@ and the head rotation error (degrees).
 
 Usage::
 
-    python benchmarks/track_known_truth.py                      # defaults, 2 takes
+    python benchmarks/track_known_truth.py                      # defaults, the 8 takes
     python benchmarks/track_known_truth.py --takes 3 --frames 150 --out results.md
     python benchmarks/track_known_truth.py --track-kw '{"focal": 900}'
     python benchmarks/track_known_truth.py --no-rest   # a take that never rests (HELD)
@@ -296,7 +296,15 @@ TAKES = [  # (seed, focal in px): short, medium and long lenses at 640 x 480
     (1, 900.0),
     (2, 600.0),
     (3, 1300.0),
+    # five more (landmark_signal.py's, used from the start of the read-out's work)
+    (4, 900.0),
+    (5, 700.0),
+    (6, 1100.0),
+    (8, 800.0),
+    (9, 1000.0),
 ]
+#: the issue's targets, per take
+TARGETS = {"MAE": 0.04, "r": 0.9, "gain": (0.8, 1.2), "false act.": 0.02, "rot": 1.5}
 #: --no-rest: a take that never rests (seed 7, 90 frames, f = 900 px): these shapes held
 #: throughout under the random events, so the clip holds no neutral face
 HELD = {"mouthSmile_L": 0.5, "mouthSmile_R": 0.5, "browInnerUp_L": 0.5, "browInnerUp_R": 0.5,
@@ -368,6 +376,27 @@ def run(takes, frames, track_kw, workdir, *, model="auto", quiet=False, held=Non
     return results
 
 
+def targets_met(s) -> str:
+    """Which of the issue's targets a take meets: MAE over active channels <= 0.04, every
+    group's r >= 0.9, blink and brow gains within 0.8-1.2, false activation <= 0.02, rotation
+    error <= 1.5 degrees; "all" or the ones missed."""
+    g = s["groups"]
+    missed = []
+    if not s["mae_active"] <= TARGETS["MAE"]:
+        missed.append("MAE")
+    if any(not v["r"] >= TARGETS["r"] for v in g.values()):
+        missed.append("r " + ",".join(k for k, v in g.items() if not v["r"] >= TARGETS["r"]))
+    lo, hi = TARGETS["gain"]
+    bad = [k for k in ("blink", "browUp", "browDown") if k in g and not lo <= g[k]["gain"] <= hi]
+    if bad:
+        missed.append("gain " + ",".join(bad))
+    if not s["false_activation"] <= TARGETS["false act."]:
+        missed.append("false act.")
+    if not s["rot_err_deg"] <= TARGETS["rot"]:
+        missed.append("rot")
+    return "all" if not missed else "missed: " + "; ".join(missed)
+
+
 def table(results, label):
     lines = []
     for s in results:
@@ -380,20 +409,22 @@ def table(results, label):
         name = s.get("label", label)
         lines.append(f"| {name} ({s['scheme'][9:] or '68'}) | {s['seed']} (f {s['focal']:.0f}, "
                      f"used {used}) | {s['mae_active']:.3f} | {s['r_mean']:.2f} | {cells} | "
-                     f"{s['false_activation']:.3f} | {rot} |")
+                     f"{s['false_activation']:.3f} | {rot} | {targets_met(s)} |")
     return lines
 
 
 def header():
     groups = " | ".join(GROUPS)
     return [f"| setting | take | MAE active | mean r | {groups} | false act. | rot. err deg "
-            "(yaw, pitch, roll bias) |",
-            "| --- | --- | --- | --- | " + " | ".join("---" for _ in GROUPS) + " | --- | --- |"]
+            "(yaw, pitch, roll bias) | issue targets |",
+            "| --- | --- | --- | --- | " + " | ".join("---" for _ in GROUPS)
+            + " | --- | --- | --- |"]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--takes", type=int, default=2)
+    ap.add_argument("--takes", type=int, default=len(TAKES),
+                    help=f"the first N of the {len(TAKES)} takes")
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--track-kw", default="{}", help="JSON keyword arguments for track()")
     ap.add_argument("--label", default=None)

@@ -69,6 +69,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--neutral-model", choices=("free", "identity"), default="free",
                         help="the person's neutral: each landmark free (default), or within "
                              "the rig's identity modes (rigs that have them, e.g. ICT's)")
+    parser.add_argument("--readout", default="auto", metavar="auto|off|FILE",
+                        help="the learned read-out of the brows (default auto: the shipped "
+                             "one, for the ICT face rig with the 478-point network; off: the "
+                             "fit's weights; or a read-out file)")
+    parser.add_argument("--readout-shapes", default=None, metavar="PREFIXES",
+                        help="the shapes the read-out gives, comma-separated names or "
+                             "prefixes (default: the file's, the brows; e.g. "
+                             "brow,cheekPuff,mouthPucker,mouthFunnel)")
     parser.add_argument("--model", choices=("auto", "478", "468"), default="auto",
                         help="landmark network for videos/images (default: 478 points where "
                              "installed, else 468)")

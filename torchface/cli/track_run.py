@@ -28,7 +28,9 @@ def _settings(args) -> dict:
             "iterations": int(args.iterations),
             "fov": -1.0 if getattr(args, "fov", None) is None else float(args.fov),
             "fit": getattr(args, "fit", "joint"), "refit": not getattr(args, "no_refit", False),
-            "neutral_model": getattr(args, "neutral_model", "free")}
+            "neutral_model": getattr(args, "neutral_model", "free"),
+            "readout": str(getattr(args, "readout", "auto")),
+            "readout_shapes": str(getattr(args, "readout_shapes", None) or "")}
 
 
 def _neutral_options(args, rig) -> dict:
@@ -55,20 +57,35 @@ def _neutral_options(args, rig) -> dict:
         try:
             with np.load(path, allow_pickle=False) as z:
                 out["neutral"] = torch.from_numpy(z["neutral"]).to(rig.dtype)
+                out["readout_reference"] = _reference_of(z)
         except (OSError, KeyError, ValueError) as exc:
             raise CommandError(f"--neutral {path}: not a track_state.npz with a 'neutral' "
                                f"array ({exc})") from None
     return out
 
 
+def _reference_of(state):
+    """The read-out reference a ``track_state.npz`` holds, or ``None``."""
+    import torch
+
+    from torchface.video.readout import ReadoutReference
+
+    if "readout_residual" not in state.files:
+        return None
+    return ReadoutReference(torch.from_numpy(state["readout_residual"]),
+                            torch.from_numpy(state["readout_points"]))
+
+
 class _Begun(NamedTuple):
     """Where a run starts: its ``weights.csv`` writer, the first frame to track, the neutral
-    of the run it resumes (``None`` for a fresh run) and whether it resumes."""
+    of the run it resumes (``None`` for a fresh run), whether it resumes, and the resumed
+    run's read-out reference."""
 
     writer: object
     start: int
     neutral: object
     resuming: bool
+    reference: object = None
 
 
 def run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> dict:
@@ -96,6 +113,7 @@ def run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> dic
         raise CommandError(str(exc)) from None
     if begun.neutral is not None:
         extra.pop("neutral", None)
+        extra["readout_reference"] = begun.reference
     info, acc = _track(args, rig, src, out, tracker, begun, settings, extra)
     return _finish(args, rig, src, out, begun.writer, info, acc)
 
@@ -133,7 +151,7 @@ def _begin(args, rig, source, src, out, settings) -> _Begun:
         "options": options,
     }
 
-    neutral, start = None, 0
+    neutral, start, reference = None, 0, None
     resuming = bool(args.resume and csv_path.exists())
     if resuming:
         old = read_manifest(out)
@@ -151,6 +169,7 @@ def _begin(args, rig, source, src, out, settings) -> _Begun:
             try:
                 with np.load(state_path, allow_pickle=False) as st:
                     neutral = torch.from_numpy(np.array(st["neutral"])).to(rig.dtype)
+                    reference = _reference_of(st)
                     camera = np.array(st["camera"]) if "camera" in st.files else None
             except Exception as exc:  # noqa: BLE001 - any damage is the same one line
                 writer.close()
@@ -165,7 +184,7 @@ def _begin(args, rig, source, src, out, settings) -> _Begun:
         remove_outputs(out, OUTPUTS)
         write_text_atomic(out / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
         writer = WeightsCSVWriter(csv_path, rig.names)
-    return _Begun(writer, start, neutral, resuming)
+    return _Begun(writer, start, neutral, resuming, reference)
 
 
 def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra):
@@ -194,6 +213,7 @@ def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra):
                                 iterations=args.iterations, fov=args.fov, fit=args.fit,
                                 refit=not args.no_refit,
                                 neutral_model=getattr(args, "neutral_model", "free"),
+                                readout=_readout_option(args),
                                 estimate_focal=not args.no_focal_estimate,
                                 tracker=tracker,
                                 **{"neutral": neutral, **extra}, progress=None, info=info):
@@ -229,6 +249,22 @@ def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra):
     return info, acc
 
 
+def _readout_option(args):
+    """``--readout`` (``auto``, ``off`` or a read-out file) with ``--readout-shapes``."""
+    from torchface.cli import CommandError
+    from torchface.video.readout import SHIPPED_FILE, Readout
+
+    value = getattr(args, "readout", "auto")
+    shapes = getattr(args, "readout_shapes", None)
+    if not shapes or value == "off":
+        return value if value in ("auto", "off") else str(value)
+    try:
+        model = Readout.load(SHIPPED_FILE if value == "auto" else value)
+        return model.with_channels(shapes)
+    except (OSError, ValueError) as exc:
+        raise CommandError(f"--readout-shapes: {exc}") from None
+
+
 def _save_state(state_path, info, settings) -> None:
     """``track_state.npz``: the calibration (neutral, camera) and settings, for --resume."""
     import numpy as np
@@ -237,7 +273,10 @@ def _save_state(state_path, info, settings) -> None:
 
     sol = info["solver"]
     with atomic_path(state_path) as tmp:
-        np.savez(tmp, neutral=sol.lifter.neutral.cpu().numpy(),
+        ref = info.get("readout_reference")
+        extra = {} if ref is None else {"readout_residual": ref.residual.cpu().numpy(),
+                                        "readout_points": ref.points.cpu().numpy()}
+        np.savez(tmp, neutral=sol.lifter.neutral.cpu().numpy(), **extra,
                  camera=sol.camera.cpu().numpy(), scheme=np.str_(info["scheme"]),
                  fps=np.float64(info["fps"]),
                  image_size=np.asarray(info["image_size"], np.int64),

@@ -31,6 +31,10 @@ class TrackInfo:
         neutral_activation: how expressive those frames still look against the rig's
             neutral (sum of fitted weights; large: the clip may hold no neutral face).
         solver: the :class:`~torchface.video.solver.SequenceSolver` (camera, correspondence).
+        readout: whether the learned read-out (:mod:`torchface.video.readout`) gave the
+            weights: ``"on"``, or ``"off"`` / ``"off: <why>"``.
+        readout_reference: the person's neutral in the read-out's terms
+            (:class:`~torchface.video.readout.ReadoutReference`; ``None`` when off).
         frame_source: the :class:`~torchface.video.sources.FrameSource` for image sources.
     """
 
@@ -46,6 +50,8 @@ class TrackInfo:
     neutral_activation: float = float("nan")
     solver: object = None
     frame_source: object = None
+    readout: str = "off"
+    readout_reference: object = None
 
     def as_dict(self) -> dict:
         """The fields as a dict (the keys the ``info=`` dict of :func:`track_iter` gets)."""

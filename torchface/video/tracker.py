@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -87,6 +88,9 @@ class SequenceTracker:
         start: first frame to yield (``--resume``); earlier frames are read again only for
             the smoother's look-behind (and the calibration when ``neutral`` is not given).
         neutral: ``(K, 3)`` a neutral estimated before (skips the calibration).
+        readout_reference: with ``neutral``, the same run's
+            :class:`~torchface.video.readout.ReadoutReference` (``TrackInfo.
+            readout_reference``), so the read-out stays on (``--resume``).
 
     Attributes:
         info: the run's :class:`TrackInfo` (complete once the first chunk is out).
@@ -100,7 +104,8 @@ class SequenceTracker:
                  solver="exact", lam=None, gamma=0.0, focal=None, fov=None, scheme=None,
                  iterations=3, chunk_size=256, calibration_frames=300, start=0, neutral=None,
                  tracker=None, fit="joint", refit=True, estimate_focal=True,
-                 basis="gain", neutral_model="free") -> None:
+                 basis="gain", neutral_model="free", readout="auto",
+                 readout_reference=None) -> None:
         if smooth < 0:
             raise ValueError(f"smooth must be >= 0, got {smooth}")
         if chunk_size < 1:
@@ -139,6 +144,9 @@ class SequenceTracker:
                               focal_source=origin, margin=self.margin, solver=self.solver,
                               frame_source=self.stream.frame_source)
         self._neutral = None if neutral is None else torch.as_tensor(neutral, dtype=rig.dtype)
+        self._readout, self._reference = self._resolve_readout(readout, scheme,
+                                                               readout_reference)
+        self.info.readout_reference = self._reference
         self._dim = 3 if scheme.startswith("mediapipe") else 2
         self._points = SCHEMES[scheme]
         # the look-behind / look-ahead window of per-frame results, and what a gap holds
@@ -148,6 +156,77 @@ class SequenceTracker:
         self._hold_p = self.solver.rest_pose.double().numpy()
         self._have_hold = False
         self._next_emit = self.start
+
+    # ------------------------------------------------------------------------ read-out
+    def _resolve_readout(self, readout, scheme, reference=None):
+        """The :class:`~torchface.video.readout.Readout` to use (or ``None``), and the
+        reference slot; ``info.readout`` says which and, when none, why."""
+        from torchface.video.readout import Readout, shipped_readout
+
+        sol = self.solver
+        if readout is None or readout is False or readout == "off":
+            self.info.readout = "off"
+            return None, None
+        explicit = readout != "auto"
+        if readout == "auto":
+            model = shipped_readout()
+            if model is None:
+                self.info.readout = "off: the shipped read-out file is missing"
+                return None, None
+        elif isinstance(readout, Readout):
+            model = readout
+        elif isinstance(readout, (str, Path)):
+            model = Readout.load(readout)
+        else:
+            raise ValueError(f"readout must be 'auto', 'off', None, a path or a Readout, got "
+                             f"{readout!r}")
+        why = model.applies_to(scheme, sol.point_ids, sol.vertex_ids, self.rig.names)
+        if why is None and self._neutral is not None and reference is None:
+            why = "a neutral was given without its read-out reference"
+        if why is not None:
+            if explicit:
+                raise ValueError(f"the read-out does not apply: {why}")
+            self.info.readout = f"off: {why}"
+            return None, None
+        self.info.readout = "on" + (f" ({readout})" if isinstance(readout, (str, Path))
+                                    and readout != "auto" else "")
+        if self._neutral is None:
+            reference = None  # made at calibration
+        return model, reference
+
+    def _readout_reference(self, pending, P) -> None:
+        """The person's neutral in the read-out's terms, from the neutral frames' fit."""
+        sol = self.solver
+        if sol.neutral_frames is not None:
+            frames = [int(f) for f in torch.as_tensor(sol.neutral_frames).flatten()]
+        elif self.neutral_frame is not None:
+            frames = [int(self.neutral_frame)]
+        else:
+            self._readout, self.info.readout = None, "off: no neutral frames (fit='alternate')"
+            return
+        where = {item[0]: j for j, item in enumerate(pending)}
+        pos = [where[f] for f in frames if f in where]
+        from torchface.video.readout import neutral_reference
+
+        try:
+            self._reference = neutral_reference(sol, torch.from_numpy(P[pos]),
+                                                self._readout.ref3)
+        except ValueError as exc:
+            self._readout, self.info.readout = None, f"off: {exc}"
+        self.info.readout_reference = self._reference
+
+    def _apply_readout(self, points, pose, weights) -> np.ndarray:
+        """``(B, N)`` the read-out's weights for face frames ``points (B, P, D)`` fitted with
+        ``pose (B, 6)`` and ``weights (B, N)``, clamped to the rig's box (before the
+        smoother, which then treats them as the fit's)."""
+        sol = self.solver
+        with torch.no_grad():
+            fitted = sol.project_fitted(pose, weights)
+            w = self._readout(torch.from_numpy(points), fitted, weights, self._reference)
+        w = w.double().numpy()
+        if sol.lower is not None or sol.upper is not None:
+            w = np.clip(w, sol.lower, sol.upper)
+        return w
 
     # ------------------------------------------------------------------------ calibration
     def _stack(self, items):
@@ -227,6 +306,8 @@ class SequenceTracker:
             self.info.camera = sol.camera
         sol.calibrate(Pt, vt, self.neutral_frame, pending[0][0],
                       neutral_frames=self.neutral_frames)
+        if self._readout is not None:
+            self._readout_reference(pending, P)
         self.info.neutral_frames = sol.neutral_frames
         self.info.neutral_activation = sol.neutral_activation
         if sol.neutral_activation > NO_NEUTRAL_ACTIVATION:
@@ -246,6 +327,8 @@ class SequenceTracker:
             r = sol.solve(torch.from_numpy(P[valid]))
             pose[valid] = r["pose"].double().numpy()
             w[valid] = r["weights"].double().numpy()
+            if self._readout is not None and self._reference is not None:
+                w[valid] = self._apply_readout(P[valid], r["pose"], r["weights"])
             rms[valid] = r["rms"].double().numpy()
         buf["frames"] += [b[0] for b in batch]
         buf["times"] += [b[1] for b in batch]
@@ -406,6 +489,7 @@ def track(
     basis: str = "gain",
     neutral_model: str = "free",
     neutral=None,
+    readout="auto",
     progress: bool | None = False,
 ) -> TrackResult:
     r"""Blendshape weights and head pose for every frame of a face video or landmark track.
@@ -449,6 +533,12 @@ def track(
             :meth:`~torchface.video.solver.SequenceSolver.identity_neutral`.
         neutral: ``(K, 3)`` the person's neutral landmarks from an earlier run (e.g.
             ``TrackResult.neutral`` of a clip of the same person at rest).
+        readout: the learned read-out of what the fit cannot see (brows lowered, cheek puff,
+            pucker; :mod:`torchface.video.readout`): ``"auto"`` (default: the one shipped,
+            where it was trained for the rig and scheme, i.e. the ICT face rig with the
+            478-point network; otherwise off, ``TrackInfo.readout`` says why), ``"off"`` /
+            ``None`` (the fit's weights), a read-out file or a
+            :class:`~torchface.video.readout.Readout` (an error where it does not apply).
         progress: ``None``: a progress bar on a terminal, plain lines on a non-terminal
             stderr (:class:`torchface.video.progress.Progress`); ``False``: silent.
 
@@ -470,7 +560,7 @@ def track(
         solver=solver, lam=lam, gamma=gamma, focal=focal, fov=fov, scheme=scheme,
         iterations=iterations, chunk_size=chunk_size, calibration_frames=calibration_frames,
         tracker=tracker, fit=fit, refit=refit, estimate_focal=estimate_focal, basis=basis,
-        neutral_model=neutral_model, neutral=neutral,
+        neutral_model=neutral_model, neutral=neutral, readout=readout,
         progress=progress, info=info))
     sol: SequenceSolver = info["solver"]
     if chunks and not any(bool(c.face_found.any()) for c in chunks):

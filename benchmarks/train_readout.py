@@ -1,0 +1,317 @@
+"""Train the learned read-out (:mod:`torchface.video.readout`) on domain-randomised renders.
+
+Each training take is a clip of the ICT FaceKit head rendered by torchface's renderer with a
+random look and a random person: skin tone, brow shape and darkness, lip and iris colour,
+identity (the kit's 20 identity modes, ``c ~ N(0, 1)``, the eyeballs moved with their
+sockets), light direction and strength, a two-colour background, framing (face width 24-40 %
+of the image, off centre), focal length (550-1400 px at 640x480), and the expression schedule
+and head motion of the known-truth benchmark (``track_known_truth.py``: blinks, winks, brows,
+jaw, smiles, pucker, funnel, cheek puff; yaw +-15, pitch +-8, roll +-5 degrees), and from
+seed 300 on brow combinations the benchmark never overlaps (inner brows raised with the
+brows lowered, as in a sad face). The seeds (200-279 and 300-329) are not the benchmark's
+(1-9). Each clip goes through the real detector and
+``torchface.track`` with the read-out and the smoother off; the read-out's features of every face frame
+(:func:`~torchface.video.readout.readout_features`, against the person's neutral from the
+frames the tracker chose, :func:`~torchface.video.readout.neutral_reference`) and the true
+weights are stacked, and a ridge regression fitted.
+
+Usage::
+
+    python benchmarks/train_readout.py --workdir W                 # 110 takes, ~40 min on 2 cores
+    python benchmarks/train_readout.py --workdir W --seeds 200:240 --out readout.npz
+
+Renders and landmarks are kept in ``--workdir`` and reused. The default ``--out`` is the file
+shipped with the package.
+"""
+
+from __future__ import annotations
+
+import argparse
+import colorsys
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import track_known_truth as KT  # noqa: E402
+
+FRAMES = 150
+REST = 20
+#: the shapes the shipped read-out gives by default (name prefixes): the brows. Their
+#: landmark motion the rig's geometry does not explain (the fit reads browDown as nothing;
+#: benchmarks/landmark_signal.py), and on a real clip the read-out reads them as a person
+#: shows them (a frown while crying). It is trained for every shape; cheek puff, pucker and
+#: funnel also win on the rendered takes, but on WolfgangLanger_Pexels.mp4 they are read where
+#: the face does not show them (pucker and funnel in a laugh, a puff in crying), so they are
+#: an option (Readout.with_channels, --readout-shapes). Lids, jaw and lip corners move as the
+#: rig says, and the fit reads them on real faces.
+CHANNELS = ("browDown", "browInnerUp", "browOuterUp")
+
+
+def _hsv(h, s, v):
+    return np.array(colorsys.hsv_to_rgb(h, s, v))
+
+
+class RandomHead:
+    """The ICT head with a random look and identity per take (module docstring)."""
+
+    def __init__(self) -> None:
+        from torchface import load_rig
+
+        self.rig = load_rig(KT.DATA / "ict_head.npz")
+        d = np.load(KT.DATA / "ict_head.npz")
+        n = d["neutral"].astype(np.float64)
+        V = n.shape[0]
+        faces = d["faces"].astype(np.int64)
+        drop = np.zeros(V, bool)
+        drop[KT._ranges([(24591, 25350)])] = True  # the kit's see-through helper meshes
+        self.faces = torch.as_tensor(faces[~drop[faces].any(1)])
+        self.n, self.V, self.lm = n, V, d["landmarks_ibug68"]
+        self.face = np.arange(9409)
+        self.lip_dist = self._dist(n[self.lm[48:68]])
+        self.modes = np.load(KT.DATA / "ict_face.npz")["identity_modes"].astype(np.float64)
+        # the head's other vertices follow the nearest face vertex
+        rest = np.arange(9409, V)
+        nn = np.empty(len(rest), np.int64)
+        for a in range(0, len(rest), 2000):
+            nn[a:a + 2000] = ((n[rest[a:a + 2000], None] - n[None, :9409]) ** 2).sum(-1).argmin(1)
+        self.rest, self.nearest = rest, nn
+        self.balls = [np.arange(21451, 23021), np.arange(23021, 24591)]
+
+    def _dist(self, points):
+        return np.linalg.norm(self.n[self.face][:, None] - points[None], axis=-1).min(1)
+
+    def colours(self, rng) -> torch.Tensor:
+        n, V, face, R = self.n, self.V, self.face, KT._ranges
+        skin = _hsv(rng.uniform(0.02, 0.09), rng.uniform(0.25, 0.6), rng.uniform(0.35, 0.95))
+        col = np.tile(skin, (V, 1))
+        col *= 1 + 0.04 * rng.standard_normal((V, 1))
+        lip = skin * np.array([rng.uniform(0.7, 0.95), rng.uniform(0.4, 0.7),
+                               rng.uniform(0.45, 0.7)])
+        col[face[self.lip_dist < rng.uniform(0.35, 0.55)]] = lip
+        off, rad = rng.uniform(0.1, 0.4), rng.uniform(0.35, 0.8)
+        brow = n[self.lm[17:27]] + np.array([0, off, 0])
+        pts = np.concatenate([brow[i] + np.linspace(0, 1, 6)[:, None] * (brow[i + 1] - brow[i])
+                              for i in (0, 1, 2, 3, 5, 6, 7, 8)])
+        bcol = skin * rng.uniform(0.15, 0.6) * np.array([1.0, rng.uniform(0.8, 1.0),
+                                                         rng.uniform(0.7, 1.0)])
+        col[face[self._dist(pts) < rad]] = bcol
+        col[R([(11248, 13293)])] = skin * rng.uniform(0.2, 0.4) * np.array([1, 0.4, 0.4])
+        col[R([(13294, 14061)])] = skin * rng.uniform(0.1, 0.3)
+        col[R([(14062, 17038)])] = np.array([0.5, 0.15, 0.15]) * rng.uniform(0.7, 1.2)
+        col[R([(17039, 21450)])] = np.array([0.88, 0.85, 0.78]) * rng.uniform(0.8, 1.05)
+        iris = _hsv(rng.uniform(0.05, 0.6), rng.uniform(0.3, 0.8), rng.uniform(0.1, 0.5))
+        for a, b in ((21451, 23020), (23021, 24590)):
+            ball = np.arange(a, b + 1)
+            u = n[ball] - (n[ball].min(0) + n[ball].max(0)) / 2
+            cos = u[:, 2] / np.linalg.norm(u, axis=1).clip(1e-9)
+            col[ball] = np.array([0.88, 0.85, 0.82]) * rng.uniform(0.75, 1.0)
+            col[ball[cos > np.cos(np.radians(rng.uniform(24, 32)))]] = iris
+            col[ball[cos > np.cos(np.radians(12))]] = 0.03
+        col[R([(25351, 26718)])] = bcol * 0.5  # eyelashes
+        return torch.as_tensor(np.clip(col, 0, 1), dtype=torch.float32)
+
+    def identity(self, rng) -> torch.Tensor:
+        c = rng.standard_normal(len(self.modes))
+        disp = np.zeros((self.V, 3))
+        disp[:9409] = np.einsum("k,kvc->vc", c, self.modes)
+        disp[self.rest] = disp[self.nearest]
+        for ball in self.balls:  # eyeballs move rigidly with their sockets
+            ring = np.argsort(((self.n[:9409] - self.n[ball].mean(0)) ** 2).sum(1))[:60]
+            disp[ball] = disp[ring].mean(0)
+        return torch.as_tensor(disp, dtype=torch.float32)
+
+    def render(self, path, W, Rm, rng, size=(640, 480)) -> None:
+        import cv2
+
+        from torchface.geometry.camera import PinholeCamera
+        from torchface.render.raster import render_mesh
+
+        col = self.colours(rng)
+        ident = self.identity(rng)
+        focal, frac = float(rng.uniform(550, 1400)), float(rng.uniform(0.24, 0.40))
+        w_img, h_img = size
+        light = (rng.uniform(-0.6, 0.6), rng.uniform(-0.2, 0.8), 1.0)
+        amb = float(rng.uniform(0.2, 0.5))
+        spec = float(rng.uniform(0.0, 0.15))
+        bg0, bg1 = rng.uniform(0.05, 0.8, 3), rng.uniform(0.05, 0.8, 3)
+        yy = np.linspace(0, 1, h_img)[:, None, None]
+        background = torch.as_tensor(bg0 * (1 - yy) + bg1 * yy * np.ones((1, w_img, 1)),
+                                     dtype=torch.float32)
+        neutral = self.rig.neutral + ident
+        centre = neutral[:9409].mean(0)
+        width = float(neutral[:9409, 0].max() - neutral[:9409, 0].min())
+        dist = focal * width / (frac * w_img)
+        off = rng.uniform(-0.15, 0.15, 2) * np.array([w_img, h_img]) / focal * dist
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, size)
+        if not writer.isOpened():
+            raise RuntimeError(f"cannot write {path}")
+        Wt, Rt = torch.as_tensor(W, dtype=torch.float32), torch.as_tensor(Rm, dtype=torch.float32)
+        for k in range(W.shape[0]):
+            verts = neutral + torch.einsum("n,nvc->vc", Wt[k], self.rig.deltas)
+            t = -Rt[k] @ centre + torch.tensor([float(off[0]), float(off[1]), -dist])
+            cam = PinholeCamera(focal=focal, rotation=Rt[k], translation=t)
+            img = render_mesh(verts, self.faces, image_size=size, camera=cam, color=col,
+                              background=background, light_dir=light, ambient=amb,
+                              diffuse=1.0 - amb, specular=spec)
+            writer.write(np.ascontiguousarray(img.numpy()[..., ::-1]))
+        writer.release()
+
+
+#: takes from this seed on also hold brow combinations (inner brows raised and brows lowered
+#: together, as in a sad or worried face), which the benchmark's schedule never overlaps
+COMBO_SEEDS = 300
+
+
+def training_schedule(seed: int, names):
+    """``(W (T, N), R (T, 3, 3))`` of training take ``seed``: the benchmark's random schedule
+    and head motion; from :data:`COMBO_SEEDS` on, plus 2-3 random brow combinations."""
+    rng = np.random.default_rng(seed)
+    W = KT.schedule(names, FRAMES, rng, rest=REST)[0]
+    Rm = KT.euler_to_matrix(KT.head_motion(FRAMES, rng))
+    if seed >= COMBO_SEEDS:
+        extra = np.random.default_rng(seed + 20000)
+        idx = {n: i for i, n in enumerate(names)}
+        for _ in range(int(extra.integers(2, 4))):
+            start, length = int(extra.integers(REST, FRAMES - 30)), int(extra.integers(20, 36))
+            inner, down, outer = extra.uniform(0.3, 1.0), extra.uniform(0.3, 1.0), \
+                extra.uniform(0.0, 0.6)
+            for side in ("L", "R"):
+                for shape, amp in ((f"browInnerUp_{side}", inner), (f"browDown_{side}", down),
+                                   (f"browOuterUp_{side}", outer)):
+                    W[:, idx[shape]] += KT._bump(FRAMES, start, length, amp)
+        W = np.clip(W, 0, 1)
+    return W, Rm
+
+
+def take(seed: int, workdir: Path, names, head: RandomHead | None):
+    """``(true weights (T, N), landmark file)`` of training take ``seed`` (rendered and
+    detected where missing)."""
+    from torchface.video import FaceTracker, detect_landmarks, write_landmarks
+
+    W, Rm = training_schedule(seed, names)
+    video = workdir / f"rand{seed}.mp4"
+    lm = workdir / f"rand{seed}_auto.landmarks.npz"
+    if not lm.exists():
+        if not video.exists():
+            head = head or RandomHead()
+            head.render(video, W, Rm, np.random.default_rng(seed + 10000))
+        write_landmarks(lm, detect_landmarks(str(video), tracker=FaceTracker()))
+    return W, lm, head
+
+
+def take_features(lm_file, rig, ref3=None):
+    """Track a training take with the read-out off; ``(features (T, F), usable (T,) bool,
+    ref3)`` (``ref3``: the alignment's reference, from this take when not given)."""
+    from torchface.video import read_landmarks
+    from torchface.video.readout import neutral_reference, readout_features
+    from torchface.video.schemes import FACE_POINTS
+
+    # per frame, before any smoothing: what the tracker gives the read-out
+    res = track(read_landmarks(lm_file), rig, readout="off", smooth=0.0)
+    frames = torch.as_tensor(res.info.neutral_frames).long()
+    lm = res.landmarks.double()
+    if ref3 is None:
+        ref3 = lm[frames, :FACE_POINTS, :3].mean(0)
+    ref = neutral_reference(res.info.solver, lm[frames], ref3)
+    X = readout_features(lm.nan_to_num(), res.fitted.double(), res.weights.double(), ref,
+                         res.point_ids, ref3)
+    ok = res.face_found & torch.isfinite(lm).all(-1).all(-1)
+    return X, ok, ref3, res
+
+
+def calibration(X, Y, fit, folds: int) -> torch.Tensor:
+    """``(N,)`` per-shape gains that undo the read-out's attenuation on faces it was not
+    trained on: the takes split into ``folds`` groups, each group's frames predicted by a
+    read-out trained on the others, and per shape ``1 / slope`` of the (clamped) predictions
+    on the truth, within 1..2 (shapes that never move: 1)."""
+    from torchface.video.readout import Readout
+
+    n = len(X)
+    pred, truth = [], []
+    for k in range(folds):
+        test = [i for i in range(n) if i % folds == k]
+        train = [i for i in range(n) if i % folds != k]
+        m = Readout.fit(torch.cat([X[i] for i in train]), torch.cat([Y[i] for i in train]),
+                        **fit)
+        z = (torch.cat([X[i] for i in test]) - m.mean.double()) / m.scale.double()
+        pred.append((z @ m.coef.double() + m.bias.double()).clamp(0, 1))
+        truth.append(torch.cat([Y[i] for i in test]).double())
+    e, t = torch.cat(pred), torch.cat(truth)
+    tc, ec = t - t.mean(0), e - e.mean(0)
+    var = (tc * tc).sum(0)
+    slope = (tc * ec).sum(0) / var.clamp_min(1e-12)
+    gains = torch.where(var > 1e-6 * len(t), 1 / slope.clamp_min(0.5), torch.ones_like(slope))
+    return gains.clamp(1.0, 2.0)
+
+
+def track(*args, **kwargs):
+    from torchface.video.tracker import track as _track
+
+    return _track(*args, **kwargs)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--workdir", required=True, help="renders and landmarks (reused)")
+    ap.add_argument("--seeds", default="200:280,300:330",
+                    help="A:B[,C:D...], the training takes' seeds")
+    ap.add_argument("--alpha", type=float, default=0.001, help="ridge penalty (times n)")
+    ap.add_argument("--channels", default=",".join(CHANNELS),
+                    help="name prefixes of the shapes the read-out gives (default: "
+                         + ", ".join(CHANNELS) + ")")
+    ap.add_argument("--reuse-features", action="store_true",
+                    help="reuse the features of an earlier run kept in --workdir (the same "
+                         "torchface; for trying other --alpha / --folds)")
+    ap.add_argument("--folds", type=int, default=1,
+                    help="cross-validation folds of the gain calibration (1: none)")
+    ap.add_argument("--out", default=None, help="read-out file (default: the shipped one)")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    from torchface import load_rig
+    from torchface.video.readout import SHIPPED_FILE, VERSION, Readout
+
+    workdir = Path(args.workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    seeds = [k for part in args.seeds.split(",")
+             for k in range(*(int(v) for v in part.split(":")))]
+    rig = load_rig(KT.DATA / "ict_face.npz")
+    names = list(rig.names)
+    head, ref3, X, Y = None, None, [], []
+    t0 = time.time()
+    for seed in seeds:
+        W, lm_file, head = take(seed, workdir, names, head)
+        cached = workdir / f"rand{seed}_features_v{VERSION}.pt"
+        if args.reuse_features and cached.exists():
+            x, ok, ref3, point_ids, vertex_ids = torch.load(cached)
+        else:
+            x, ok, ref3, res = take_features(lm_file, rig, ref3)
+            point_ids, vertex_ids = res.point_ids, res.vertex_ids
+            torch.save((x, ok, ref3, point_ids, vertex_ids), cached)
+        X.append(x[ok])
+        Y.append(torch.as_tensor(W)[ok])
+        print(f"take {seed}: {int(ok.sum())} frames ({time.time() - t0:.0f} s)", flush=True)
+    channels = [n for n in names if n.startswith(tuple(args.channels.split(",")))]
+    fit = dict(ref3=ref3, point_ids=point_ids, vertex_ids=vertex_ids, names=names,
+               alpha=args.alpha, takes=len(seeds), channels=channels)
+    gains = calibration(X, Y, fit, args.folds) if args.folds > 1 else torch.ones(len(names))
+    model = Readout.fit(torch.cat(X), torch.cat(Y), **fit).scaled(gains)
+    if args.folds > 1:
+        print("calibration gains (>1: the read-out under-reads unseen faces): "
+              + ", ".join(f"{n} {float(g):.2f}" for n, g in zip(names, gains, strict=True)
+                          if float(g) > 1.0))
+    out = Path(args.out) if args.out else SHIPPED_FILE
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model.save(out)
+    print(f"{out}: {len(seeds)} takes, {sum(len(x) for x in X)} frames, "
+          f"{model.coef.shape[0]} features, alpha {args.alpha}, gives {len(channels)} shapes")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,291 @@
+"""The learned read-out (torchface.video.readout): its parts, its file, and on a rendered ICT
+head through the real network, a lowered brow that the fit alone does not read."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchface.video.readout import (
+    SHIPPED_FILE,
+    Readout,
+    align_3d,
+    readout_features,
+    shipped_readout,
+)
+
+
+def _rotation(axis, angle):
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    v = torch.as_tensor(axis, dtype=torch.float64)
+    return axis_angle_to_rotation_matrix((v / v.norm() * angle)[None])[0]
+
+
+def test_align_3d_undoes_a_similarity():
+    g = torch.Generator().manual_seed(0)
+    ref = torch.randn(50, 3, generator=g, dtype=torch.float64)
+    R = _rotation([0.3, -1.0, 0.2], 0.7)
+    moved = torch.stack([2.5 * ref @ R.T + torch.tensor([1.0, -2.0, 3.0]),
+                         0.5 * ref + 4.0])
+    out = align_3d(moved, ref)
+    assert torch.allclose(out, (ref - ref.mean(0)).expand(2, -1, -1), atol=1e-10)
+    # a mirror image is not undone (no reflection)
+    mirrored = ref * torch.tensor([-1.0, 1.0, 1.0])
+    assert (align_3d(mirrored[None], ref)[0] - (ref - ref.mean(0))).abs().max() > 0.1
+
+
+def _toy(n_points=6, n_shapes=3, seed=0):
+    """A read-out over a toy correspondence, fitted to an exact linear map of features."""
+    g = torch.Generator().manual_seed(seed)
+    K, N = n_points, n_shapes
+    F = 2 * K + 3 * 468 + N
+    X = torch.randn(400, F, generator=g, dtype=torch.float64)
+    A = torch.randn(F, N, generator=g, dtype=torch.float64) * 0.1
+    Y = X @ A + 0.5
+    ref3 = torch.randn(468, 3, generator=g, dtype=torch.float64)
+    model = Readout.fit(X, Y, ref3=ref3, point_ids=torch.arange(K),
+                        vertex_ids=torch.arange(K) + 10, names=[f"s{i}" for i in range(N)],
+                        alpha=0.0, takes=2)
+    return model, X, Y
+
+
+def test_fit_recovers_a_linear_map_and_the_file_round_trips(tmp_path):
+    model, X, Y = _toy()
+    z = (X - model.mean.double()) / model.scale.double()
+    pred = z @ model.coef.double() + model.bias.double()
+    assert torch.allclose(pred, Y, atol=1e-3)  # float32 storage
+    path = tmp_path / "r.npz"
+    model.save(path)
+    back = Readout.load(path)
+    assert back.names == model.names and back.takes == 2 and back.alpha == 0.0
+    for k in ("ref3", "mean", "scale", "coef", "bias", "point_ids", "vertex_ids"):
+        assert torch.equal(getattr(back, k), getattr(model, k))
+
+
+def test_file_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no read-out file"):
+        Readout.load(tmp_path / "missing.npz")
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, something=np.zeros(3))
+    with pytest.raises(ValueError, match="not a torchface read-out file"):
+        Readout.load(bad)
+    model, _, _ = _toy()
+    model.save(tmp_path / "r.npz")
+    d = dict(np.load(tmp_path / "r.npz"))
+    d["version"] = np.asarray(99)
+    np.savez(tmp_path / "v.npz", **d)
+    with pytest.raises(ValueError, match="version 99"):
+        Readout.load(tmp_path / "v.npz")
+    with pytest.raises(ValueError, match="needs coef"):
+        Readout(model.ref3, model.mean, model.scale, model.coef[:-1], model.bias,
+                model.point_ids, model.vertex_ids, model.names)
+    with pytest.raises(ValueError, match=r"features \(n, F\)"):
+        Readout.fit(torch.zeros(3, 4), torch.zeros(2, 1), ref3=model.ref3,
+                    point_ids=model.point_ids, vertex_ids=model.vertex_ids, names=["a"])
+
+
+def test_applies_to_says_why_not():
+    model, _, _ = _toy()
+    ok = model.applies_to("mediapipe478", model.point_ids, model.vertex_ids, model.names)
+    assert ok is None
+    assert "scheme" in model.applies_to("ibug68", model.point_ids, model.vertex_ids,
+                                        model.names)
+    assert "another rig" in model.applies_to("mediapipe478", model.point_ids,
+                                             model.vertex_ids, ["x", "y", "z"])
+    assert "correspondence" in model.applies_to("mediapipe478", model.point_ids,
+                                                model.vertex_ids + 1, model.names)
+
+
+def test_forward_features_missing_points_and_dtype():
+    from torchface.video.readout import ReadoutReference
+
+    model, _, _ = _toy()
+    g = torch.Generator().manual_seed(1)
+    T, K, N = 4, len(model.point_ids), len(model.names)
+    lm = torch.randn(T, 478, 3, generator=g, dtype=torch.float64) * 20 + 200
+    fitted = lm[:, model.point_ids, :2] + 0.5
+    w = torch.rand(T, N, generator=g, dtype=torch.float64)
+    ref = ReadoutReference(torch.zeros(K, 2, dtype=torch.float64),
+                           torch.zeros(468, 3, dtype=torch.float64))
+    x = readout_features(lm, fitted, w, ref, model.point_ids, model.ref3.double())
+    assert x.shape == (T, 2 * K + 3 * 468 + N)
+    iod = (lm[:, 33, :2] - lm[:, 263, :2]).norm(dim=-1)
+    assert torch.allclose(x[:, :2 * K], (-0.5 / iod)[:, None].expand(-1, 2 * K))
+    assert torch.equal(x[:, -N:], w)
+    lm[2, 100, 0] = math.nan  # a missing point: that frame keeps the fit's weights
+    out = model(lm, fitted, w.float(), ref)
+    assert out.dtype == torch.float32 and out.shape == (T, N)
+    assert torch.equal(out[2], w[2].float())
+    assert not torch.equal(out[0], w[0].float())
+
+
+def test_shipped_readout_is_for_the_ict_face_rig(ict_rig):
+    model = shipped_readout()
+    assert model is not None, f"the package ships {SHIPPED_FILE}"
+    assert model.names == list(ict_rig.names)
+    assert model.takes >= 40
+    assert model.applies_to("mediapipe468", model.point_ids, model.vertex_ids, model.names)
+
+
+def test_tracker_says_why_the_readout_is_off(ict_rig):
+    """The built-in rig has other shapes: ``auto`` leaves it off and says why; asking for it
+    is an error. A given neutral has no frames to read the person's look from."""
+    from torchface import load_rig
+    from torchface.video import LandmarkTrack
+    from torchface.video.tracker import SequenceTracker
+
+    builtin = load_rig("builtin")
+    pts = np.random.default_rng(0).uniform(200, 300, (4, 68, 2))
+    lm = LandmarkTrack(pts, "ibug68", 30.0, (640, 480), np.ones(4, bool))
+    run = SequenceTracker(lm, builtin)
+    assert run.info.readout.startswith("off: ")
+    with pytest.raises(ValueError, match="does not apply"):
+        SequenceTracker(lm, builtin, readout=SHIPPED_FILE)
+    with pytest.raises(ValueError, match="readout must be"):
+        SequenceTracker(lm, builtin, readout=3)
+    assert SequenceTracker(lm, builtin, readout="off").info.readout == "off"
+
+
+def _ict_head_clip(path, head_path, frames, browdown):
+    """Render the ICT head (skin, dark brows, lips, eyes with irises) turning slightly, with
+    browDown_L/R at ``browdown[t]``, to an MP4 at 640x480, f = 900 px."""
+    import cv2
+
+    from torchface import load_rig
+    from torchface.geometry.camera import PinholeCamera
+    from torchface.render.raster import render_mesh
+
+    rig = load_rig(head_path)
+    d = np.load(head_path)
+    n = d["neutral"].astype(np.float64)
+    V = len(n)
+    faces = d["faces"].astype(np.int64)
+    keep = ~((faces >= 24591) & (faces <= 25350)).any(1)  # the kit's see-through meshes
+    col = np.tile([0.72, 0.55, 0.45], (V, 1))
+    lm = d["landmarks_ibug68"]
+    face = np.arange(9409)
+
+    def near(points, radius):
+        dist = np.linalg.norm(n[face][:, None] - points[None], axis=-1).min(1)
+        return face[dist < radius]
+
+    col[near(n[lm[48:68]], 0.4)] = (0.60, 0.32, 0.32)
+    brows = n[lm[17:27]] + np.array([0, 0.2, 0])
+    col[near(np.concatenate([a + np.linspace(0, 1, 5)[:, None] * (b - a) for a, b in
+                             zip(brows[:-1], brows[1:], strict=True)]), 0.5)] = (0.25, 0.18, 0.14)
+    col[11248:13294] = (0.25, 0.1, 0.1)
+    col[17039:21451] = (0.85, 0.83, 0.78)
+    for a, b in ((21451, 23021), (23021, 24591)):
+        ball = np.arange(a, b)
+        u = n[ball] - (n[ball].min(0) + n[ball].max(0)) / 2
+        cos = u[:, 2] / np.linalg.norm(u, axis=1)
+        col[ball] = (0.85, 0.82, 0.8)
+        col[ball[cos > np.cos(np.radians(27))]] = (0.3, 0.2, 0.12)
+        col[ball[cos > np.cos(np.radians(12))]] = 0.03
+    col[25351:] = 0.08
+    colours = torch.as_tensor(col, dtype=torch.float32)
+    idx = [list(rig.names).index(s) for s in ("browDown_L", "browDown_R")]
+    centre = rig.neutral[:9409].mean(0)
+    focal, dist = 900.0, 900.0 * 16.0 / (0.32 * 640)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (640, 480))
+    for t in range(frames):
+        w = torch.zeros(rig.num_shapes)
+        w[idx] = float(browdown[t])
+        verts = rig.neutral + torch.einsum("n,nvc->vc", w, rig.deltas)
+        R = _rotation([0.2, 1.0, 0.0], math.radians(8 * math.sin(t / 5))).float()
+        cam = PinholeCamera(focal=focal, rotation=R,
+                            translation=-R @ centre + torch.tensor([0.0, 0.0, -dist]))
+        img = render_mesh(verts, torch.as_tensor(faces[keep]), image_size=(640, 480),
+                          camera=cam, color=colours, background=(0.45, 0.5, 0.55),
+                          light_dir=(0.2, 0.4, 1.0), ambient=0.35, diffuse=0.65,
+                          specular=0.05)
+        writer.write(np.ascontiguousarray(img.numpy()[..., ::-1]))
+    writer.release()
+
+
+@pytest.mark.slow
+def test_readout_reads_a_lowered_brow_the_fit_does_not(ict_rig, ict_head_path, models_dir,
+                                                      tmp_path):
+    """Through the real detector: the brows lowered (0.9) in frames 16-35 of a rendered ICT
+    head. The fit alone reads nothing there; with the shipped read-out browDown rises well
+    above its level on the neutral frames, which stay near 0."""
+    from torchface.video import FaceTracker, detect_landmarks
+    from torchface.video.tracker import track
+
+    frames = 36
+    bd = np.r_[np.zeros(16), np.full(20, 0.9)]
+    clip = tmp_path / "browdown.mp4"
+    _ict_head_clip(clip, ict_head_path, frames, bd)
+    lm = detect_landmarks(str(clip), tracker=FaceTracker(models_dir=models_dir))
+    torch.set_num_threads(1)
+    on = track(lm, ict_rig)
+    off = track(lm, ict_rig, readout="off")
+    assert on.info.readout == "on" and off.info.readout == "off"
+    cols = [list(ict_rig.names).index(s) for s in ("browDown_L", "browDown_R")]
+    held = slice(20, 36)
+    read_on = float(on.weights[held][:, cols].mean())
+    read_off = float(off.weights[held][:, cols].mean())
+    rest_on = float(on.weights[:14][:, cols].mean())
+    assert read_off < 0.1, read_off
+    assert read_on > 0.35, read_on
+    assert rest_on < 0.1, rest_on
+    # the pose is the fit's either way
+    assert torch.equal(on.pose, off.pose)
+
+
+def test_with_channels():
+    model, _, _ = _toy()
+    assert model.channels == model.names
+    one = model.with_channels("s1")
+    assert one.channels == ["s1"] and model.channels == model.names
+    assert model.with_channels(["s"]).channels == model.names  # a prefix
+    with pytest.raises(ValueError, match="matches none"):
+        model.with_channels("brow")
+    with pytest.raises(ValueError, match="not among its shapes"):
+        Readout(model.ref3, model.mean, model.scale, model.coef, model.bias, model.point_ids,
+                model.vertex_ids, model.names, channels=["x"])
+
+
+@pytest.mark.slow
+def test_cli_resume_keeps_the_readout(tmp_path, capsys, feat_media, ict_face_path, models_dir):
+    """A real clip through ``torchface track`` with the read-out on: the state file keeps its
+    reference, an interrupted run resumed gives the same weights, and a bad
+    ``--readout-shapes`` is one clear line."""
+    from torchface.cli import main
+    from torchface.export.csv import read_weights_csv
+
+    def run(*argv):
+        code = main(["track", *map(str, argv)])
+        return code, capsys.readouterr().err
+
+    out = tmp_path / "out"
+    args = [feat_media / "single_face.mp4", "--rig", ict_face_path, "--out", out,
+            "--no-preview", "--chunk", 16]
+    code, err = run(*args)
+    assert code == 0, err
+    with np.load(out / "track_state.npz") as st:
+        assert st["readout_residual"].ndim == 2 and st["readout_points"].shape == (468, 3)
+    full = read_weights_csv(out / "weights.csv")
+    lines = (out / "weights.csv").read_text().splitlines(keepends=True)
+    (out / "weights.csv").write_text("".join(lines[:41]))
+    code, err = run(*args, "--resume")
+    assert code == 0, err
+    again = read_weights_csv(out / "weights.csv")
+    np.testing.assert_array_equal(again["frame"], full["frame"])
+    brows = [i for i, n in enumerate(full["names"]) if n.startswith("brow")]
+    # the resumed rows read the brows as the uninterrupted run did (a resumed run's fit is
+    # not bit-exact on real video, the read-out or not: a few frames differ by up to 0.09)
+    assert np.abs(again["weights"][41:, brows] - full["weights"][41:, brows]).mean() < 0.01
+    off = tmp_path / "off"
+    assert run(feat_media / "single_face.mp4", "--rig", ict_face_path, "--out", off,
+               "--no-preview", "--chunk", 16, "--readout", "off")[0] == 0
+    other = [i for i in range(len(full["names"])) if i not in brows]
+    w_off = read_weights_csv(off / "weights.csv")["weights"]
+    assert not np.allclose(full["weights"][:, brows], w_off[:, brows], atol=1e-3)
+    np.testing.assert_allclose(full["weights"][:, other], w_off[:, other], atol=1e-6)
+    code, err = run(*args[:-2], "--out", tmp_path / "bad", "--readout-shapes", "teeth")
+    assert code == 2 and "--readout-shapes" in err and "matches none" in err

@@ -1,0 +1,299 @@
+r"""A learned read-out: the weights the fit cannot see, read from what the network reports.
+
+The landmark network's points move with brow lowering, cheek puff or a pucker, but not the way
+the rig's vertices move: fitting the rig's geometry to them reads a lowered brow as nothing and
+a puff as a mouth shape. How they move instead was measured (``benchmarks/landmark_signal.py``)
+to depend on the face's look: a model of it learned on one appearance does not carry over.
+
+:class:`Readout` is a ridge regression from three things per frame to the rig's weights:
+
+* the fit's **residual**: the network's points minus the fitted face's projected landmark
+  vertices (``TrackChunk.fitted``), in units of the frame's inter-ocular distance: what the
+  rig's geometry did not explain, with head pose, perspective and the person's shape taken out
+  by the fit itself;
+* the network's **3D points** (its 468 face points, ``x, y`` and its relative depth),
+  similarity-aligned in 3D to a reference face, over the same unit;
+* the **fit's weights**.
+
+The first two have the person's neutral taken out: their mean over the frames the neutral was
+estimated from (:func:`neutral_reference`, made when the tracker calibrates). The regression
+is trained on renders of the ICT FaceKit head under random appearance (skin, brows, lips,
+irises), identity (the kit's 20 identity modes), lighting, background, framing, focal length
+and head motion, with the random expression schedules of the known-truth benchmark, each run
+through the same network and the same fit (``benchmarks/train_readout.py``; no benchmark take
+is among them). It is trained for one rig and correspondence: the ICT face rig with the
+``mediapipe478`` scheme. :func:`shipped_readout` loads the one shipped with the package;
+:meth:`Readout.applies_to` says whether a read-out fits a tracking run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from torchface.video.schemes import EYE_CORNERS, FACE_POINTS
+
+__all__ = ["Readout", "ReadoutReference", "align_3d", "readout_features", "shipped_readout",
+           "SHIPPED_FILE", "neutral_reference"]
+
+#: the read-out shipped with the package (ICT face rig, ``mediapipe478``)
+SHIPPED_FILE = Path(__file__).parent / "data" / "readout_ict_mediapipe478.npz"
+SCHEME = "mediapipe478"
+VERSION = 1
+
+
+def align_3d(points: Tensor, ref: Tensor) -> Tensor:
+    """``(T, P, 3)`` each frame's points similarity-aligned (rotation, uniform scale,
+    translation; no reflection) to ``ref (P, 3)``, both centred (orthogonal Procrustes)."""
+    x = points - points.mean(-2, keepdim=True)
+    rc = ref - ref.mean(-2, keepdim=True)
+    u, s, vh = torch.linalg.svd(x.transpose(-1, -2) @ rc)
+    d = torch.sign(torch.linalg.det(u @ vh))
+    flip = torch.ones_like(s)
+    flip[..., -1] = d
+    rot = (u * flip[..., None, :]) @ vh
+    scale = (s * flip).sum(-1) / (x * x).sum((-1, -2)).clamp_min(1e-12)
+    return scale[..., None, None] * (x @ rot)
+
+
+def _raw(landmarks: Tensor, fitted: Tensor, point_ids: Tensor, ref3: Tensor):
+    """The residual ``(T, K, 2)`` and the aligned points ``(T, 468, 3)``, before the
+    neutral is taken out (both over the inter-ocular unit)."""
+    a, b = EYE_CORNERS[SCHEME]
+    iod = (landmarks[:, a, :2] - landmarks[:, b, :2]).norm(dim=-1).clamp_min(1e-9)
+    res = (landmarks[:, point_ids, :2] - fitted) / iod[:, None, None]
+    pts = align_3d(landmarks[:, :FACE_POINTS, :3], ref3)
+    return res, pts / (ref3[a] - ref3[b]).norm()
+
+
+@dataclass
+class ReadoutReference:
+    """The person's neutral in the read-out's terms: the mean residual ``(K, 2)`` and the
+    mean aligned points ``(468, 3)`` over the neutral frames (:meth:`Readout.reference`)."""
+
+    residual: Tensor
+    points: Tensor
+    frames: int = 0
+
+
+def neutral_reference(solver, points: Tensor, ref3: Tensor) -> ReadoutReference:
+    """The person's neutral in the read-out's terms: the neutral frames ``points
+    (T, 478, 3)`` fitted by ``solver`` (a calibrated
+    :class:`~torchface.video.solver.SequenceSolver`), and the means over them of the residual
+    and of the aligned points (frames with a missing point left out).
+
+    Raises:
+        ValueError: no frame with all points.
+    """
+    pts = torch.as_tensor(points)
+    ok = torch.isfinite(pts).all(-1).all(-1)
+    if not bool(ok.any()):
+        raise ValueError("no neutral frame has all the network's points")
+    pts = pts[ok]
+    r = solver.solve(pts.to(solver.lifter.neutral.dtype))
+    with torch.no_grad():
+        fitted = solver.project_fitted(r["pose"], r["weights"])
+    x = pts.double()
+    res, aligned = _raw(x, fitted.double(), solver.point_ids.to(x.device).long(),
+                        torch.as_tensor(ref3).to(x))
+    return ReadoutReference(res.mean(0), aligned.mean(0), int(ok.sum()))
+
+
+def readout_features(landmarks: Tensor, fitted: Tensor, weights: Tensor,
+                     reference: ReadoutReference, point_ids: Tensor, ref3: Tensor) -> Tensor:
+    """``(T, F)`` the read-out's inputs (module docstring), ``F = 2 K + 3 * 468 + N``.
+
+    Args:
+        landmarks: ``(T, 478, 3)`` the network's points (pixels; depth in the network's units).
+        fitted: ``(T, K, 2)`` the fitted face's landmark vertices, projected (pixels).
+        weights: ``(T, N)`` the fit's weights.
+        reference: the person's neutral (:class:`ReadoutReference`).
+        point_ids: ``(K,)`` the scheme points of ``fitted``; ref3: ``(468, 3)`` the alignment's
+            reference face.
+    """
+    res, pts = _raw(landmarks, fitted, point_ids, ref3)
+    res = res - reference.residual.to(res)
+    pts = pts - reference.points.to(pts)
+    T = landmarks.shape[0]
+    return torch.cat([res.reshape(T, -1), pts.reshape(T, -1), weights.to(res)], 1)
+
+
+class Readout(nn.Module):
+    """The learned read-out (module docstring): ``(T, F)`` features -> ``(T, N)`` weights.
+
+    Buffers: ``ref3 (468, 3)`` the alignment's reference face; ``mean``, ``scale`` ``(F,)``
+    the features' standardisation; ``coef (F, N)``, ``bias (N,)``; ``point_ids``,
+    ``vertex_ids`` ``(K,)`` the correspondence it was trained with. ``names``: the rig's shape
+    names (the columns); ``channels``: those it gives (default all; the others keep the fit's
+    weights); ``alpha``: the ridge penalty, ``takes``: training takes.
+    """
+
+    def __init__(self, ref3: Tensor, mean: Tensor, scale: Tensor, coef: Tensor, bias: Tensor,
+                 point_ids: Tensor, vertex_ids: Tensor, names, *, alpha: float = 0.0,
+                 takes: int = 0, channels=None) -> None:
+        super().__init__()
+        for k, v in (("ref3", ref3), ("mean", mean), ("scale", scale), ("coef", coef),
+                     ("bias", bias)):
+            self.register_buffer(k, torch.as_tensor(v, dtype=torch.float32))
+        self.register_buffer("point_ids", torch.as_tensor(point_ids, dtype=torch.long))
+        self.register_buffer("vertex_ids", torch.as_tensor(vertex_ids, dtype=torch.long))
+        self.names = [str(n) for n in names]
+        self.alpha, self.takes = float(alpha), int(takes)
+        #: the calibration gains folded into ``coef`` and ``bias`` (:meth:`scaled`)
+        self.gains = torch.ones(len(self.names))
+        #: the shapes whose weights it gives (the others stay the fit's)
+        self.channels = list(self.names) if channels is None else [str(c) for c in channels]
+        unknown = sorted(set(self.channels) - set(self.names))
+        if unknown:
+            raise ValueError(f"read-out channels not among its shapes: {unknown}")
+        self._give = torch.tensor([n in set(self.channels) for n in self.names])
+        F = 2 * len(self.point_ids) + 3 * FACE_POINTS + len(self.names)
+        if self.coef.shape != (F, len(self.names)) or self.mean.shape != (F,):
+            raise ValueError(f"a read-out for {len(self.point_ids)} points and "
+                             f"{len(self.names)} shapes needs coef ({F}, {len(self.names)}), "
+                             f"got {tuple(self.coef.shape)}")
+
+    # ------------------------------------------------------------------ use
+    def applies_to(self, scheme: str, point_ids, vertex_ids, names) -> str | None:
+        """``None`` when this read-out fits a run with this scheme, correspondence and rig
+        shape names; else why not (one line)."""
+        if scheme != SCHEME:
+            return f"it reads the {SCHEME} scheme, not {scheme}"
+        if list(names) != self.names:
+            return "it was trained for another rig (its shape names differ)"
+        p = torch.as_tensor(point_ids).cpu().long()
+        v = torch.as_tensor(vertex_ids).cpu().long()
+        if not (torch.equal(p, self.point_ids.cpu()) and torch.equal(v, self.vertex_ids.cpu())):
+            return "it was trained with another correspondence of the scheme to the rig"
+        return None
+
+    def forward(self, landmarks: Tensor, fitted: Tensor, weights: Tensor,
+                reference: ReadoutReference) -> Tensor:
+        """``(T, N)`` weights read from frames (not clamped: the caller clamps to the rig's
+        bounds).
+
+        Args:
+            landmarks: ``(T, 478, 3)`` the network's points, pixels.
+            fitted: ``(T, K, 2)`` the fit's projected landmark vertices, pixels.
+            weights: ``(T, N)`` the fit's weights.
+            reference: the person's neutral (:meth:`reference`).
+
+        Returns:
+            ``(T, N)`` in the dtype and on the device of ``weights``: the read-out's weights
+            for :attr:`channels`, the fit's for the other shapes and for every shape of a
+            frame with a missing (NaN) point.
+        """
+        dt = weights.dtype if weights.is_floating_point() else torch.float32
+        lm, fit, w = self._as(landmarks), self._as(fitted), self._as(weights)
+        ok = torch.isfinite(lm).all(-1).all(-1) & torch.isfinite(fit).all(-1).all(-1)
+        out = w.clone()
+        if bool(ok.any()):
+            x = readout_features(lm[ok], fit[ok], w[ok], reference,
+                                 self.point_ids.to(lm.device), self.ref3.to(lm))
+            z = (x - self.mean.to(x)) / self.scale.to(x)
+            pred = z @ self.coef.to(x) + self.bias.to(x)
+            give = self._give.to(x.device)
+            out[ok] = torch.where(give, pred, w[ok])
+        return out.to(device=weights.device, dtype=dt)
+
+    def _as(self, x) -> Tensor:
+        x = torch.as_tensor(x)
+        return x.to(device=self.coef.device, dtype=torch.float64)
+
+    # ------------------------------------------------------------------ fit and files
+    @classmethod
+    def fit(cls, features: Tensor, targets: Tensor, *, ref3, point_ids, vertex_ids, names,
+            alpha: float = 0.01, takes: int = 0, channels=None) -> Readout:
+        """Ridge regression of ``targets (n, N)`` on standardised ``features (n, F)``
+        (penalty ``alpha * n``), in float64."""
+        X = torch.as_tensor(features, dtype=torch.float64)
+        Y = torch.as_tensor(targets, dtype=torch.float64)
+        if X.ndim != 2 or Y.ndim != 2 or X.shape[0] != Y.shape[0]:
+            raise ValueError(f"features (n, F) and targets (n, N) expected, got "
+                             f"{tuple(X.shape)} and {tuple(Y.shape)}")
+        mean, scale = X.mean(0), X.std(0) + 1e-9
+        Z = (X - mean) / scale
+        ym = Y.mean(0)
+        A = Z.T @ Z + alpha * len(Z) * torch.eye(Z.shape[1], dtype=Z.dtype)
+        coef = torch.linalg.solve(A, Z.T @ (Y - ym))
+        return cls(ref3, mean, scale, coef, ym, point_ids, vertex_ids, names, alpha=alpha,
+                   takes=takes, channels=channels)
+
+    def with_channels(self, channels) -> Readout:
+        """A copy that gives the shapes named, or starting with a prefix, in ``channels``
+        (a list, or one comma-separated string); the others keep the fit's weights.
+
+        Raises:
+            ValueError: a name or prefix that matches none of its shapes.
+        """
+        items = channels.split(",") if isinstance(channels, str) else list(channels)
+        items = [str(c).strip() for c in items if str(c).strip()]
+        chosen = []
+        for c in items:
+            hit = [n for n in self.names if n == c or n.startswith(c)]
+            if not hit:
+                raise ValueError(f"read-out channel {c!r} matches none of its shapes")
+            chosen += [n for n in hit if n not in chosen]
+        out = Readout(self.ref3, self.mean, self.scale, self.coef, self.bias, self.point_ids,
+                      self.vertex_ids, self.names, alpha=self.alpha, takes=self.takes,
+                      channels=[n for n in self.names if n in chosen])
+        out.gains = self.gains.clone()
+        return out
+
+    def scaled(self, gains) -> Readout:
+        """A copy whose outputs are ``gains (N,)`` times this one's (the calibration of
+        ``benchmarks/train_readout.py``: the ridge's attenuation on unseen faces undone)."""
+        g = torch.as_tensor(gains, dtype=torch.float32).to(self.coef.device)
+        out = Readout(self.ref3, self.mean, self.scale, self.coef * g, self.bias * g,
+                      self.point_ids, self.vertex_ids, self.names, alpha=self.alpha,
+                      takes=self.takes, channels=self.channels)
+        out.gains = g.clone()
+        return out
+
+    def save(self, path) -> None:
+        """Write an ``.npz`` (float32)."""
+        arrays = {k: getattr(self, k).cpu().numpy() for k in
+                  ("ref3", "mean", "scale", "coef", "bias", "point_ids", "vertex_ids")}
+        np.savez_compressed(path, names=np.asarray(self.names), alpha=self.alpha,
+                            takes=self.takes, version=VERSION, channels=np.asarray(self.channels),
+                            gains=self.gains.cpu().numpy(), **arrays)
+
+    @classmethod
+    def load(cls, path) -> Readout:
+        """Read a file written by :meth:`save`.
+
+        Raises:
+            FileNotFoundError: no such file; ValueError: not a read-out file.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no read-out file {path}")
+        try:
+            with np.load(path, allow_pickle=False) as d:
+                if int(d["version"]) != VERSION:
+                    raise ValueError(f"{path}: read-out version {int(d['version'])}, "
+                                     f"this torchface reads {VERSION}")
+                out = cls(d["ref3"], d["mean"], d["scale"], d["coef"], d["bias"],
+                          d["point_ids"], d["vertex_ids"], [str(n) for n in d["names"]],
+                          alpha=float(d["alpha"]), takes=int(d["takes"]),
+                          channels=[str(c) for c in d["channels"]])
+                if "gains" in d.files:
+                    out.gains = torch.as_tensor(d["gains"], dtype=torch.float32)
+                return out
+        except (KeyError, OSError) as exc:
+            raise ValueError(f"{path} is not a torchface read-out file ({exc})") from exc
+
+
+_SHIPPED: list = []
+
+
+def shipped_readout() -> Readout | None:
+    """The read-out shipped with the package (:data:`SHIPPED_FILE`), or ``None`` when the
+    file is absent (loaded once)."""
+    if not _SHIPPED:
+        _SHIPPED.append(Readout.load(SHIPPED_FILE) if SHIPPED_FILE.is_file() else None)
+    return _SHIPPED[0]
