@@ -6,10 +6,8 @@ identity (the kit's 20 identity modes, ``c ~ N(0, 1)``, the eyeballs moved with 
 sockets), light direction and strength, a two-colour background, framing (face width 24-40 %
 of the image, off centre), focal length (550-1400 px at 640x480), and the expression schedule
 and head motion of the known-truth benchmark (``track_known_truth.py``: blinks, winks, brows,
-jaw, smiles, pucker, funnel, cheek puff; yaw +-15, pitch +-8, roll +-5 degrees), and from
-seed 300 on brow combinations the benchmark never overlaps (inner brows raised with the
-brows lowered, as in a sad face). The seeds (200-279 and 300-329) are not the benchmark's
-(1-9). Each clip goes through the real detector and
+jaw, smiles, pucker, funnel, cheek puff; yaw +-15, pitch +-8, roll +-5 degrees). The seeds
+(200-279) are not the benchmark's (1-9). Each clip goes through the real detector and
 ``torchface.track`` with the read-out and the smoother off; the read-out's features of every face frame
 (:func:`~torchface.video.readout.readout_features`, against the person's neutral from the
 frames the tracker chose, :func:`~torchface.video.readout.neutral_reference`) and the true
@@ -17,7 +15,7 @@ weights are stacked, and a ridge regression fitted.
 
 Usage::
 
-    python benchmarks/train_readout.py --workdir W                 # 110 takes, ~40 min on 2 cores
+    python benchmarks/train_readout.py --workdir W                 # 80 takes, ~30 min on 2 cores
     python benchmarks/train_readout.py --workdir W --seeds 200:240 --out readout.npz
 
 Renders and landmarks are kept in ``--workdir`` and reused. The default ``--out`` is the file
@@ -164,30 +162,12 @@ class RandomHead:
         writer.release()
 
 
-#: takes from this seed on also hold brow combinations (inner brows raised and brows lowered
-#: together, as in a sad or worried face), which the benchmark's schedule never overlaps
-COMBO_SEEDS = 300
-
-
 def training_schedule(seed: int, names):
     """``(W (T, N), R (T, 3, 3))`` of training take ``seed``: the benchmark's random schedule
-    and head motion; from :data:`COMBO_SEEDS` on, plus 2-3 random brow combinations."""
+    and head motion."""
     rng = np.random.default_rng(seed)
     W = KT.schedule(names, FRAMES, rng, rest=REST)[0]
-    Rm = KT.euler_to_matrix(KT.head_motion(FRAMES, rng))
-    if seed >= COMBO_SEEDS:
-        extra = np.random.default_rng(seed + 20000)
-        idx = {n: i for i, n in enumerate(names)}
-        for _ in range(int(extra.integers(2, 4))):
-            start, length = int(extra.integers(REST, FRAMES - 30)), int(extra.integers(20, 36))
-            inner, down, outer = extra.uniform(0.3, 1.0), extra.uniform(0.3, 1.0), \
-                extra.uniform(0.0, 0.6)
-            for side in ("L", "R"):
-                for shape, amp in ((f"browInnerUp_{side}", inner), (f"browDown_{side}", down),
-                                   (f"browOuterUp_{side}", outer)):
-                    W[:, idx[shape]] += KT._bump(FRAMES, start, length, amp)
-        W = np.clip(W, 0, 1)
-    return W, Rm
+    return W, KT.euler_to_matrix(KT.head_motion(FRAMES, rng))
 
 
 def take(seed: int, workdir: Path, names, head: RandomHead | None):
@@ -260,7 +240,7 @@ def track(*args, **kwargs):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workdir", required=True, help="renders and landmarks (reused)")
-    ap.add_argument("--seeds", default="200:280,300:330",
+    ap.add_argument("--seeds", default="200:280",
                     help="A:B[,C:D...], the training takes' seeds")
     ap.add_argument("--alpha", type=float, default=0.001, help="ridge penalty (times n)")
     ap.add_argument("--channels", default=",".join(CHANNELS),
