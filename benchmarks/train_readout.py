@@ -206,6 +206,34 @@ def take_features(lm_file, rig, ref3=None):
     return X, ok, ref3, res
 
 
+#: the ridge penalties ``--alpha auto`` chooses from (times n)
+ALPHAS = (1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 1e-1, 3e-1)
+
+
+def choose_alpha(X, Y, give, folds: int = 5) -> float:
+    """The penalty of :data:`ALPHAS` with the least MAE of the (clamped) predictions of the
+    shapes ``give`` on takes left out (take ``i`` in fold ``i % folds``); prints the table."""
+    n = len(X)
+    err = np.zeros(len(ALPHAS))
+    for k in range(folds):
+        train = torch.cat([X[i] for i in range(n) if i % folds != k])
+        target = torch.cat([Y[i] for i in range(n) if i % folds != k]).double()
+        test = torch.cat([X[i] for i in range(n) if i % folds == k])
+        truth = torch.cat([Y[i] for i in range(n) if i % folds == k]).double()[:, give]
+        mean, scale = train.mean(0), train.std(0) + 1e-9
+        Z, Zt = (train - mean) / scale, (test - mean) / scale
+        G, ym = Z.T @ Z, target.mean(0)
+        b = Z.T @ (target - ym)
+        for j, a in enumerate(ALPHAS):
+            coef = torch.linalg.solve(G + a * len(Z) * torch.eye(len(G), dtype=G.dtype), b)
+            pred = (Zt @ coef + ym)[:, give].clamp(0, 1)
+            err[j] += float((pred - truth).abs().sum())
+    err /= sum(len(Y[i]) for i in range(n)) * len(give)
+    print("cross-validated MAE of the read-out's shapes: "
+          + ", ".join(f"alpha {a:g} {e:.4f}" for a, e in zip(ALPHAS, err, strict=True)))
+    return float(ALPHAS[int(np.argmin(err))])
+
+
 def calibration(X, Y, fit, folds: int) -> torch.Tensor:
     """``(N,)`` per-shape gains that undo the read-out's attenuation on faces it was not
     trained on: the takes split into ``folds`` groups, each group's frames predicted by a
@@ -242,7 +270,11 @@ def main() -> None:
     ap.add_argument("--workdir", required=True, help="renders and landmarks (reused)")
     ap.add_argument("--seeds", default="200:280",
                     help="A:B[,C:D...], the training takes' seeds")
-    ap.add_argument("--alpha", type=float, default=0.001, help="ridge penalty (times n)")
+    ap.add_argument("--alpha", default="0.001",
+                    help="ridge penalty (times n; default 0.001), or auto: the one of ALPHAS "
+                         "with the least cross-validated MAE on the read-out's shapes (takes "
+                         "left out by fold; on these renders 0.03, which reads the known-truth "
+                         "takes and the real clip worse, see docs/tracking.md)")
     ap.add_argument("--channels", default=",".join(CHANNELS),
                     help="name prefixes of the shapes the read-out gives (default: "
                          + ", ".join(CHANNELS) + ")")
@@ -278,8 +310,10 @@ def main() -> None:
         Y.append(torch.as_tensor(W)[ok])
         print(f"take {seed}: {int(ok.sum())} frames ({time.time() - t0:.0f} s)", flush=True)
     channels = [n for n in names if n.startswith(tuple(args.channels.split(",")))]
+    give = [names.index(c) for c in channels]
+    alpha = choose_alpha(X, Y, give) if args.alpha == "auto" else float(args.alpha)
     fit = dict(ref3=ref3, point_ids=point_ids, vertex_ids=vertex_ids, names=names,
-               alpha=args.alpha, takes=len(seeds), channels=channels)
+               alpha=alpha, takes=len(seeds), channels=channels)
     gains = calibration(X, Y, fit, args.folds) if args.folds > 1 else torch.ones(len(names))
     model = Readout.fit(torch.cat(X), torch.cat(Y), **fit).scaled(gains)
     if args.folds > 1:
@@ -290,7 +324,7 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
     print(f"{out}: {len(seeds)} takes, {sum(len(x) for x in X)} frames, "
-          f"{model.coef.shape[0]} features, alpha {args.alpha}, gives {len(channels)} shapes")
+          f"{model.coef.shape[0]} features, alpha {alpha:g}, gives {len(channels)} shapes")
 
 
 if __name__ == "__main__":
