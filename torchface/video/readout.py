@@ -22,8 +22,11 @@ irises), identity (the kit's 20 identity modes), lighting, background, framing, 
 and head motion, with the random expression schedules of the known-truth benchmark, each run
 through the same network and the same fit (``benchmarks/train_readout.py``; no benchmark take
 is among them). It is trained for one rig and correspondence: the ICT face rig with the
-``mediapipe478`` scheme. :func:`shipped_readout` loads the one shipped with the package;
-:meth:`Readout.applies_to` says whether a read-out fits a tracking run.
+``mediapipe478`` scheme. :func:`shipped_readout` loads the one shipped with the package; its
+coefficients cover all 53 shapes and it gives the six brow shapes (``channels``; the other
+shapes keep the fit's weights: on a real clip the mouth and cheek channels read shapes the
+face does not show); :meth:`Readout.with_channels` widens it. :meth:`Readout.applies_to`
+says whether a read-out fits a tracking run.
 """
 
 from __future__ import annotations
@@ -48,7 +51,8 @@ VERSION = 1
 
 def align_3d(points: Tensor, ref: Tensor) -> Tensor:
     """``(T, P, 3)`` each frame's points similarity-aligned (rotation, uniform scale,
-    translation; no reflection) to ``ref (P, 3)``, both centred (orthogonal Procrustes)."""
+    translation; no reflection) to ``ref (P, 3)``, both centred (orthogonal Procrustes): in
+    ``ref``'s units, dtype and device of ``points``."""
     x = points - points.mean(-2, keepdim=True)
     rc = ref - ref.mean(-2, keepdim=True)
     u, s, vh = torch.linalg.svd(x.transpose(-1, -2) @ rc)
