@@ -192,6 +192,7 @@ def take_features(lm_file, rig, ref3=None):
     from torchface.video import read_landmarks
     from torchface.video.readout import neutral_reference, readout_features
     from torchface.video.schemes import FACE_POINTS
+    from torchface.video.tracker import track
 
     # per frame, before any smoothing: what the tracker gives the read-out
     res = track(read_landmarks(lm_file), rig, readout="off", smooth=0.0)
@@ -234,37 +235,6 @@ def choose_alpha(X, Y, give, folds: int = 5) -> float:
     return float(ALPHAS[int(np.argmin(err))])
 
 
-def calibration(X, Y, fit, folds: int) -> torch.Tensor:
-    """``(N,)`` per-shape gains that undo the read-out's attenuation on faces it was not
-    trained on: the takes split into ``folds`` groups, each group's frames predicted by a
-    read-out trained on the others, and per shape ``1 / slope`` of the (clamped) predictions
-    on the truth, within 1..2 (shapes that never move: 1)."""
-    from torchface.video.readout import Readout
-
-    n = len(X)
-    pred, truth = [], []
-    for k in range(folds):
-        test = [i for i in range(n) if i % folds == k]
-        train = [i for i in range(n) if i % folds != k]
-        m = Readout.fit(torch.cat([X[i] for i in train]), torch.cat([Y[i] for i in train]),
-                        **fit)
-        z = (torch.cat([X[i] for i in test]) - m.mean.double()) / m.scale.double()
-        pred.append((z @ m.coef.double() + m.bias.double()).clamp(0, 1))
-        truth.append(torch.cat([Y[i] for i in test]).double())
-    e, t = torch.cat(pred), torch.cat(truth)
-    tc, ec = t - t.mean(0), e - e.mean(0)
-    var = (tc * tc).sum(0)
-    slope = (tc * ec).sum(0) / var.clamp_min(1e-12)
-    gains = torch.where(var > 1e-6 * len(t), 1 / slope.clamp_min(0.5), torch.ones_like(slope))
-    return gains.clamp(1.0, 2.0)
-
-
-def track(*args, **kwargs):
-    from torchface.video.tracker import track as _track
-
-    return _track(*args, **kwargs)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workdir", required=True, help="renders and landmarks (reused)")
@@ -280,14 +250,12 @@ def main() -> None:
                          + ", ".join(CHANNELS) + ")")
     ap.add_argument("--reuse-features", action="store_true",
                     help="reuse the features of an earlier run kept in --workdir (the same "
-                         "torchface; for trying other --alpha / --folds)")
-    ap.add_argument("--folds", type=int, default=1,
-                    help="cross-validation folds of the gain calibration (1: none)")
+                         "torchface; for trying other --alpha / --channels)")
     ap.add_argument("--out", default=None, help="read-out file (default: the shipped one)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     from torchface import load_rig
-    from torchface.video.readout import SHIPPED_FILE, VERSION, Readout
+    from torchface.video.readout import SHIPPED_FILE, VERSION, Readout, match_channels
 
     workdir = Path(args.workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -309,17 +277,12 @@ def main() -> None:
         X.append(x[ok])
         Y.append(torch.as_tensor(W)[ok])
         print(f"take {seed}: {int(ok.sum())} frames ({time.time() - t0:.0f} s)", flush=True)
-    channels = [n for n in names if n.startswith(tuple(args.channels.split(",")))]
+    channels = match_channels(names, args.channels)
     give = [names.index(c) for c in channels]
     alpha = choose_alpha(X, Y, give) if args.alpha == "auto" else float(args.alpha)
-    fit = dict(ref3=ref3, point_ids=point_ids, vertex_ids=vertex_ids, names=names,
-               alpha=alpha, takes=len(seeds), channels=channels)
-    gains = calibration(X, Y, fit, args.folds) if args.folds > 1 else torch.ones(len(names))
-    model = Readout.fit(torch.cat(X), torch.cat(Y), **fit).scaled(gains)
-    if args.folds > 1:
-        print("calibration gains (>1: the read-out under-reads unseen faces): "
-              + ", ".join(f"{n} {float(g):.2f}" for n, g in zip(names, gains, strict=True)
-                          if float(g) > 1.0))
+    model = Readout.fit(torch.cat(X), torch.cat(Y), ref3=ref3, point_ids=point_ids,
+                        vertex_ids=vertex_ids, names=names, alpha=alpha, takes=len(seeds),
+                        channels=channels)
     out = Path(args.out) if args.out else SHIPPED_FILE
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)

@@ -40,8 +40,8 @@ from torch import Tensor, nn
 
 from torchface.video.schemes import EYE_CORNERS, FACE_POINTS
 
-__all__ = ["Readout", "ReadoutReference", "align_3d", "readout_features", "shipped_readout",
-           "SHIPPED_FILE", "neutral_reference"]
+__all__ = ["Readout", "ReadoutReference", "align_3d", "match_channels", "neutral_reference",
+           "readout_features", "shipped_readout", "SHIPPED_FILE"]
 
 #: the read-out shipped with the package (ICT face rig, ``mediapipe478``)
 SHIPPED_FILE = Path(__file__).parent / "data" / "readout_ict_mediapipe478.npz"
@@ -77,7 +77,7 @@ def _raw(landmarks: Tensor, fitted: Tensor, point_ids: Tensor, ref3: Tensor):
 @dataclass
 class ReadoutReference:
     """The person's neutral in the read-out's terms: the mean residual ``(K, 2)`` and the
-    mean aligned points ``(468, 3)`` over the neutral frames (:meth:`Readout.reference`)."""
+    mean aligned points ``(468, 3)`` over the neutral frames (:func:`neutral_reference`)."""
 
     residual: Tensor
     points: Tensor
@@ -147,8 +147,6 @@ class Readout(nn.Module):
         self.register_buffer("vertex_ids", torch.as_tensor(vertex_ids, dtype=torch.long))
         self.names = [str(n) for n in names]
         self.alpha, self.takes = float(alpha), int(takes)
-        #: the calibration gains folded into ``coef`` and ``bias`` (:meth:`scaled`)
-        self.gains = torch.ones(len(self.names))
         #: the shapes whose weights it gives (the others stay the fit's)
         self.channels = list(self.names) if channels is None else [str(c) for c in channels]
         unknown = sorted(set(self.channels) - set(self.names))
@@ -184,7 +182,7 @@ class Readout(nn.Module):
             landmarks: ``(T, 478, 3)`` the network's points, pixels.
             fitted: ``(T, K, 2)`` the fit's projected landmark vertices, pixels.
             weights: ``(T, N)`` the fit's weights.
-            reference: the person's neutral (:meth:`reference`).
+            reference: the person's neutral (:func:`neutral_reference`).
 
         Returns:
             ``(T, N)`` in the dtype and on the device of ``weights``: the read-out's weights
@@ -234,29 +232,9 @@ class Readout(nn.Module):
         Raises:
             ValueError: a name or prefix that matches none of its shapes.
         """
-        items = channels.split(",") if isinstance(channels, str) else list(channels)
-        items = [str(c).strip() for c in items if str(c).strip()]
-        chosen = []
-        for c in items:
-            hit = [n for n in self.names if n == c or n.startswith(c)]
-            if not hit:
-                raise ValueError(f"read-out channel {c!r} matches none of its shapes")
-            chosen += [n for n in hit if n not in chosen]
-        out = Readout(self.ref3, self.mean, self.scale, self.coef, self.bias, self.point_ids,
-                      self.vertex_ids, self.names, alpha=self.alpha, takes=self.takes,
-                      channels=[n for n in self.names if n in chosen])
-        out.gains = self.gains.clone()
-        return out
-
-    def scaled(self, gains) -> Readout:
-        """A copy whose outputs are ``gains (N,)`` times this one's (the calibration of
-        ``benchmarks/train_readout.py``: the ridge's attenuation on unseen faces undone)."""
-        g = torch.as_tensor(gains, dtype=torch.float32).to(self.coef.device)
-        out = Readout(self.ref3, self.mean, self.scale, self.coef * g, self.bias * g,
-                      self.point_ids, self.vertex_ids, self.names, alpha=self.alpha,
-                      takes=self.takes, channels=self.channels)
-        out.gains = g.clone()
-        return out
+        return Readout(self.ref3, self.mean, self.scale, self.coef, self.bias, self.point_ids,
+                       self.vertex_ids, self.names, alpha=self.alpha, takes=self.takes,
+                       channels=match_channels(self.names, channels))
 
     def save(self, path) -> None:
         """Write an ``.npz`` (float32)."""
@@ -264,7 +242,7 @@ class Readout(nn.Module):
                   ("ref3", "mean", "scale", "coef", "bias", "point_ids", "vertex_ids")}
         np.savez_compressed(path, names=np.asarray(self.names), alpha=self.alpha,
                             takes=self.takes, version=VERSION, channels=np.asarray(self.channels),
-                            gains=self.gains.cpu().numpy(), **arrays)
+                            **arrays)
 
     @classmethod
     def load(cls, path) -> Readout:
@@ -281,15 +259,31 @@ class Readout(nn.Module):
                 if int(d["version"]) != VERSION:
                     raise ValueError(f"{path}: read-out version {int(d['version'])}, "
                                      f"this torchface reads {VERSION}")
-                out = cls(d["ref3"], d["mean"], d["scale"], d["coef"], d["bias"],
-                          d["point_ids"], d["vertex_ids"], [str(n) for n in d["names"]],
-                          alpha=float(d["alpha"]), takes=int(d["takes"]),
-                          channels=[str(c) for c in d["channels"]])
-                if "gains" in d.files:
-                    out.gains = torch.as_tensor(d["gains"], dtype=torch.float32)
-                return out
+                return cls(d["ref3"], d["mean"], d["scale"], d["coef"], d["bias"],
+                           d["point_ids"], d["vertex_ids"], [str(n) for n in d["names"]],
+                           alpha=float(d["alpha"]), takes=int(d["takes"]),
+                           channels=[str(c) for c in d["channels"]])
         except (KeyError, OSError) as exc:
             raise ValueError(f"{path} is not a torchface read-out file ({exc})") from exc
+
+
+def match_channels(names, channels) -> list[str]:
+    """The shapes of ``names`` (in their order) named, or starting with a prefix, in
+    ``channels`` (a list, or one comma-separated string).
+
+    Raises:
+        ValueError: a name or prefix that matches none of ``names``.
+    """
+    items = channels.split(",") if isinstance(channels, str) else list(channels)
+    chosen: set = set()
+    for c in (str(c).strip() for c in items):
+        if not c:
+            continue
+        hit = {n for n in names if n.startswith(c)}
+        if not hit:
+            raise ValueError(f"read-out channel {c!r} matches none of its shapes")
+        chosen |= hit
+    return [n for n in names if n in chosen]
 
 
 _SHIPPED: list = []

@@ -144,8 +144,10 @@ class SequenceTracker:
                               focal_source=origin, margin=self.margin, solver=self.solver,
                               frame_source=self.stream.frame_source)
         self._neutral = None if neutral is None else torch.as_tensor(neutral, dtype=rig.dtype)
-        self._readout, self._reference = self._resolve_readout(readout, scheme,
-                                                               readout_reference)
+        self._readout = self._resolve_readout(readout, scheme, readout_reference)
+        # the resumed run's reference; otherwise made at calibration
+        self._reference = readout_reference if (self._readout is not None
+                                                and self._neutral is not None) else None
         self.info.readout_reference = self._reference
         self._dim = 3 if scheme.startswith("mediapipe") else 2
         self._points = SCHEMES[scheme]
@@ -159,20 +161,20 @@ class SequenceTracker:
 
     # ------------------------------------------------------------------------ read-out
     def _resolve_readout(self, readout, scheme, reference=None):
-        """The :class:`~torchface.video.readout.Readout` to use (or ``None``), and the
-        reference slot; ``info.readout`` says which and, when none, why."""
+        """The :class:`~torchface.video.readout.Readout` to use, or ``None``;
+        ``info.readout`` says which and, when none, why."""
         from torchface.video.readout import Readout, shipped_readout
 
         sol = self.solver
         if readout is None or readout is False or readout == "off":
             self.info.readout = "off"
-            return None, None
+            return None
         explicit = readout != "auto"
-        if readout == "auto":
+        if not explicit:
             model = shipped_readout()
             if model is None:
                 self.info.readout = "off: the shipped read-out file is missing"
-                return None, None
+                return None
         elif isinstance(readout, Readout):
             model = readout
         elif isinstance(readout, (str, Path)):
@@ -187,15 +189,15 @@ class SequenceTracker:
             if explicit:
                 raise ValueError(f"the read-out does not apply: {why}")
             self.info.readout = f"off: {why}"
-            return None, None
-        self.info.readout = "on" + (f" ({readout})" if isinstance(readout, (str, Path))
-                                    and readout != "auto" else "")
-        if self._neutral is None:
-            reference = None  # made at calibration
-        return model, reference
+            return None
+        self.info.readout = "on" + (f" ({readout})" if explicit
+                                    and isinstance(readout, (str, Path)) else "")
+        return model
 
     def _readout_reference(self, pending, P) -> None:
         """The person's neutral in the read-out's terms, from the neutral frames' fit."""
+        from torchface.video.readout import neutral_reference
+
         sol = self.solver
         if sol.neutral_frames is not None:
             frames = [int(f) for f in torch.as_tensor(sol.neutral_frames).flatten()]
@@ -206,8 +208,6 @@ class SequenceTracker:
             return
         where = {item[0]: j for j, item in enumerate(pending)}
         pos = [where[f] for f in frames if f in where]
-        from torchface.video.readout import neutral_reference
-
         try:
             self._reference = neutral_reference(sol, torch.from_numpy(P[pos]),
                                                 self._readout.ref3)
