@@ -41,15 +41,19 @@ import track_known_truth as KT  # noqa: E402
 
 FRAMES = 150
 REST = 20
-#: the shapes the shipped read-out gives by default (name prefixes): the brows. Their
-#: landmark motion the rig's geometry does not explain (the fit reads browDown as nothing;
-#: benchmarks/landmark_signal.py), and on a real clip the read-out reads them as a person
-#: shows them (a frown while crying). It is trained for every shape; cheek puff, pucker and
-#: funnel also win on the rendered takes, but on WolfgangLanger_Pexels.mp4 they are read where
-#: the face does not show them (pucker and funnel in a laugh, a puff in crying), so they are
-#: an option (Readout.with_channels, --readout-shapes). Lids, jaw and lip corners move as the
-#: rig says, and the fit reads them on real faces.
-CHANNELS = ("browDown", "browInnerUp", "browOuterUp")
+#: the shapes the shipped read-out gives by default (name prefixes): the brows, pucker and
+#: funnel. Their landmark motion the rig's geometry does not explain (the fit reads browDown
+#: as nothing, a pucker as another mouth shape; benchmarks/landmark_signal.py), and on a real
+#: clip the read-out reads them as a person shows them (a frown while crying; no pucker in a
+#: laugh). It is trained for every shape; cheek puff also wins on the rendered takes, but on
+#: WolfgangLanger_Pexels.mp4 it is read where the face does not show it (a puff while crying),
+#: so it is an option (Readout.with_channels, --readout-shapes). Lids, jaw and lip corners
+#: move as the rig says, and the fit reads them on real faces.
+CHANNELS = ("browDown", "browInnerUp", "browOuterUp", "mouthPucker", "mouthFunnel")
+#: the shapes read from the network's points alone, not the fit's weights (name prefixes):
+#: with them, pucker and funnel are read through a real laugh (0.35 and 0.29 on
+#: WolfgangLanger_Pexels.mp4, against 0.07 and 0.05 without; docs/tracking.md)
+POINTS_ONLY = ("mouthPucker", "mouthFunnel")
 
 
 def _hsv(h, s, v):
@@ -195,7 +199,8 @@ def take_features(lm_file, rig, ref3=None):
     from torchface.video.tracker import track
 
     # per frame, before any smoothing: what the tracker gives the read-out
-    res = track(read_landmarks(lm_file), rig, readout="off", smooth=0.0)
+    # the fit's own pose, as the tracker gives the read-out (before the fused rotation)
+    res = track(read_landmarks(lm_file), rig, readout="off", smooth=0.0, rotation="fit")
     frames = torch.as_tensor(res.info.neutral_frames).long()
     lm = res.landmarks.double()
     if ref3 is None:
@@ -248,6 +253,10 @@ def main() -> None:
     ap.add_argument("--channels", default=",".join(CHANNELS),
                     help="name prefixes of the shapes the read-out gives (default: "
                          + ", ".join(CHANNELS) + ")")
+    ap.add_argument("--points-only", default=",".join(POINTS_ONLY),
+                    help="name prefixes of the shapes read from the network's points alone, "
+                         "without the fit's weights (default: " + ", ".join(POINTS_ONLY)
+                         + "; 'none': every shape uses them)")
     ap.add_argument("--reuse-features", action="store_true",
                     help="reuse the features of an earlier run kept in --workdir (the same "
                          "torchface; for trying other --alpha / --channels)")
@@ -280,9 +289,10 @@ def main() -> None:
     channels = match_channels(names, args.channels)
     give = [names.index(c) for c in channels]
     alpha = choose_alpha(X, Y, give) if args.alpha == "auto" else float(args.alpha)
+    points_only = [] if args.points_only == "none" else match_channels(names, args.points_only)
     model = Readout.fit(torch.cat(X), torch.cat(Y), ref3=ref3, point_ids=point_ids,
                         vertex_ids=vertex_ids, names=names, alpha=alpha, takes=len(seeds),
-                        channels=channels)
+                        channels=channels, points_only=points_only)
     out = Path(args.out) if args.out else SHIPPED_FILE
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)

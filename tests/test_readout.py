@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests._render import ict_head_clip, rotation
 from torchface.video.readout import (
     SHIPPED_FILE,
     Readout,
@@ -18,17 +19,10 @@ from torchface.video.readout import (
 )
 
 
-def _rotation(axis, angle):
-    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
-
-    v = torch.as_tensor(axis, dtype=torch.float64)
-    return axis_angle_to_rotation_matrix((v / v.norm() * angle)[None])[0]
-
-
 def test_align_3d_undoes_a_similarity():
     g = torch.Generator().manual_seed(0)
     ref = torch.randn(50, 3, generator=g, dtype=torch.float64)
-    R = _rotation([0.3, -1.0, 0.2], 0.7)
+    R = rotation([0.3, -1.0, 0.2], 0.7)
     moved = torch.stack([2.5 * ref @ R.T + torch.tensor([1.0, -2.0, 3.0]),
                          0.5 * ref + 4.0])
     out = align_3d(moved, ref)
@@ -64,6 +58,27 @@ def test_fit_recovers_a_linear_map_and_the_file_round_trips(tmp_path):
     assert back.names == model.names and back.takes == 2 and back.alpha == 0.0
     for k in ("ref3", "mean", "scale", "coef", "bias", "point_ids", "vertex_ids"):
         assert torch.equal(getattr(back, k), getattr(model, k))
+
+
+def test_points_only_shapes_leave_out_the_fit_weights():
+    """A shape fitted from the points alone has no say from the fit's weights (the last N
+    features) and still recovers a map that does not use them; the others are unchanged."""
+    g = torch.Generator().manual_seed(1)
+    K, N = 6, 3
+    F = 2 * K + 3 * 468 + N
+    X = torch.randn(400, F, generator=g, dtype=torch.float64)
+    A = torch.randn(F, N, generator=g, dtype=torch.float64) * 0.1
+    A[-N:, 1] = 0.0  # shape s1 does not depend on the weights
+    Y = X @ A
+    kw = dict(ref3=torch.zeros(468, 3), point_ids=torch.arange(K), vertex_ids=torch.arange(K),
+              names=["s0", "s1", "s2"], alpha=1e-6)
+    full = Readout.fit(X, Y, **kw)
+    part = Readout.fit(X, Y, **kw, points_only=["s1"])
+    assert torch.equal(part.coef[-N:, 1], torch.zeros(N))
+    assert torch.equal(part.coef[:, [0, 2]], full.coef[:, [0, 2]])
+    z = (X - part.mean.double()) / part.scale.double()
+    assert torch.allclose(z @ part.coef.double()[:, 1] + part.bias.double()[1], Y[:, 1],
+                          atol=1e-3)
 
 
 def test_file_errors(tmp_path):
@@ -150,63 +165,6 @@ def test_tracker_says_why_the_readout_is_off(ict_rig):
     assert SequenceTracker(lm, builtin, readout="off").info.readout == "off"
 
 
-def _ict_head_clip(path, head_path, frames, browdown):
-    """Render the ICT head (skin, dark brows, lips, eyes with irises) turning slightly, with
-    browDown_L/R at ``browdown[t]``, to an MP4 at 640x480, f = 900 px."""
-    import cv2
-
-    from torchface import load_rig
-    from torchface.geometry.camera import PinholeCamera
-    from torchface.render.raster import render_mesh
-
-    rig = load_rig(head_path)
-    d = np.load(head_path)
-    n = d["neutral"].astype(np.float64)
-    V = len(n)
-    faces = d["faces"].astype(np.int64)
-    keep = ~((faces >= 24591) & (faces <= 25350)).any(1)  # the kit's see-through meshes
-    col = np.tile([0.72, 0.55, 0.45], (V, 1))
-    lm = d["landmarks_ibug68"]
-    face = np.arange(9409)
-
-    def near(points, radius):
-        dist = np.linalg.norm(n[face][:, None] - points[None], axis=-1).min(1)
-        return face[dist < radius]
-
-    col[near(n[lm[48:68]], 0.4)] = (0.60, 0.32, 0.32)
-    brows = n[lm[17:27]] + np.array([0, 0.2, 0])
-    col[near(np.concatenate([a + np.linspace(0, 1, 5)[:, None] * (b - a) for a, b in
-                             zip(brows[:-1], brows[1:], strict=True)]), 0.5)] = (0.25, 0.18, 0.14)
-    col[11248:13294] = (0.25, 0.1, 0.1)
-    col[17039:21451] = (0.85, 0.83, 0.78)
-    for a, b in ((21451, 23021), (23021, 24591)):
-        ball = np.arange(a, b)
-        u = n[ball] - (n[ball].min(0) + n[ball].max(0)) / 2
-        cos = u[:, 2] / np.linalg.norm(u, axis=1)
-        col[ball] = (0.85, 0.82, 0.8)
-        col[ball[cos > np.cos(np.radians(27))]] = (0.3, 0.2, 0.12)
-        col[ball[cos > np.cos(np.radians(12))]] = 0.03
-    col[25351:] = 0.08
-    colours = torch.as_tensor(col, dtype=torch.float32)
-    idx = [list(rig.names).index(s) for s in ("browDown_L", "browDown_R")]
-    centre = rig.neutral[:9409].mean(0)
-    focal, dist = 900.0, 900.0 * 16.0 / (0.32 * 640)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (640, 480))
-    for t in range(frames):
-        w = torch.zeros(rig.num_shapes)
-        w[idx] = float(browdown[t])
-        verts = rig.neutral + torch.einsum("n,nvc->vc", w, rig.deltas)
-        R = _rotation([0.2, 1.0, 0.0], math.radians(8 * math.sin(t / 5))).float()
-        cam = PinholeCamera(focal=focal, rotation=R,
-                            translation=-R @ centre + torch.tensor([0.0, 0.0, -dist]))
-        img = render_mesh(verts, torch.as_tensor(faces[keep]), image_size=(640, 480),
-                          camera=cam, color=colours, background=(0.45, 0.5, 0.55),
-                          light_dir=(0.2, 0.4, 1.0), ambient=0.35, diffuse=0.65,
-                          specular=0.05)
-        writer.write(np.ascontiguousarray(img.numpy()[..., ::-1]))
-    writer.release()
-
-
 @pytest.mark.slow
 def test_readout_reads_a_lowered_brow_the_fit_does_not(ict_rig, ict_head_path, models_dir,
                                                       tmp_path):
@@ -219,7 +177,9 @@ def test_readout_reads_a_lowered_brow_the_fit_does_not(ict_rig, ict_head_path, m
     frames = 36
     bd = np.r_[np.zeros(16), np.full(20, 0.9)]
     clip = tmp_path / "browdown.mp4"
-    _ict_head_clip(clip, ict_head_path, frames, bd)
+    turn = torch.stack([rotation([0.2, 1.0, 0.0], math.radians(8 * math.sin(t / 5)))
+                        for t in range(frames)])
+    ict_head_clip(clip, ict_head_path, {"browDown_L": bd, "browDown_R": bd}, turn)
     lm = detect_landmarks(str(clip), tracker=FaceTracker(models_dir=models_dir))
     torch.set_num_threads(1)
     on = track(lm, ict_rig)
@@ -269,6 +229,7 @@ def test_cli_resume_keeps_the_readout(tmp_path, capsys, feat_media, ict_face_pat
     assert code == 0, err
     with np.load(out / "track_state.npz") as st:
         assert st["readout_residual"].ndim == 2 and st["readout_points"].shape == (468, 3)
+        assert st["rotation_offset"].shape == (3, 3)
     full = read_weights_csv(out / "weights.csv")
     lines = (out / "weights.csv").read_text().splitlines(keepends=True)
     (out / "weights.csv").write_text("".join(lines[:41]))
@@ -276,10 +237,13 @@ def test_cli_resume_keeps_the_readout(tmp_path, capsys, feat_media, ict_face_pat
     assert code == 0, err
     again = read_weights_csv(out / "weights.csv")
     np.testing.assert_array_equal(again["frame"], full["frame"])
-    brows = [i for i, n in enumerate(full["names"]) if n.startswith("brow")]
-    # the resumed rows read the brows as the uninterrupted run did (a resumed run's fit is
-    # not bit-exact on real video, the read-out or not: a few frames differ by up to 0.09)
+    given = set(shipped_readout().channels)
+    brows = [i for i, n in enumerate(full["names"]) if n in given]
+    # the resumed rows read the read-out's shapes as the uninterrupted run did (a resumed
+    # run's fit is not bit-exact on real video, the read-out or not: a few frames differ by up
+    # to 0.09), and the head turns as it did (the state keeps the rotation's offset)
     assert np.abs(again["weights"][41:, brows] - full["weights"][41:, brows]).mean() < 0.01
+    assert np.abs(again["pose"][41:, :3] - full["pose"][41:, :3]).mean() < 0.005
     off = tmp_path / "off"
     assert run(feat_media / "single_face.mp4", "--rig", ict_face_path, "--out", off,
                "--no-preview", "--chunk", 16, "--readout", "off")[0] == 0

@@ -30,7 +30,8 @@ def _settings(args) -> dict:
             "fit": getattr(args, "fit", "joint"), "refit": not getattr(args, "no_refit", False),
             "neutral_model": getattr(args, "neutral_model", "free"),
             "readout": str(getattr(args, "readout", "auto")),
-            "readout_shapes": str(getattr(args, "readout_shapes", None) or "")}
+            "readout_shapes": str(getattr(args, "readout_shapes", None) or ""),
+            "rotation": str(getattr(args, "rotation", "fused"))}
 
 
 def _neutral_options(args, rig) -> dict:
@@ -58,6 +59,7 @@ def _neutral_options(args, rig) -> dict:
             with np.load(path, allow_pickle=False) as z:
                 out["neutral"] = torch.from_numpy(z["neutral"]).to(rig.dtype)
                 out["readout_reference"] = _reference_of(z)
+                out["rotation_offset"] = _offset_of(z)
         except (OSError, KeyError, ValueError) as exc:
             raise CommandError(f"--neutral {path}: not a track_state.npz with a 'neutral' "
                                f"array ({exc})") from None
@@ -76,16 +78,26 @@ def _reference_of(state):
                             torch.from_numpy(state["readout_points"]))
 
 
+def _offset_of(state):
+    """The fused rotation's offset a ``track_state.npz`` holds, or ``None``."""
+    import torch
+
+    if "rotation_offset" not in state.files:
+        return None
+    return torch.from_numpy(state["rotation_offset"])
+
+
 class _Begun(NamedTuple):
     """Where a run starts: its ``weights.csv`` writer, the first frame to track, the neutral
     of the run it resumes (``None`` for a fresh run), whether it resumes, and the resumed
-    run's read-out reference."""
+    run's read-out reference and rotation offset."""
 
     writer: object
     start: int
     neutral: object
     resuming: bool
     reference: object = None
+    offset: object = None
 
 
 def run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> dict:
@@ -114,6 +126,7 @@ def run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> dic
     if begun.neutral is not None:
         extra.pop("neutral", None)
         extra["readout_reference"] = begun.reference
+        extra["rotation_offset"] = begun.offset
     info, acc = _track(args, rig, src, out, tracker, begun, settings, extra)
     return _finish(args, rig, src, out, begun.writer, info, acc)
 
@@ -151,7 +164,7 @@ def _begin(args, rig, source, src, out, settings) -> _Begun:
         "options": options,
     }
 
-    neutral, start, reference = None, 0, None
+    neutral, start, reference, offset = None, 0, None, None
     resuming = bool(args.resume and csv_path.exists())
     if resuming:
         old = read_manifest(out)
@@ -170,6 +183,7 @@ def _begin(args, rig, source, src, out, settings) -> _Begun:
                 with np.load(state_path, allow_pickle=False) as st:
                     neutral = torch.from_numpy(np.array(st["neutral"])).to(rig.dtype)
                     reference = _reference_of(st)
+                    offset = _offset_of(st)
                     camera = np.array(st["camera"]) if "camera" in st.files else None
             except Exception as exc:  # noqa: BLE001 - any damage is the same one line
                 writer.close()
@@ -184,7 +198,7 @@ def _begin(args, rig, source, src, out, settings) -> _Begun:
         remove_outputs(out, OUTPUTS)
         write_text_atomic(out / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
         writer = WeightsCSVWriter(csv_path, rig.names)
-    return _Begun(writer, start, neutral, resuming, reference)
+    return _Begun(writer, start, neutral, resuming, reference, offset)
 
 
 def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra):
@@ -214,6 +228,7 @@ def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra):
                                 refit=not args.no_refit,
                                 neutral_model=getattr(args, "neutral_model", "free"),
                                 readout=_readout_option(args),
+                                rotation=getattr(args, "rotation", "fused"),
                                 estimate_focal=not args.no_focal_estimate,
                                 tracker=tracker,
                                 **{"neutral": neutral, **extra}, progress=None, info=info):
@@ -276,6 +291,8 @@ def _save_state(state_path, info, settings) -> None:
         ref = info.get("readout_reference")
         extra = {} if ref is None else {"readout_residual": ref.residual.cpu().numpy(),
                                         "readout_points": ref.points.cpu().numpy()}
+        if info.get("rotation_offset") is not None:
+            extra["rotation_offset"] = info["rotation_offset"].cpu().numpy()
         np.savez(tmp, neutral=sol.lifter.neutral.cpu().numpy(), **extra,
                  camera=sol.camera.cpu().numpy(), scheme=np.str_(info["scheme"]),
                  fps=np.float64(info["fps"]),

@@ -23,10 +23,14 @@ and head motion, with the random expression schedules of the known-truth benchma
 through the same network and the same fit (``benchmarks/train_readout.py``; no benchmark take
 is among them). It is trained for one rig and correspondence: the ICT face rig with the
 ``mediapipe478`` scheme. :func:`shipped_readout` loads the one shipped with the package; its
-coefficients cover all 53 shapes and it gives the six brow shapes (``channels``; the other
-shapes keep the fit's weights: on a real clip the mouth and cheek channels read shapes the
-face does not show); :meth:`Readout.with_channels` widens it. :meth:`Readout.applies_to`
-says whether a read-out fits a tracking run.
+coefficients cover all 53 shapes and it gives the six brow shapes, ``mouthPucker`` and
+``mouthFunnel`` (``channels``; the other shapes keep the fit's weights: on a real clip the
+cheek, jaw and lip-corner channels read shapes the face does not show);
+:meth:`Readout.with_channels` widens it. Pucker and funnel are read from the first two
+feature groups alone (:meth:`Readout.fit`'s ``points_only``): the fit's weights on a real
+laugh come in combinations the renders never show, and a read-out that used them read a
+pucker through the laugh. :meth:`Readout.applies_to` says whether a read-out fits a
+tracking run.
 """
 
 from __future__ import annotations
@@ -209,9 +213,17 @@ class Readout(nn.Module):
     # ------------------------------------------------------------------ fit and files
     @classmethod
     def fit(cls, features: Tensor, targets: Tensor, *, ref3, point_ids, vertex_ids, names,
-            alpha: float = 0.01, takes: int = 0, channels=None) -> Readout:
+            alpha: float = 0.01, takes: int = 0, channels=None,
+            points_only=()) -> Readout:
         """Ridge regression of ``targets (n, N)`` on standardised ``features (n, F)``
-        (penalty ``alpha * n``), in float64."""
+        (penalty ``alpha * n``), in float64.
+
+        ``points_only``: shape names whose regression leaves out the fit's weights (the last
+        ``N`` features; their coefficients there are 0): the residual and the 3D points
+        alone. The fit's weights on a real face come in combinations the renders never show
+        (a laugh's smile with an open jaw), which a read-out of the mouth shapes that uses them
+        turns into a pucker.
+        """
         X = torch.as_tensor(features, dtype=torch.float64)
         Y = torch.as_tensor(targets, dtype=torch.float64)
         if X.ndim != 2 or Y.ndim != 2 or X.shape[0] != Y.shape[0]:
@@ -222,6 +234,11 @@ class Readout(nn.Module):
         ym = Y.mean(0)
         A = Z.T @ Z + alpha * len(Z) * torch.eye(Z.shape[1], dtype=Z.dtype)
         coef = torch.linalg.solve(A, Z.T @ (Y - ym))
+        cols = [list(names).index(c) for c in points_only]
+        if cols:
+            m = Z.shape[1] - Y.shape[1]  # the features before the fit's weights
+            coef[:, cols] = 0.0
+            coef[:m, cols] = torch.linalg.solve(A[:m, :m], Z[:, :m].T @ (Y[:, cols] - ym[cols]))
         return cls(ref3, mean, scale, coef, ym, point_ids, vertex_ids, names, alpha=alpha,
                    takes=takes, channels=channels)
 

@@ -35,6 +35,10 @@ class TrackInfo:
             weights: ``"on"``, or ``"off"`` / ``"off: <why>"``.
         readout_reference: the person's neutral in the read-out's terms
             (:class:`~torchface.video.readout.ReadoutReference`; ``None`` when off).
+        rotation: where the head rotation came from: ``"fused"`` (the fit's and the
+            network's 3D points', :mod:`torchface.video.orientation`), or ``"fit"`` /
+            ``"fit: <why>"``.
+        rotation_offset: ``(3, 3)`` float64, the fused rotation's offset (``None`` when off).
         frame_source: the :class:`~torchface.video.sources.FrameSource` for image sources.
     """
 
@@ -52,6 +56,8 @@ class TrackInfo:
     frame_source: object = None
     readout: str = "off"
     readout_reference: object = None
+    rotation: str = "fit"
+    rotation_offset: Tensor | None = None
 
     def as_dict(self) -> dict:
         """The fields as a dict (the keys the ``info=`` dict of :func:`track_iter` gets)."""

@@ -16,6 +16,9 @@ by default a joint fit of both to the image). Then, over the sequence
   or from the frames ``neutral_frames=(a, b)``, or frame ``neutral_frame``, or given
   (``neutral``). A warning says when even the least expressive frames look expressive (a clip
   without a neutral face: give one).
+* **Head rotation.** For the MediaPipe schemes the fit's rotation is averaged with the one
+  the network's own 3D points give, shifted onto the fit's over the calibration frames
+  (:mod:`torchface.video.orientation`; ``rotation="fit"``: the fit's alone).
 * **Smoothing without lag.** A Whittaker smoother (:func:`~torchface.video.smoothing.
   whittaker_smooth`, symmetric in time, ``smooth`` its time scale in frames; 0 switches it off)
   on the weights and the pose; weights clamped back into the box afterwards.
@@ -66,6 +69,9 @@ SCHEME_POINTS = SCHEMES
 #: (py-feat's single_face.mp4 10.7, WolfgangLanger_Pexels.mp4, which never rests, 8.7), so it
 #: fires only far beyond those; TrackInfo.neutral_activation carries the value
 NO_NEUTRAL_ACTIVATION = 14.0
+#: what ``rotation=`` takes: the fused rotation (:mod:`torchface.video.orientation`) or the
+#: fit's alone
+ROTATIONS = ("fused", "fit")
 #: focal lengths tried, in units of max(W, H)
 FOCAL_GRID = (0.5, 0.65, 0.8, 1.0, 1.25, 1.6, 2.0, 2.6, 3.5)
 
@@ -91,6 +97,8 @@ class SequenceTracker:
         readout_reference: with ``neutral``, the same run's
             :class:`~torchface.video.readout.ReadoutReference` (``TrackInfo.
             readout_reference``), so the read-out stays on (``--resume``).
+        rotation_offset: with ``neutral``, the same run's ``(3, 3)``
+            ``TrackInfo.rotation_offset``, so the fused rotation stays on (``--resume``).
 
     Attributes:
         info: the run's :class:`TrackInfo` (complete once the first chunk is out).
@@ -105,11 +113,13 @@ class SequenceTracker:
                  iterations=3, chunk_size=256, calibration_frames=300, start=0, neutral=None,
                  tracker=None, fit="joint", refit=True, estimate_focal=True,
                  basis="gain", neutral_model="free", readout="auto",
-                 readout_reference=None) -> None:
+                 readout_reference=None, rotation="fused", rotation_offset=None) -> None:
         if smooth < 0:
             raise ValueError(f"smooth must be >= 0, got {smooth}")
         if chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+        if rotation not in ROTATIONS:
+            raise ValueError(f"rotation must be one of {ROTATIONS}, got {rotation!r}")
         if neutral_frames is not None:
             a, b = (int(v) for v in neutral_frames)
             if not 0 <= a < b:
@@ -150,6 +160,18 @@ class SequenceTracker:
                                                 and self._neutral is not None) else None
         self.info.readout_reference = self._reference
         self._dim = 3 if scheme.startswith("mediapipe") else 2
+        self._offset = None  # the fused rotation's offset (3, 3), made at calibration
+        if rotation == "fit":
+            self.info.rotation = "fit"
+        elif self._dim != 3:
+            self.info.rotation = f"fit: the {scheme} points have no depth"
+        elif self._neutral is not None and rotation_offset is None:
+            self.info.rotation = "fit: a neutral was given without its rotation offset"
+        else:
+            self.info.rotation = "fused"
+            if rotation_offset is not None:
+                self._offset = torch.as_tensor(rotation_offset, dtype=torch.float64)
+        self.info.rotation_offset = self._offset
         self._points = SCHEMES[scheme]
         # the look-behind / look-ahead window of per-frame results, and what a gap holds
         self._buf = {k: [] for k in ("frames", "times", "valid", "points", "pose", "weights",
@@ -227,6 +249,50 @@ class SequenceTracker:
         if sol.lower is not None or sol.upper is not None:
             w = np.clip(w, sol.lower, sol.upper)
         return w
+
+    # ------------------------------------------------------------------------ rotation
+    def _network_points(self, points: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """``(B, K, 3)`` float64: the network's points at the rig's landmark vertices."""
+        return torch.as_tensor(points, dtype=torch.float64)[:, self.solver.point_ids]
+
+    def _rotation_offset(self, points: torch.Tensor, max_frames: int = 32) -> None:
+        """The fused rotation's offset from (up to ``max_frames`` evenly spaced) calibration
+        frames ``points (n, P, 3)`` with a face."""
+        from torchface.geometry.camera import axis_angle_to_matrix
+        from torchface.video.orientation import (
+            MIN_POINTS,
+            network_rotation,
+            ray_rotation,
+            rotation_offset,
+        )
+
+        sol = self.solver
+        net_pts = self._network_points(points)
+        keep = torch.isfinite(net_pts).all(-1).sum(-1) >= MIN_POINTS
+        if int(keep.sum()) == 0:
+            self.info.rotation = "fit: no calibration frame has the network's depth"
+            return
+        idx = torch.nonzero(keep).flatten()
+        if idx.numel() > max_frames:
+            idx = idx[torch.linspace(0, idx.numel() - 1, max_frames).long()]
+        pose = sol.solve(points[idx])["pose"].double()
+        R = axis_angle_to_matrix(pose[:, :3])
+        net = ray_rotation(pose[:, 3:]) @ network_rotation(
+            net_pts[idx], sol.lifter.rig_neutral.double())
+        self._offset = rotation_offset(R, net)
+        self.info.rotation_offset = self._offset
+
+    def _fuse_rotation(self, points: np.ndarray, pose: torch.Tensor,
+                       weights: torch.Tensor) -> np.ndarray:
+        """``(B, 6)`` float64 poses with the fused rotation (face frames only)."""
+        from torchface.video.orientation import fuse_pose
+
+        L = self.solver.lifter
+        with torch.no_grad():
+            centre = L.shape(weights.to(L.deltas)).double().mean(-2)
+            out = fuse_pose(pose.double(), self._network_points(points),
+                            L.rig_neutral.double(), centre, self._offset)
+        return out.numpy()
 
     # ------------------------------------------------------------------------ calibration
     def _stack(self, items):
@@ -308,6 +374,8 @@ class SequenceTracker:
                       neutral_frames=self.neutral_frames)
         if self._readout is not None:
             self._readout_reference(pending, P)
+        if self.info.rotation == "fused":
+            self._rotation_offset(Pt[vt])
         self.info.neutral_frames = sol.neutral_frames
         self.info.neutral_activation = sol.neutral_activation
         if sol.neutral_activation > NO_NEUTRAL_ACTIVATION:
@@ -329,6 +397,8 @@ class SequenceTracker:
             w[valid] = r["weights"].double().numpy()
             if self._readout is not None and self._reference is not None:
                 w[valid] = self._apply_readout(P[valid], r["pose"], r["weights"])
+            if self._offset is not None:
+                pose[valid] = self._fuse_rotation(P[valid], r["pose"], r["weights"])
             rms[valid] = r["rms"].double().numpy()
         buf["frames"] += [b[0] for b in batch]
         buf["times"] += [b[1] for b in batch]
@@ -490,6 +560,7 @@ def track(
     neutral_model: str = "free",
     neutral=None,
     readout="auto",
+    rotation: str = "fused",
     progress: bool | None = False,
 ) -> TrackResult:
     r"""Blendshape weights and head pose for every frame of a face video or landmark track.
@@ -539,6 +610,10 @@ def track(
             478-point network; otherwise off, ``TrackInfo.readout`` says why), ``"off"`` /
             ``None`` (the fit's weights), a read-out file or a
             :class:`~torchface.video.readout.Readout` (an error where it does not apply).
+        rotation: ``"fused"`` (default: for the MediaPipe schemes, the fit's head rotation
+            averaged with the one the network's 3D points give, :mod:`torchface.video.
+            orientation`; other schemes, or a 2D track of them, keep the fit's, and
+            ``TrackInfo.rotation`` says why) or ``"fit"`` (the fit's alone).
         progress: ``None``: a progress bar on a terminal, plain lines on a non-terminal
             stderr (:class:`torchface.video.progress.Progress`); ``False``: silent.
 
@@ -560,7 +635,7 @@ def track(
         solver=solver, lam=lam, gamma=gamma, focal=focal, fov=fov, scheme=scheme,
         iterations=iterations, chunk_size=chunk_size, calibration_frames=calibration_frames,
         tracker=tracker, fit=fit, refit=refit, estimate_focal=estimate_focal, basis=basis,
-        neutral_model=neutral_model, neutral=neutral, readout=readout,
+        neutral_model=neutral_model, neutral=neutral, readout=readout, rotation=rotation,
         progress=progress, info=info))
     sol: SequenceSolver = info["solver"]
     if chunks and not any(bool(c.face_found.any()) for c in chunks):
