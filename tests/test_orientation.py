@@ -163,3 +163,33 @@ def test_fused_rotation_follows_a_nod_better_than_the_fit(ict_rig, ict_head_path
     assert torch.equal(fit.weights, fused.weights)
     # the face stays where the fit put it: the overlay moves by a fraction of a pixel
     assert float((fused.residual_px - fit.residual_px).mean()) < 0.3
+
+
+def test_exact_3d_landmarks_keep_the_true_rotation(ict_rig):
+    """Exact projections of the ICT face rig turning, at rest, with the depth the networks
+    report, seen on the optical axis through a long lens (where the network's view along the
+    ray and the camera's agree): the fused rotation stays on the truth, so the conventions of
+    the network's points are right. Without the depth the tracker keeps the fit's rotation and
+    says why. (With expressions the network's rotation, of the rig's neutral, is off by what
+    they move: the fused one is for the networks' points, whose own errors are larger;
+    ``rotation="fit"`` for exact landmarks.)"""
+    from torchface.synthetic import synthesize_landmarks
+    from torchface.video.tracker import track
+
+    T = 24
+    k = torch.arange(T, dtype=torch.float64)
+    W = torch.zeros(T, ict_rig.num_shapes, dtype=torch.float64)
+    rot = torch.stack([0.12 * torch.sin(k / 4), 0.25 * torch.sin(k / 6 + 1),
+                       0.05 * torch.sin(k / 5)], -1)
+    pose = torch.cat([rot, torch.tensor([0.0, 0.0, -550.0], dtype=torch.float64).expand(T, 3)], -1)
+    R = axis_angle_to_matrix(rot)
+    for depth, want in ((True, "fused"), (False, "fit: no calibration frame has the network's "
+                                                    "depth")):
+        lm = synthesize_landmarks(ict_rig, W, pose, image_size=(640, 480), focal=8000.0,
+                                  scheme="mediapipe478", depth=depth)
+        res = track(lm, ict_rig, focal=8000.0, readout="off")
+        assert res.info.rotation == want
+        err = _angle_deg(axis_angle_to_matrix(res.pose[:, :3].double()), R)
+        assert float(err.mean()) < 0.2, float(err.mean())
+    with pytest.raises(ValueError, match="depth is for"):
+        synthesize_landmarks(ict_rig, W, pose, depth=True)

@@ -315,6 +315,7 @@ def synthesize_landmarks(
     fps: float = 30.0,
     seed: int = 0,
     scheme: str = "ibug68",
+    depth: bool = False,
 ):
     r"""The 2D landmarks a pinhole camera sees of a rig driven by known weights and pose.
 
@@ -332,9 +333,13 @@ def synthesize_landmarks(
         fps: frame rate recorded in the track; seed: noise seed.
         scheme: ``"ibug68"`` or a MediaPipe scheme (its points without a rig vertex, and
             ``z``, are NaN: 2D landmarks of a 3D scheme).
+        depth: for a MediaPipe scheme, also a relative depth as the networks report it: each
+            point's distance from the camera minus the frame's mean, in pixels at that mean
+            distance (larger: farther).
 
     Returns:
-        :class:`torchface.video.LandmarkTrack` (``scheme``, ``x, y`` only, all frames valid).
+        :class:`torchface.video.LandmarkTrack` (``scheme``, ``x, y`` (and ``z`` with
+        ``depth``), all frames valid).
 
     Raises:
         ValueError: an unknown scheme, or a rig without its landmarks.
@@ -345,6 +350,8 @@ def synthesize_landmarks(
 
     if scheme not in SCHEMES:
         raise ValueError(f"unknown landmark scheme {scheme!r}; expected one of {sorted(SCHEMES)}")
+    if depth and not scheme.startswith("mediapipe"):
+        raise ValueError(f"depth is for the MediaPipe schemes, not {scheme!r}")
     pts, ids = scheme_vertices(rig, scheme)
     ids = ids.to(rig.device)
     W = torch.as_tensor(weights, dtype=torch.float64)
@@ -353,12 +360,17 @@ def synthesize_landmarks(
     base = base[ids] if base.shape[0] != ids.numel() else base
     X = base + torch.einsum("tn,nkc->tkc", W, rig.deltas.double()[:, ids])
     K = camera_matrix(image_size, focal, dtype=torch.float64)
-    uv = project(X, P, K)
+    uvd = project(X, P, K, depth=True)
+    uv = uvd[..., :2]
     if noise_px > 0:
         g = torch.Generator().manual_seed(int(seed))
         uv = uv + noise_px * torch.randn(uv.shape, generator=g, dtype=torch.float64)
-    out = np.full((uv.shape[0], SCHEMES[scheme], 2), np.nan, np.float32)
-    out[:, np.asarray(pts.cpu())] = uv.numpy()
+    out = np.full((uv.shape[0], SCHEMES[scheme], 3 if depth else 2), np.nan, np.float32)
+    out[:, np.asarray(pts.cpu()), :2] = uv.numpy()
+    if depth:
+        d = uvd[..., 2]
+        mean = d.mean(-1, keepdim=True)
+        out[:, np.asarray(pts.cpu()), 2] = ((d - mean) * K[0, 0] / mean).numpy()
     return LandmarkTrack(out, scheme, fps, tuple(image_size), np.ones(uv.shape[0], bool))
 
 

@@ -21,6 +21,11 @@ On the known-truth benchmark this takes the mean rotation error from 1.61 to 1.3
 8 takes (``docs/tracking.md``). :func:`fuse_pose` applies it to ``(T, 6)`` poses, moving the
 translation so that the fitted face's centre stays where the fit put it.
 
+The network's rotation is that of the rig's *neutral* fitted to an expressive face, so
+expressions bias it too; averaged with the fit's, the two sets of errors partly cancel. For
+landmarks without the networks' errors (exact projections of a rig, markers) the fit's
+rotation alone is the better one: ``track(..., rotation="fit")``.
+
 All functions are batched, differentiable where SVD is, and follow their inputs' dtype and
 device.
 """

@@ -613,7 +613,8 @@ def track(
         rotation: ``"fused"`` (default: for the MediaPipe schemes, the fit's head rotation
             averaged with the one the network's 3D points give, :mod:`torchface.video.
             orientation`; other schemes, or a 2D track of them, keep the fit's, and
-            ``TrackInfo.rotation`` says why) or ``"fit"`` (the fit's alone).
+            ``TrackInfo.rotation`` says why) or ``"fit"`` (the fit's alone; better for exact
+            landmarks, which the network's errors do not trouble).
         progress: ``None``: a progress bar on a terminal, plain lines on a non-terminal
             stderr (:class:`torchface.video.progress.Progress`); ``False``: silent.
 
