@@ -79,6 +79,8 @@ def test_points_only_shapes_leave_out_the_fit_weights():
     z = (X - part.mean.double()) / part.scale.double()
     assert torch.allclose(z @ part.coef.double()[:, 1] + part.bias.double()[1], Y[:, 1],
                           atol=1e-3)
+    with pytest.raises(ValueError, match="points_only names"):
+        Readout.fit(X, Y, **kw, points_only=["mouthPucker"])
 
 
 def test_file_errors(tmp_path):

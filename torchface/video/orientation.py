@@ -8,11 +8,11 @@ error tracks the expression (a wink rolls the head, an open jaw pitches it).
 
 The MediaPipe networks also report a relative depth per point. Aligning the rig's neutral
 landmark vertices to those 3D points (orthogonal Procrustes, :func:`network_rotation`) gives
-a second rotation estimate, with other errors: its changes follow the true ones closely (pitch
-gain about 0.9), but its absolute orientation carries the network's own idea of a frontal
-face, a bias of 1-2 degrees. The network sees the face as the image shows it, along the ray
-from the camera to the head, so the estimate is turned from that ray to the optical axis
-(:func:`ray_rotation`).
+a second rotation estimate, with other errors: its changes follow the true ones more closely
+(pitch gain 0.7-0.95, mostly about 0.9), but its absolute orientation carries the network's
+own idea of a frontal face, a bias of 1-2 degrees. The network sees the face as the image
+shows it, along the ray from the camera to the head, so the estimate is turned from that ray
+to the optical axis (:func:`ray_rotation`).
 
 :func:`fuse_rotations` keeps the best of both: the network's rotation, shifted by one constant
 ``offset`` that takes it onto the fit's on average over the calibration frames

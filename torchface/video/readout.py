@@ -234,6 +234,9 @@ class Readout(nn.Module):
         ym = Y.mean(0)
         A = Z.T @ Z + alpha * len(Z) * torch.eye(Z.shape[1], dtype=Z.dtype)
         coef = torch.linalg.solve(A, Z.T @ (Y - ym))
+        unknown = sorted(set(points_only) - set(names))
+        if unknown:
+            raise ValueError(f"points_only names not among the shapes: {unknown}")
         cols = [list(names).index(c) for c in points_only]
         if cols:
             m = Z.shape[1] - Y.shape[1]  # the features before the fit's weights
