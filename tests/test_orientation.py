@@ -193,3 +193,52 @@ def test_exact_3d_landmarks_keep_the_true_rotation(ict_rig):
         assert float(err.mean()) < 0.2, float(err.mean())
     with pytest.raises(ValueError, match="depth is for"):
         synthesize_landmarks(ict_rig, W, pose, depth=True)
+
+
+def test_frame_rotation_matches_the_batched_fusion(ict_rig):
+    """Live tracking's NumPy fusion, one frame at a time: the same poses as ``fuse_pose``
+    with the offset over the frames seen so far."""
+    from torchface.video.live_fit import FrameRotation
+    from torchface.video.solver import correspondence
+
+    _, verts = correspondence(ict_rig, "mediapipe478")
+    X = ict_rig.neutral[verts].double()
+    g = torch.Generator().manual_seed(2)
+    T = 6
+    R_true = axis_angle_to_matrix(0.2 * torch.randn(T, 3, generator=g, dtype=torch.float64))
+    t = torch.tensor([3.0, -2.0, -60.0], dtype=torch.float64) + torch.randn(
+        T, 3, generator=g, dtype=torch.float64)
+    Y = _as_network(20.0 * X @ R_true.transpose(-1, -2)
+                    + 0.05 * torch.randn(T, len(X), 3, generator=g, dtype=torch.float64))
+    Y[2, :10] = float("nan")
+    R_fit = axis_angle_to_matrix(0.02 * torch.randn(T, 3, generator=g, dtype=torch.float64)) \
+        @ R_true
+    pose = torch.cat([matrix_to_axis_angle(R_fit), t], -1)
+    centre = X.mean(0) + torch.randn(T, 3, generator=g, dtype=torch.float64)
+    live = FrameRotation(X.numpy())
+    net = ray_rotation(t) @ network_rotation(Y, X)
+    for k in range(T):
+        got = live(Y[k].numpy(), pose[k].numpy(), centre[k].numpy(), fuse=k > 0)
+        if k == 0:
+            assert np.array_equal(got, pose[0].numpy())
+            continue
+        C = rotation_offset(R_fit[:k + 1], net[:k + 1])
+        want = fuse_pose(pose[k:k + 1], Y[k:k + 1], X, centre[k:k + 1], C)[0]
+        np.testing.assert_allclose(got, want.numpy(), atol=1e-9)
+    assert live.frames == T
+    few = Y[0].numpy().copy()
+    few[MIN_POINTS - 1:] = np.nan
+    assert np.array_equal(live(few, pose[0].numpy(), centre[0].numpy()), pose[0].numpy())
+
+
+def test_live_tracker_says_where_the_rotation_comes_from():
+    from torchface import load_rig
+    from torchface.video.live import LiveTracker
+
+    builtin = load_rig("builtin")
+    assert LiveTracker(builtin, (640, 480)).rotation == "fused"  # its 468-point mesh
+    assert (LiveTracker(builtin, (640, 480), scheme="ibug68").rotation
+            == "fit: the ibug68 points have no depth")
+    assert LiveTracker(builtin, (640, 480), rotation="fit").rotation == "fit"
+    with pytest.raises(ValueError, match="rotation must be"):
+        LiveTracker(builtin, (640, 480), rotation="both")

@@ -35,7 +35,8 @@ def run_live(args) -> int:
     rig = load_rig(args.rig, units=getattr(args, "units", None), mesh=getattr(args, "mesh", None))
     source = LiveSource(args.source, realtime=True)
     tracker = LiveTracker(rig, source.size, latency=latency_ms / 1e3, focal=args.focal,
-                          lam=args.lam, gamma=args.gamma, scheme=args.scheme)
+                          lam=args.lam, gamma=args.gamma, scheme=args.scheme,
+                          rotation=getattr(args, "rotation", "fused"))
     tracker.warm_up()
     out.mkdir(parents=True, exist_ok=True)
     writer = WeightsCSVWriter(out / "weights.csv", rig.names)

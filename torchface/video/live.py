@@ -14,6 +14,9 @@
   looks ahead and cannot serve live input). The person's neutral is estimated from the first
   face frame at once and again, robustly, once ``calibration_frames`` face frames have been
   seen; from then on it is fixed. Changing a later frame therefore never changes an earlier result.
+  For the MediaPipe scheme the head rotation is the fit's until then, and from then on the
+  fused one of :mod:`torchface.video.orientation`, its offset the running mean over the frames
+  so far (:class:`~torchface.video.live_fit.FrameRotation`).
 
 Example:
     >>> tracker = LiveTracker(load_rig("ict_face.npz"), image_size=(640, 360))  # doctest: +SKIP
@@ -170,6 +173,11 @@ class LiveTracker:
             ``False``: the solver's fit from scratch every frame).
         threads: torch threads while a frame is solved (one frame's matrices are small: more
             threads only add synchronisation; ``None`` leaves torch's setting).
+        rotation: ``"fused"`` (default: for the MediaPipe scheme, once calibrated, the fit's
+            rotation averaged with the network's 3D points') or ``"fit"``.
+
+    Attributes:
+        rotation: ``"fused"``, ``"fit"`` or ``"fit: <why>"``.
 
     Raises:
         ValueError: a rig without the needed landmarks.
@@ -178,10 +186,11 @@ class LiveTracker:
     def __init__(self, rig, image_size, *, latency: float = 1 / 30, beta: float = 0.5,
                  calibration_frames: int = 30, tracker=None, focal=None, lam=None,
                  gamma: float = 0.0, iterations: int = 3, scheme: str | None = None,
-                 warm_start: bool = True, threads: int | None = 1) -> None:
-        from torchface.video.live_fit import FrameFit
+                 warm_start: bool = True, threads: int | None = 1,
+                 rotation: str = "fused") -> None:
+        from torchface.video.live_fit import FrameFit, FrameRotation
         from torchface.video.smoothing import OneEuroFilter
-        from torchface.video.tracker import SequenceSolver, _correspondence
+        from torchface.video.tracker import ROTATIONS, SequenceSolver, _correspondence
 
         if scheme is None:
             try:
@@ -204,6 +213,12 @@ class LiveTracker:
         self.threads = threads
         self.fit = FrameFit(self.solver)
         self._ids = self.solver.point_ids.numpy()
+        if rotation not in ROTATIONS:
+            raise ValueError(f"rotation must be one of {ROTATIONS}, got {rotation!r}")
+        self.rotation = rotation if rotation == "fit" or scheme == "mediapipe468" else (
+            f"fit: the {scheme} points have no depth")
+        self._rotation = (FrameRotation(self.solver.lifter.rig_neutral.double().numpy())
+                          if self.rotation == "fused" else None)
 
     @property
     def tracker(self):
@@ -305,6 +320,9 @@ class LiveTracker:
             # joint fit in NumPy, the same fit as the solver's without torch's per-call cost
             p, w, _ = self.fit.solve(uv, *self._prev)
         self._prev = (p, w)
+        if self._rotation is not None and pts.shape[1] == 3:
+            centre = self.fit.shape(w).mean(0)
+            p = self._rotation(pts[self._ids], p, centre, fuse=self._calibrated)
         if self.filter is not None:
             z = self.filter(np.concatenate([w, p]), time_s)
             w, p = z[: w.size], z[w.size:]

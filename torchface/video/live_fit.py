@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 import torch
 
-__all__ = ["FrameFit", "box_qp"]
+__all__ = ["FrameFit", "FrameRotation", "box_qp"]
 
 
 def _mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -291,3 +291,75 @@ class FrameFit:
             return float("nan")
         err = np.linalg.norm(self.project(self.shape(weights), pose) - uv, axis=1)
         return float(err[mask].mean())
+
+
+def _nearest_rotation(M: np.ndarray) -> np.ndarray:
+    u, _, vh = np.linalg.svd(M)
+    if np.linalg.det(u @ vh) < 0:
+        u[:, -1] = -u[:, -1]
+    return u @ vh
+
+
+class FrameRotation:
+    r"""The fused head rotation of :mod:`torchface.video.orientation` for one frame at a time,
+    causally, in NumPy (live tracking: torch's per-call cost on 3x3 matrices is about 2 ms a
+    frame, this about 0.1 ms).
+
+    Each frame's network rotation (the rig's neutral aligned to the network's 3D points, turned
+    from the ray to the head's origin to the optical axis) is compared with the fit's; the
+    offset between the two is the running chordal mean over every frame so far (offline it is
+    taken over the calibration frames, which a live run does not have ahead of time), and the
+    fused rotation the chordal mean of the fit's and the offset network's, with share
+    ``weight`` for the latter. The same numbers as :func:`~torchface.video.orientation.
+    fuse_pose` with that offset (tests/test_orientation.py).
+
+    Args:
+        rig_points: ``(K, 3)`` the rig's neutral at the landmark vertices (rig frame).
+        weight: the network rotation's share (default
+            :data:`~torchface.video.orientation.FUSION_WEIGHT`).
+
+    Attributes:
+        frames: frames that have entered the offset so far.
+    """
+
+    def __init__(self, rig_points, weight: float | None = None) -> None:
+        from torchface.video.orientation import FUSION_WEIGHT, MIN_POINTS
+
+        self.X = np.asarray(rig_points, np.float64)
+        self.weight = FUSION_WEIGHT if weight is None else float(weight)
+        self.min_points = MIN_POINTS
+        self._sum = np.zeros((3, 3))
+        self.frames = 0
+
+    def network(self, points: np.ndarray, t: np.ndarray) -> np.ndarray | None:
+        """``(3, 3)`` the network's rotation for ``points (K, 3)`` (pixels, ``y`` down, depth
+        away; NaN: missing) of a head at translation ``t (3,)``; ``None`` with too few."""
+        ok = np.isfinite(points).all(1)
+        if int(ok.sum()) < self.min_points:
+            return None
+        Y = points[ok] * np.array([1.0, -1.0, -1.0])
+        X = self.X[ok]
+        M = (Y - Y.mean(0)).T @ (X - X.mean(0))
+        ray = t / max(float(np.linalg.norm(t)), 1e-12)
+        axis = np.array([ray[1], -ray[0], 0.0])
+        s = float(np.linalg.norm(axis))
+        rvec = axis / max(s, 1e-12) * np.arctan2(s, -ray[2])
+        return _rotation(rvec) @ _nearest_rotation(M)
+
+    def __call__(self, points: np.ndarray, pose: np.ndarray, centre: np.ndarray,
+                 fuse: bool = True) -> np.ndarray:
+        """``(6,)`` the pose with the fused rotation (``fuse=False``: only counted into the
+        offset; the pose as it is). ``points (K, 3)``, ``pose (6,)`` the fit's, ``centre
+        (3,)`` the rig-frame point that keeps its camera position."""
+        R, t = _rotation(pose[:3]), np.asarray(pose[3:], np.float64)
+        net = self.network(np.asarray(points, np.float64), t)
+        if net is None:
+            return pose
+        self._sum += R @ net.T
+        self.frames += 1
+        if not fuse:
+            return pose
+        C = _nearest_rotation(self._sum / self.frames)
+        Rf = _nearest_rotation((1.0 - self.weight) * R + self.weight * (C @ net))
+        c = np.asarray(centre, np.float64)
+        return np.concatenate([_rvec(Rf), t + (R - Rf) @ c])

@@ -26,6 +26,9 @@ expressions bias it too; averaged with the fit's, the two sets of errors partly 
 landmarks without the networks' errors (exact projections of a rig, markers) the fit's
 rotation alone is the better one: ``track(..., rotation="fit")``.
 
+Live tracking, one frame at a time and causally, uses the NumPy twin
+:class:`~torchface.video.live_fit.FrameRotation` (its offset the running mean so far).
+
 All functions are batched, differentiable where SVD is, and follow their inputs' dtype and
 device.
 """
