@@ -242,3 +242,14 @@ def test_live_tracker_says_where_the_rotation_comes_from():
     assert LiveTracker(builtin, (640, 480), rotation="fit").rotation == "fit"
     with pytest.raises(ValueError, match="rotation must be"):
         LiveTracker(builtin, (640, 480), rotation="both")
+
+
+def test_no_face_keeps_the_fit_rotation_and_says_why(ict_rig):
+    from torchface.video import LandmarkTrack
+    from torchface.video.tracker import track
+
+    none = LandmarkTrack(np.full((6, 478, 3), np.nan, np.float32), "mediapipe478", 30.0,
+                         (640, 480), np.zeros(6, bool))
+    with pytest.warns(UserWarning, match="no face"):
+        res = track(none, ict_rig)
+    assert res.info.rotation == "fit: no calibration frame has a face"

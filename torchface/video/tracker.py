@@ -364,7 +364,9 @@ class SequenceTracker:
         Pt, vt = torch.from_numpy(P), torch.from_numpy(valid)
         if self.neutral_frame is not None and not valid.any():
             raise ValueError(f"neutral frame {self.neutral_frame} has no face")
-        if not valid.any():
+        if not valid.any():  # no face anywhere: nothing to calibrate from
+            if self.info.rotation == "fused":
+                self.info.rotation = "fit: no calibration frame has a face"
             return
         if self._estimate:
             self.estimate_focal(Pt[vt])
