@@ -96,7 +96,8 @@ def main(argv=None):
 
     T = len(times)
     print(f"tracked {T} frames ({int(found.sum())} with a face, {info['scheme']} landmarks) "
-          f"on {rig.num_shapes} shapes")
+          f"on {rig.num_shapes} shapes; read-out {info['readout']}, rotation "
+          f"{info['rotation']}")
     for i in main_shapes(weights, rig.names, top=5):
         print(f"  {rig.names[i]:<20s} peak {float(weights[:, i].max()):.2f}")
     print(f"wrote {out / 'weights.csv'}")
