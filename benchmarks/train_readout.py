@@ -50,6 +50,11 @@ REST = 20
 #: so it is an option (Readout.with_channels, --readout-shapes). Lids, jaw and lip corners
 #: move as the rig says, and the fit reads them on real faces.
 CHANNELS = ("browDown", "browInnerUp", "browOuterUp", "mouthPucker", "mouthFunnel")
+#: the shapes fitted with the co-activation takes too (name prefixes): the brows. Without them
+#: a real smile's raised cheeks and narrowed eyes read as a frown (py-feat's single_face.mp4:
+#: browDown 0.60 through the smiles, 0.07 with them); pucker and funnel read worse with them
+#: on the real clip (pucker 0.45 while crying, funnel 0.32 in the laugh), so they go without
+COACTIVATION_FOR = ("brow",)
 #: the shapes read from the network's points alone, not the fit's weights (name prefixes):
 #: with them, pucker and funnel are read through a real laugh (0.35 and 0.29 on
 #: WolfgangLanger_Pexels.mp4, against 0.07 and 0.05 without; docs/tracking.md)
@@ -166,20 +171,50 @@ class RandomHead:
         writer.release()
 
 
-def training_schedule(seed: int, names):
+#: the co-activation takes' extra events (shape -> relative weight): what real faces do
+#: around the eyes and mouth besides the benchmark's shapes (cheeks raised in a smile, eyes
+#: squinting, a crying mouth, a sneer, dimples)
+COACTIVATIONS = {
+    "cheekRaise": {"cheekSquint_L": 1.0, "cheekSquint_R": 1.0},
+    "squint": {"eyeSquint_L": 1.0, "eyeSquint_R": 1.0, "cheekSquint_L": 0.7,
+               "cheekSquint_R": 0.7},
+    "cryMouth": {"mouthFrown_L": 1.0, "mouthFrown_R": 1.0, "mouthPress_L": 0.7,
+                 "mouthPress_R": 0.7, "mouthShrugLower": 0.5},
+    "sneer": {"noseSneer_L": 1.0, "noseSneer_R": 1.0, "cheekSquint_L": 0.5,
+              "cheekSquint_R": 0.5},
+    "dimple": {"mouthDimple_L": 1.0, "mouthDimple_R": 1.0, "mouthStretch_L": 0.5,
+               "mouthStretch_R": 0.5},
+}
+
+
+def training_schedule(seed: int, names, coactivations: bool = False):
     """``(W (T, N), R (T, 3, 3))`` of training take ``seed``: the benchmark's random schedule
-    and head motion."""
+    and head motion; with ``coactivations``, events of :data:`COACTIVATIONS` on top (a
+    timeline of their own, overlapping the others at random)."""
     rng = np.random.default_rng(seed)
     W = KT.schedule(names, FRAMES, rng, rest=REST)[0]
-    return W, KT.euler_to_matrix(KT.head_motion(FRAMES, rng))
+    R = KT.euler_to_matrix(KT.head_motion(FRAMES, rng))
+    if coactivations:
+        rng = np.random.default_rng(seed + 777)
+        idx = {n: i for i, n in enumerate(names)}
+        t, kinds = REST + int(rng.integers(0, 10)), list(COACTIVATIONS)
+        while t < FRAMES - 12:
+            ev = kinds[int(rng.integers(len(kinds)))]
+            length, amp = int(rng.integers(20, 40)), float(rng.uniform(0.5, 1.0))
+            for shape, rel in COACTIVATIONS[ev].items():
+                W[:, idx[shape]] += KT._bump(FRAMES, t, length, amp * rel)
+            t += length + int(rng.integers(3, 15))
+        W = np.clip(W, 0, 1)
+    return W, R
 
 
-def take(seed: int, workdir: Path, names, head: RandomHead | None):
+def take(seed: int, workdir: Path, names, head: RandomHead | None,
+         coactivations: bool = False):
     """``(true weights (T, N), landmark file)`` of training take ``seed`` (rendered and
     detected where missing)."""
     from torchface.video import FaceTracker, detect_landmarks, write_landmarks
 
-    W, Rm = training_schedule(seed, names)
+    W, Rm = training_schedule(seed, names, coactivations)
     video = workdir / f"rand{seed}.mp4"
     lm = workdir / f"rand{seed}_auto.landmarks.npz"
     if not lm.exists():
@@ -214,6 +249,24 @@ def take_features(lm_file, rig, ref3=None):
 
 #: the ridge penalties ``--alpha auto`` chooses from (times n)
 ALPHAS = (1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 1e-1, 3e-1)
+
+
+def with_columns(model, other, shapes):
+    """``model`` with the coefficients of ``shapes`` taken from ``other`` (a read-out of the
+    same features fitted to other takes), re-expressed in ``model``'s standardisation (the
+    same predictions as ``other``'s for those shapes)."""
+    from torchface.video.readout import Readout
+
+    cols = [model.names.index(s) for s in shapes]
+    mu_a, sc_a = model.mean.double(), model.scale.double()
+    mu_b, sc_b = other.mean.double(), other.scale.double()
+    coef, bias = model.coef.double().clone(), model.bias.double().clone()
+    cb = other.coef.double()[:, cols]
+    coef[:, cols] = cb * (sc_a / sc_b)[:, None]
+    bias[cols] = other.bias.double()[cols] + ((mu_a - mu_b) / sc_b) @ cb
+    return Readout(model.ref3, model.mean, model.scale, coef, bias, model.point_ids,
+                   model.vertex_ids, model.names, alpha=model.alpha, takes=model.takes,
+                   channels=model.channels)
 
 
 def choose_alpha(X, Y, give, folds: int = 5) -> float:
@@ -257,6 +310,12 @@ def main() -> None:
                     help="name prefixes of the shapes read from the network's points alone, "
                          "without the fit's weights (default: " + ", ".join(POINTS_ONLY)
                          + "; 'none': every shape uses them)")
+    ap.add_argument("--coactivation-seeds", default="500:530",
+                    help="A:B[,C:D...], takes with the co-activations of COACTIVATIONS too "
+                         "(not among --seeds; 'none': no such takes)")
+    ap.add_argument("--coactivation-for", default=",".join(COACTIVATION_FOR),
+                    help="name prefixes of the shapes fitted with the co-activation takes too "
+                         "(default: " + ", ".join(COACTIVATION_FOR) + "; the others without)")
     ap.add_argument("--reuse-features", action="store_true",
                     help="reuse the features of an earlier run kept in --workdir (the same "
                          "torchface; for trying other --alpha / --channels)")
@@ -268,14 +327,20 @@ def main() -> None:
 
     workdir = Path(args.workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    seeds = [k for part in args.seeds.split(",")
-             for k in range(*(int(v) for v in part.split(":")))]
+
+    def seed_list(text):
+        return [] if text == "none" else [k for part in text.split(",")
+                                          for k in range(*(int(v) for v in part.split(":")))]
+
+    seeds, co_seeds = seed_list(args.seeds), seed_list(args.coactivation_seeds)
+    if set(seeds) & set(co_seeds):
+        ap.error("--seeds and --coactivation-seeds overlap (their renders share file names)")
     rig = load_rig(KT.DATA / "ict_face.npz")
     names = list(rig.names)
     head, ref3, X, Y = None, None, [], []
     t0 = time.time()
-    for seed in seeds:
-        W, lm_file, head = take(seed, workdir, names, head)
+    for seed in seeds + co_seeds:
+        W, lm_file, head = take(seed, workdir, names, head, seed in co_seeds)
         cached = workdir / f"rand{seed}_features_v{VERSION}.pt"
         if args.reuse_features and cached.exists():
             x, ok, ref3, point_ids, vertex_ids = torch.load(cached)
@@ -288,15 +353,20 @@ def main() -> None:
         print(f"take {seed}: {int(ok.sum())} frames ({time.time() - t0:.0f} s)", flush=True)
     channels = match_channels(names, args.channels)
     give = [names.index(c) for c in channels]
-    alpha = choose_alpha(X, Y, give) if args.alpha == "auto" else float(args.alpha)
+    n = len(seeds)
+    alpha = choose_alpha(X[:n], Y[:n], give) if args.alpha == "auto" else float(args.alpha)
     points_only = [] if args.points_only == "none" else match_channels(names, args.points_only)
-    model = Readout.fit(torch.cat(X), torch.cat(Y), ref3=ref3, point_ids=point_ids,
-                        vertex_ids=vertex_ids, names=names, alpha=alpha, takes=len(seeds),
-                        channels=channels, points_only=points_only)
+    kw = dict(ref3=ref3, point_ids=point_ids, vertex_ids=vertex_ids, names=names, alpha=alpha,
+              channels=channels, points_only=points_only)
+    model = Readout.fit(torch.cat(X[:n]), torch.cat(Y[:n]), takes=len(X), **kw)
+    if co_seeds:
+        both = Readout.fit(torch.cat(X), torch.cat(Y), takes=len(X), **kw)
+        model = with_columns(model, both, match_channels(names, args.coactivation_for))
     out = Path(args.out) if args.out else SHIPPED_FILE
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
-    print(f"{out}: {len(seeds)} takes, {sum(len(x) for x in X)} frames, "
+    print(f"{out}: {len(seeds)} takes and {len(co_seeds)} co-activation takes, "
+          f"{sum(len(x) for x in X)} frames, "
           f"{model.coef.shape[0]} features, alpha {alpha:g}, gives {len(channels)} shapes")
 
 
