@@ -11,11 +11,14 @@ jaw, smiles, pucker, funnel, cheek puff; yaw +-15, pitch +-8, roll +-5 degrees).
 ``torchface.track`` with the read-out and the smoother off; the read-out's features of every face frame
 (:func:`~torchface.video.readout.readout_features`, against the person's neutral from the
 frames the tracker chose, :func:`~torchface.video.readout.neutral_reference`) and the true
-weights are stacked, and a ridge regression fitted.
+weights are stacked, and a ridge regression fitted. The brows (``--coactivation-for``) are
+fitted on 30 more takes (``--coactivation-seeds``, 500-529) whose schedules also hold the
+events of :data:`COACTIVATIONS` (cheek raises, squints, a crying mouth, sneers, dimples):
+without them a real smile's raised cheeks read as lowered brows.
 
 Usage::
 
-    python benchmarks/train_readout.py --workdir W                 # 80 takes, ~30 min on 2 cores
+    python benchmarks/train_readout.py --workdir W                 # 110 takes, ~40 min on 2 cores
     python benchmarks/train_readout.py --workdir W --seeds 200:240 --out readout.npz
 
 Renders and landmarks are kept in ``--workdir`` and reused. The default ``--out`` is the file
