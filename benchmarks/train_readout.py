@@ -11,14 +11,11 @@ jaw, smiles, pucker, funnel, cheek puff; yaw +-15, pitch +-8, roll +-5 degrees).
 ``torchface.track`` with the read-out and the smoother off; the read-out's features of every face frame
 (:func:`~torchface.video.readout.readout_features`, against the person's neutral from the
 frames the tracker chose, :func:`~torchface.video.readout.neutral_reference`) and the true
-weights are stacked, and a ridge regression fitted. The brows (``--coactivation-for``) are
-fitted on 30 more takes (``--coactivation-seeds``, 500-529) whose schedules also hold the
-events of :data:`COACTIVATIONS` (cheek raises, squints, a crying mouth, sneers, dimples):
-without them a real smile's raised cheeks read as lowered brows.
+weights are stacked, and a ridge regression fitted.
 
 Usage::
 
-    python benchmarks/train_readout.py --workdir W                 # 110 takes, ~40 min on 2 cores
+    python benchmarks/train_readout.py --workdir W                 # 80 takes, ~30 min on 2 cores
     python benchmarks/train_readout.py --workdir W --seeds 200:240 --out readout.npz
 
 Renders and landmarks are kept in ``--workdir`` and reused. The default ``--out`` is the file
@@ -53,10 +50,11 @@ REST = 20
 #: so it is an option (Readout.with_channels, --readout-shapes). Lids, jaw and lip corners
 #: move as the rig says, and the fit reads them on real faces.
 CHANNELS = ("browDown", "browInnerUp", "browOuterUp", "mouthPucker", "mouthFunnel")
-#: the shapes fitted with the co-activation takes too (name prefixes): the brows. Without them
-#: a real smile's raised cheeks and narrowed eyes read as a frown (py-feat's single_face.mp4:
-#: browDown 0.60 through the smiles, 0.07 with them); pucker and funnel read worse with them
-#: on the real clip (pucker 0.45 while crying, funnel 0.32 in the laugh), so they go without
+#: with --coactivation-seeds, the shapes fitted with those takes too (name prefixes). Tried for
+#: the brows, against a real smile read as a frown (py-feat's single_face.mp4: browDown 0.60
+#: through the smiles): 5 / 10 / 20 / 30 / 60 such takes gave 0.03 / 0.30 / 0.15 / 0.07 / 0.61
+#: there, and browDown gain 0.55-0.88 on the known-truth takes with 60. Not a fix, so the
+#: shipped read-out is fitted without them (docs/tracking.md)
 COACTIVATION_FOR = ("brow",)
 #: the shapes read from the network's points alone, not the fit's weights (name prefixes):
 #: with them, pucker and funnel are read through a real laugh (0.35 and 0.29 on
@@ -313,9 +311,9 @@ def main() -> None:
                     help="name prefixes of the shapes read from the network's points alone, "
                          "without the fit's weights (default: " + ", ".join(POINTS_ONLY)
                          + "; 'none': every shape uses them)")
-    ap.add_argument("--coactivation-seeds", default="500:530",
+    ap.add_argument("--coactivation-seeds", default="none",
                     help="A:B[,C:D...], takes with the co-activations of COACTIVATIONS too "
-                         "(not among --seeds; 'none': no such takes)")
+                         "(not among --seeds; default none; tried: 500:530, 500:560)")
     ap.add_argument("--coactivation-for", default=",".join(COACTIVATION_FOR),
                     help="name prefixes of the shapes fitted with the co-activation takes too "
                          "(default: " + ", ".join(COACTIVATION_FOR) + "; the others without)")

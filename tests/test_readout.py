@@ -255,25 +255,3 @@ def test_cli_resume_keeps_the_readout(tmp_path, capsys, feat_media, ict_face_pat
     np.testing.assert_allclose(full["weights"][:, other], w_off[:, other], atol=1e-6)
     code, err = run(*args[:-2], "--out", tmp_path / "bad", "--readout-shapes", "teeth")
     assert code == 2 and "--readout-shapes" in err and "matches none" in err
-
-
-@pytest.mark.slow
-def test_a_real_smile_is_not_read_as_a_frown(feat_media, ict_rig, models_dir):
-    """py-feat's single_face.mp4: a man at rest, then smiling broadly (frames 20-72, raised
-    cheeks, narrowed eyes, brows where they were). Through the real detector the read-out
-    must not lower the brows there (the read-out trained without the co-activation takes
-    read browDown 0.60); his neutral start stays near 0."""
-    from torchface.video import FaceTracker, detect_landmarks
-    from torchface.video.tracker import track
-
-    lm = detect_landmarks(str(feat_media / "single_face.mp4"),
-                          tracker=FaceTracker(models_dir=models_dir))
-    torch.set_num_threads(1)
-    res = track(lm, ict_rig)
-    assert res.info.readout == "on"
-    names = list(ict_rig.names)
-    down = [names.index("browDown_L"), names.index("browDown_R")]
-    smile = [names.index("mouthSmile_L"), names.index("mouthSmile_R")]
-    assert float(res.weights[20:, smile].mean()) > 0.5  # he smiles
-    assert float(res.weights[20:, down].mean()) < 0.25
-    assert float(res.weights[:15, down].mean()) < 0.1
