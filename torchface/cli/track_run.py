@@ -58,46 +58,39 @@ def _neutral_options(args, rig) -> dict:
         try:
             with np.load(path, allow_pickle=False) as z:
                 out["neutral"] = torch.from_numpy(z["neutral"]).to(rig.dtype)
-                out["readout_reference"] = _reference_of(z)
-                out["rotation_offset"] = _offset_of(z)
+                out.update(_calibration_of(z))
         except (OSError, KeyError, ValueError) as exc:
             raise CommandError(f"--neutral {path}: not a track_state.npz with a 'neutral' "
                                f"array ({exc})") from None
     return out
 
 
-def _reference_of(state):
-    """The read-out reference a ``track_state.npz`` holds, or ``None``."""
+def _calibration_of(state) -> dict:
+    """What besides the neutral a ``track_state.npz`` keeps of its run's calibration, as
+    tracker options: ``readout_reference`` and ``rotation_offset`` (``None`` where absent)."""
     import torch
 
     from torchface.video.readout import ReadoutReference
 
-    if "readout_residual" not in state.files:
-        return None
-    return ReadoutReference(torch.from_numpy(state["readout_residual"]),
-                            torch.from_numpy(state["readout_points"]))
-
-
-def _offset_of(state):
-    """The fused rotation's offset a ``track_state.npz`` holds, or ``None``."""
-    import torch
-
-    if "rotation_offset" not in state.files:
-        return None
-    return torch.from_numpy(state["rotation_offset"])
+    ref = None
+    if "readout_residual" in state.files:
+        ref = ReadoutReference(torch.from_numpy(state["readout_residual"]),
+                               torch.from_numpy(state["readout_points"]))
+    offset = (torch.from_numpy(state["rotation_offset"])
+              if "rotation_offset" in state.files else None)
+    return {"readout_reference": ref, "rotation_offset": offset}
 
 
 class _Begun(NamedTuple):
     """Where a run starts: its ``weights.csv`` writer, the first frame to track, the neutral
-    of the run it resumes (``None`` for a fresh run), whether it resumes, and the resumed
-    run's read-out reference and rotation offset."""
+    of the run it resumes (``None`` for a fresh run), whether it resumes, and the rest of the
+    resumed run's calibration (:func:`_calibration_of`)."""
 
     writer: object
     start: int
     neutral: object
     resuming: bool
-    reference: object = None
-    offset: object = None
+    calibration: dict = {}
 
 
 def run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> dict:
@@ -125,8 +118,7 @@ def run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> dic
         raise CommandError(str(exc)) from None
     if begun.neutral is not None:
         extra.pop("neutral", None)
-        extra["readout_reference"] = begun.reference
-        extra["rotation_offset"] = begun.offset
+        extra.update(begun.calibration)
     info, acc = _track(args, rig, src, out, tracker, begun, settings, extra)
     return _finish(args, rig, src, out, begun.writer, info, acc)
 
@@ -164,7 +156,7 @@ def _begin(args, rig, source, src, out, settings) -> _Begun:
         "options": options,
     }
 
-    neutral, start, reference, offset = None, 0, None, None
+    neutral, start, calibration = None, 0, {}
     resuming = bool(args.resume and csv_path.exists())
     if resuming:
         old = read_manifest(out)
@@ -182,8 +174,7 @@ def _begin(args, rig, source, src, out, settings) -> _Begun:
             try:
                 with np.load(state_path, allow_pickle=False) as st:
                     neutral = torch.from_numpy(np.array(st["neutral"])).to(rig.dtype)
-                    reference = _reference_of(st)
-                    offset = _offset_of(st)
+                    calibration = _calibration_of(st)
                     camera = np.array(st["camera"]) if "camera" in st.files else None
             except Exception as exc:  # noqa: BLE001 - any damage is the same one line
                 writer.close()
@@ -198,7 +189,7 @@ def _begin(args, rig, source, src, out, settings) -> _Begun:
         remove_outputs(out, OUTPUTS)
         write_text_atomic(out / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
         writer = WeightsCSVWriter(csv_path, rig.names)
-    return _Begun(writer, start, neutral, resuming, reference, offset)
+    return _Begun(writer, start, neutral, resuming, calibration)
 
 
 def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra):

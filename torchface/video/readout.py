@@ -57,14 +57,14 @@ def align_3d(points: Tensor, ref: Tensor) -> Tensor:
     """``(T, P, 3)`` each frame's points similarity-aligned (rotation, uniform scale,
     translation; no reflection) to ``ref (P, 3)``, both centred (orthogonal Procrustes): in
     ``ref``'s units, dtype and device of ``points``."""
+    from torchface.video.orientation import project_to_rotation
+
     x = points - points.mean(-2, keepdim=True)
     rc = ref - ref.mean(-2, keepdim=True)
-    u, s, vh = torch.linalg.svd(x.transpose(-1, -2) @ rc)
-    d = torch.sign(torch.linalg.det(u @ vh))
-    flip = torch.ones_like(s)
-    flip[..., -1] = d
-    rot = (u * flip[..., None, :]) @ vh
-    scale = (s * flip).sum(-1) / (x * x).sum((-1, -2)).clamp_min(1e-12)
+    M = x.transpose(-1, -2) @ rc
+    rot = project_to_rotation(M)
+    # tr(rot^T M): the singular values, the last one signed as the rotation needs
+    scale = (rot * M).sum((-1, -2)) / (x * x).sum((-1, -2)).clamp_min(1e-12)
     return scale[..., None, None] * (x @ rot)
 
 
