@@ -13,9 +13,14 @@ jaw, smiles, pucker, funnel, cheek puff; yaw +-15, pitch +-8, roll +-5 degrees).
 frames the tracker chose, :func:`~torchface.video.readout.neutral_reference`) and the true
 weights are stacked, and a ridge regression fitted.
 
+The lids (:data:`COACTIVATION_FOR`) are fitted on 60 more takes too (seeds 500-559), whose
+schedules add what real faces do around the eyes and mouth besides the benchmark's shapes
+(:data:`COACTIVATIONS`: cheeks raised, eyes squinting, a crying mouth, a sneer, dimples), with
+their own penalty (:data:`COACTIVATION_ALPHA`); the other shapes on the 80 plain takes alone.
+
 Usage::
 
-    python benchmarks/train_readout.py --workdir W                 # 80 takes, ~30 min on 2 cores
+    python benchmarks/train_readout.py --workdir W          # 80 + 60 takes, ~50 min on 2 cores
     python benchmarks/train_readout.py --workdir W --seeds 200:240 --out readout.npz
 
 Renders and landmarks are kept in ``--workdir`` and reused. The default ``--out`` is the file
@@ -41,24 +46,31 @@ import track_known_truth as KT  # noqa: E402
 
 FRAMES = 150
 REST = 20
-#: the shapes the shipped read-out gives by default (name prefixes): the brows, pucker and
-#: funnel. Their landmark motion the rig's geometry does not explain (the fit reads browDown
-#: as nothing, a pucker as another mouth shape; benchmarks/landmark_signal.py), and on a real
-#: clip the read-out reads them as a person shows them (a frown while crying; no pucker in a
-#: laugh). It is trained for every shape; cheek puff also wins on the rendered takes, but on
+#: the shapes the shipped read-out gives by default (name prefixes): the brows, the lids,
+#: pucker and funnel. Their landmark motion the rig's geometry does not explain, or not
+#: fully (the fit reads browDown as nothing, a pucker as another mouth shape, a wink at a
+#: third of its depth; benchmarks/landmark_signal.py), and on a real clip the read-out reads
+#: them as a person shows them (a frown and shut eyes while crying; no pucker in a laugh). It
+#: is trained for every shape; cheek puff also wins on the rendered takes, but on
 #: WolfgangLanger_Pexels.mp4 it is read where the face does not show it (a puff while crying),
-#: so it is an option (Readout.with_channels, --readout-shapes). Lids, jaw and lip corners
-#: move as the rig says, and the fit reads them on real faces.
-CHANNELS = ("browDown", "browInnerUp", "browOuterUp", "mouthPucker", "mouthFunnel")
-#: with --coactivation-seeds, the shapes fitted with those takes too (name prefixes). Tried for
-#: the brows, against a real smile read as a frown (py-feat's single_face.mp4: browDown 0.60
+#: so it is an option (Readout.with_channels, --readout-shapes). Jaw and lip corners move as
+#: the rig says, and the fit reads them on real faces.
+CHANNELS = ("browDown", "browInnerUp", "browOuterUp", "eyeBlink", "mouthPucker", "mouthFunnel")
+#: the shapes fitted with the co-activation takes too (name prefixes; --coactivation-for).
+#: The lids: a real face closes its eyes with its cheeks raised and its eyes squeezed, which
+#: the plain takes never show, and a read-out of them fitted without such takes reads the
+#: shut eyes of a real cry at 0.70 (the fit: 0.84); with 30 / 60 co-activation takes 0.85 /
+#: 0.91, the renders' blink gain 0.85-1.07 in every case (docs/tracking.md). Tried for the
+#: brows, against a real smile read as a frown (py-feat's single_face.mp4: browDown 0.60
 #: through the smiles): 5 / 10 / 20 / 30 / 60 such takes gave 0.03 / 0.30 / 0.15 / 0.07 / 0.61
 #: there, and browDown gain 0.55-0.88 on the known-truth takes with 60. Not a fix, so the
-#: shipped read-out is fitted without them (docs/tracking.md)
-COACTIVATION_FOR = ("brow",)
-#: the shapes read from the network's points alone, not the fit's weights (name prefixes):
-#: with them, pucker and funnel are read through a real laugh (0.35 and 0.29 on
-#: WolfgangLanger_Pexels.mp4, against 0.07 and 0.05 without; docs/tracking.md)
+#: brows are fitted without them
+COACTIVATION_FOR = ("eyeBlink",)
+#: the co-activation takes of the shipped read-out
+COACTIVATION_SEEDS = "500:560"
+#: the ridge penalty of the fit with the co-activation takes: at the plain fit's 0.001 the
+#: lids read 0.41 through a real broad smile (single_face.mp4), at 0.01 0.23
+COACTIVATION_ALPHA = 0.01
 POINTS_ONLY = ("mouthPucker", "mouthFunnel")
 
 
@@ -311,12 +323,16 @@ def main() -> None:
                     help="name prefixes of the shapes read from the network's points alone, "
                          "without the fit's weights (default: " + ", ".join(POINTS_ONLY)
                          + "; 'none': every shape uses them)")
-    ap.add_argument("--coactivation-seeds", default="none",
-                    help="A:B[,C:D...], takes with the co-activations of COACTIVATIONS too "
-                         "(not among --seeds; default none; tried: 500:530, 500:560)")
+    ap.add_argument("--coactivation-seeds", default=COACTIVATION_SEEDS,
+                    help="A:B[,C:D...] or none: takes with the co-activations of "
+                         "COACTIVATIONS too (not among --seeds; default "
+                         + COACTIVATION_SEEDS + ")")
     ap.add_argument("--coactivation-for", default=",".join(COACTIVATION_FOR),
                     help="name prefixes of the shapes fitted with the co-activation takes too "
                          "(default: " + ", ".join(COACTIVATION_FOR) + "; the others without)")
+    ap.add_argument("--coactivation-alpha", type=float, default=COACTIVATION_ALPHA,
+                    help="ridge penalty of the fit with the co-activation takes (default "
+                         f"{COACTIVATION_ALPHA:g})")
     ap.add_argument("--reuse-features", action="store_true",
                     help="reuse the features of an earlier run kept in --workdir (the same "
                          "torchface; for trying other --alpha / --channels)")
@@ -361,7 +377,8 @@ def main() -> None:
               channels=channels, points_only=points_only)
     model = Readout.fit(torch.cat(X[:n]), torch.cat(Y[:n]), takes=len(X), **kw)
     if co_seeds:
-        both = Readout.fit(torch.cat(X), torch.cat(Y), takes=len(X), **kw)
+        both = Readout.fit(torch.cat(X), torch.cat(Y), takes=len(X),
+                           **(kw | {"alpha": args.coactivation_alpha}))
         model = with_columns(model, both, match_channels(names, args.coactivation_for))
     out = Path(args.out) if args.out else SHIPPED_FILE
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -199,6 +199,34 @@ def test_readout_reads_a_lowered_brow_the_fit_does_not(ict_rig, ict_head_path, m
     assert torch.equal(on.pose, off.pose)
 
 
+
+@pytest.mark.slow
+def test_readout_reads_a_wink_the_fit_reads_shallow(ict_rig, ict_head_path, models_dir,
+                                                    tmp_path):
+    """Through the real detector: the left eye closed to 0.8 (a wink) in frames 16-35 of a
+    rendered ICT head turned 8 degrees. The network closes that lid only part of the way, and
+    the fit reads about half the wink; the read-out reads most of it, the other eye stays
+    open, and the neutral frames read nothing."""
+    from torchface.video import FaceTracker, detect_landmarks
+    from torchface.video.tracker import track
+
+    frames = 36
+    wink = np.r_[np.zeros(16), np.full(20, 0.8)]
+    clip = tmp_path / "wink.mp4"
+    turn = torch.stack([rotation([0.0, 1.0, 0.0], math.radians(8 + 3 * math.sin(t / 5)))
+                        for t in range(frames)])
+    ict_head_clip(clip, ict_head_path, {"eyeBlink_L": wink}, turn)
+    lm = detect_landmarks(str(clip), tracker=FaceTracker(models_dir=models_dir))
+    torch.set_num_threads(1)
+    on = track(lm, ict_rig)
+    off = track(lm, ict_rig, readout="off")
+    left, right = (list(ict_rig.names).index(s) for s in ("eyeBlink_L", "eyeBlink_R"))
+    held = slice(20, 36)
+    assert float(off.weights[held, left].mean()) < 0.5
+    assert float(on.weights[held, left].mean()) > 0.6
+    assert float(on.weights[held, right].mean()) < 0.1
+    assert float(on.weights[:14, left].mean()) < 0.1
+
 def test_with_channels():
     model, _, _ = _toy()
     assert model.channels == model.names

@@ -70,13 +70,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the person's neutral: each landmark free (default), or within "
                              "the rig's identity modes (rigs that have them, e.g. ICT's)")
     parser.add_argument("--readout", default="auto", metavar="auto|off|FILE",
-                        help="the learned read-out of the brows, pucker and funnel (default "
+                        help="the learned read-out of the brows, lids, pucker and funnel (default "
                              "auto: the shipped one, for the ICT face rig with the 478-point "
                              "network; off: the fit's weights; or a read-out file)")
     parser.add_argument("--readout-shapes", default=None, metavar="PREFIXES",
                         help="the shapes the read-out gives, comma-separated names or "
-                             "prefixes (default: the file's, the brows, pucker and funnel; "
-                             "e.g. brow,cheekPuff,mouthPucker,mouthFunnel)")
+                             "prefixes (default: the file's, the brows, lids, pucker and "
+                             "funnel; e.g. brow,eyeBlink,cheekPuff,mouthPucker,mouthFunnel)")
     parser.add_argument("--rotation", choices=("fused", "fit"), default="fused",
                         help="head rotation: the fit's averaged with the one the network's 3D "
                              "points give (default, MediaPipe networks), or the fit's alone")

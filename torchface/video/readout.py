@@ -1,9 +1,10 @@
 r"""A learned read-out: the weights the fit cannot see, read from what the network reports.
 
 The landmark network's points move with brow lowering, cheek puff or a pucker, but not the way
-the rig's vertices move: fitting the rig's geometry to them reads a lowered brow as nothing and
-a puff as a mouth shape. How they move instead was measured (``benchmarks/landmark_signal.py``)
-to depend on the face's look: a model of it learned on one appearance does not carry over.
+the rig's vertices move: fitting the rig's geometry to them reads a lowered brow as nothing, a
+puff as a mouth shape and a wink at about half its depth. How they move instead was measured
+(``benchmarks/landmark_signal.py``) to depend on the face's look: a model of it learned on one
+appearance does not carry over.
 
 :class:`Readout` is a ridge regression from three things per frame to the rig's weights:
 
@@ -23,10 +24,12 @@ and head motion, with the random expression schedules of the known-truth benchma
 through the same network and the same fit (``benchmarks/train_readout.py``; no benchmark take
 is among them). It is trained for one rig and correspondence: the ICT face rig with the
 ``mediapipe478`` scheme. :func:`shipped_readout` loads the one shipped with the package; its
-coefficients cover all 53 shapes and it gives the six brow shapes, ``mouthPucker`` and
-``mouthFunnel`` (``channels``; the other shapes keep the fit's weights: on a real clip the
-cheek, jaw and lip-corner channels read shapes the face does not show);
-:meth:`Readout.with_channels` widens it. Pucker and funnel are read from the first two
+coefficients cover all 53 shapes and it gives the six brow shapes, the lids (``eyeBlink``),
+``mouthPucker`` and ``mouthFunnel`` (``channels``; the other shapes keep the fit's weights: on
+a real clip the cheek, jaw and lip-corner channels read shapes the face does not show);
+:meth:`Readout.with_channels` widens it. The lids are fitted on more takes too, whose faces
+also raise their cheeks, squint, sneer and cry with their mouths (without them, the shut eyes
+of a real cry read 0.70; with them 0.91). Pucker and funnel are read from the first two
 feature groups alone (:meth:`Readout.fit`'s ``points_only``): the fit's weights on a real
 laugh come in combinations the renders never show, and a read-out that used them read a
 pucker through the laugh. :meth:`Readout.applies_to` says whether a read-out fits a
