@@ -13,7 +13,10 @@ from tests._render import ict_head_clip, rotation
 from torchface.video.readout import (
     SHIPPED_FILE,
     Readout,
+    ReadoutReference,
     align_3d,
+    head_direction,
+    pose_correction,
     readout_features,
     shipped_readout,
 )
@@ -140,6 +143,81 @@ def test_forward_features_missing_points_and_dtype():
     assert not torch.equal(out[0], w[0].float())
 
 
+
+def test_pose_correction_takes_out_a_slope_and_keeps_the_shapes():
+    """Two shapes whose reading follows the head's direction plus noise; the first also held
+    at 0.7 on a fifth of the frames. The lines are fitted on the frames below each shape's
+    median, so the held frames do not bend them: the slopes come back, shrunk somewhat (the
+    frames are chosen on the reading itself), the corrected reading keeps at most a quarter
+    of its slope, and the held shape stands out as much as before. A head that
+    does not turn gets no slope."""
+    g = torch.Generator().manual_seed(0)
+    T = 160
+    d = (torch.rand(T, 2, generator=g, dtype=torch.float64) - 0.5) * 0.5
+    k = torch.tensor([[0.5, -0.3], [0.0, 0.8]], dtype=torch.float64)  # (N, 2)
+    read = d @ k.T + 0.02 * torch.randn(T, 2, generator=g, dtype=torch.float64)
+    held = torch.zeros(T, dtype=torch.bool)
+    held[40:72] = True
+    read[held, 0] += 0.7
+    centre, slope = pose_correction(read, d)
+    assert centre.shape == (2, 2) and slope.shape == (2, 2)
+    big = k.abs() > 0.1
+    assert (slope[big] / k[big]).min() > 0.75 and (slope[big] / k[big]).max() < 1.05
+    assert slope[~big].abs().max() < 0.05
+    fixed = read - ((d[:, None, :] - centre[None]) * slope[None]).sum(-1)
+
+    A = torch.cat([torch.ones(int((~held).sum()), 1, dtype=torch.float64), d[~held]], 1)
+    left = torch.linalg.lstsq(A, fixed[~held]).solution[1:].T  # the slope left, (N, 2)
+    assert (left.abs() <= 0.25 * k.abs() + 0.02).all()
+    assert abs(float(fixed[held, 0].mean() - fixed[~held, 0].mean()) - 0.7) < 0.05
+    still = torch.full((T, 2), 0.1, dtype=torch.float64) + 1e-5 * d
+    assert pose_correction(read, still)[1].abs().max() < 0.01
+    assert pose_correction(read.float(), d.float())[1].dtype == torch.float32
+    with pytest.raises(ValueError, match="direction"):
+        pose_correction(read, d[:, :1])
+    with pytest.raises(ValueError, match="at least 4"):
+        pose_correction(read[:3], d[:3])
+
+
+def test_head_direction_is_the_turned_forward_axis():
+    pose = torch.zeros(3, 6, dtype=torch.float64)
+    pose[1, 1] = math.radians(20)   # a turn about y: x component sin(20)
+    pose[2, 0] = math.radians(-10)  # about x: y component sin(10)
+    d = head_direction(pose)
+    assert torch.allclose(d[0], torch.zeros(2, dtype=torch.float64))
+    assert torch.allclose(d[1], torch.tensor([math.sin(math.radians(20)), 0.0],
+                                             dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(d[2], torch.tensor([0.0, math.sin(math.radians(10))],
+                                             dtype=torch.float64), atol=1e-12)
+
+
+def test_forward_applies_the_pose_correction_to_its_channels_only():
+    """With a pose and a reference holding a correction, the given shapes move by
+    ``-(direction - centre) @ slope`` (direction clamped to the fitted range), the others keep
+    the fit's weights; without a pose nothing changes."""
+    model, _, _ = _toy()
+    model = model.with_channels(["s0", "s1"])
+    g = torch.Generator().manual_seed(2)
+    T, K, N = 3, len(model.point_ids), len(model.names)
+    lm = torch.randn(T, 478, 3, generator=g, dtype=torch.float64) * 20 + 200
+    fitted = lm[:, model.point_ids, :2] + 0.5
+    w = torch.rand(T, N, generator=g, dtype=torch.float64)
+    pose = torch.zeros(T, 6, dtype=torch.float64)
+    pose[1, 1], pose[2, 1] = 0.1, 0.5  # frame 2 beyond the range: clamped
+    zeros = dict(residual=torch.zeros(K, 2, dtype=torch.float64),
+                 points=torch.zeros(468, 3, dtype=torch.float64))
+    plain = model(lm, fitted, w, ReadoutReference(**zeros))
+    slope = torch.tensor([[1.0, 0.0], [2.0, 0.0], [5.0, 0.0]], dtype=torch.float64)
+    ref = ReadoutReference(**zeros, pose_centre=torch.zeros(N, 2, dtype=torch.float64),
+                           pose_slope=slope,
+                           pose_range=torch.tensor([[-0.2, -0.2], [0.2, 0.2]]))
+    assert torch.equal(model(lm, fitted, w, ref), plain)  # no pose given
+    out = model(lm, fitted, w, ref, pose)
+    dx = torch.tensor([0.0, math.sin(0.1), 0.2], dtype=torch.float64)
+    assert torch.allclose(out[:, 0], plain[:, 0] - dx * 1.0, atol=1e-5)
+    assert torch.allclose(out[:, 1], plain[:, 1] - dx * 2.0, atol=1e-5)
+    assert torch.equal(out[:, 2], plain[:, 2])  # not a channel: the fit's
+
 def test_shipped_readout_is_for_the_ict_face_rig(ict_rig):
     model = shipped_readout()
     assert model is not None, f"the package ships {SHIPPED_FILE}"
@@ -260,6 +338,7 @@ def test_cli_resume_keeps_the_readout(tmp_path, capsys, feat_media, ict_face_pat
     with np.load(out / "track_state.npz") as st:
         assert st["readout_residual"].ndim == 2 and st["readout_points"].shape == (468, 3)
         assert st["rotation_offset"].shape == (3, 3)
+        assert st["readout_pose_slope"].shape == st["readout_pose_centre"].shape == (53, 2)
     full = read_weights_csv(out / "weights.csv")
     lines = (out / "weights.csv").read_text().splitlines(keepends=True)
     (out / "weights.csv").write_text("".join(lines[:41]))

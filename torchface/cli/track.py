@@ -77,6 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the shapes the read-out gives, comma-separated names or "
                              "prefixes (default: the file's, the brows, lids, pucker and "
                              "funnel; e.g. brow,eyeBlink,cheekPuff,mouthPucker,mouthFunnel)")
+    parser.add_argument("--readout-pose", choices=("on", "off"), default="on",
+                        help="take the read-out's dependence on the head's pitch and yaw out, "
+                             "fitted per clip on its calibration frames (default on)")
     parser.add_argument("--rotation", choices=("fused", "fit"), default="fused",
                         help="head rotation: the fit's averaged with the one the network's 3D "
                              "points give (default, MediaPipe networks), or the fit's alone")

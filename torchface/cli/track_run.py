@@ -31,6 +31,7 @@ def _settings(args) -> dict:
             "neutral_model": getattr(args, "neutral_model", "free"),
             "readout": str(getattr(args, "readout", "auto")),
             "readout_shapes": str(getattr(args, "readout_shapes", None) or ""),
+            "readout_pose": str(getattr(args, "readout_pose", "on")),
             "rotation": str(getattr(args, "rotation", "fused"))}
 
 
@@ -74,8 +75,10 @@ def _calibration_of(state) -> dict:
 
     ref = None
     if "readout_residual" in state.files:
+        pose = {k: torch.from_numpy(state[f"readout_{k}"]) for k in
+                ("pose_centre", "pose_slope", "pose_range") if f"readout_{k}" in state.files}
         ref = ReadoutReference(torch.from_numpy(state["readout_residual"]),
-                               torch.from_numpy(state["readout_points"]))
+                               torch.from_numpy(state["readout_points"]), **pose)
     offset = (torch.from_numpy(state["rotation_offset"])
               if "rotation_offset" in state.files else None)
     return {"readout_reference": ref, "rotation_offset": offset}
@@ -220,6 +223,7 @@ def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra):
                                 neutral_model=getattr(args, "neutral_model", "free"),
                                 readout=_readout_option(args),
                                 rotation=getattr(args, "rotation", "fused"),
+                                readout_pose=getattr(args, "readout_pose", "on") == "on",
                                 estimate_focal=not args.no_focal_estimate,
                                 tracker=tracker,
                                 **{"neutral": neutral, **extra}, progress=None, info=info):
@@ -282,6 +286,9 @@ def _save_state(state_path, info, settings) -> None:
         ref = info.get("readout_reference")
         extra = {} if ref is None else {"readout_residual": ref.residual.cpu().numpy(),
                                         "readout_points": ref.points.cpu().numpy()}
+        for k in ("pose_centre", "pose_slope", "pose_range"):
+            if ref is not None and getattr(ref, k) is not None:
+                extra[f"readout_{k}"] = getattr(ref, k).cpu().numpy()
         if info.get("rotation_offset") is not None:
             extra["rotation_offset"] = info["rotation_offset"].cpu().numpy()
         np.savez(tmp, neutral=sol.lifter.neutral.cpu().numpy(), **extra,

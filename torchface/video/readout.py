@@ -47,8 +47,9 @@ from torch import Tensor, nn
 
 from torchface.video.schemes import EYE_CORNERS, FACE_POINTS
 
-__all__ = ["Readout", "ReadoutReference", "align_3d", "match_channels", "neutral_reference",
-           "readout_features", "shipped_readout", "SHIPPED_FILE"]
+__all__ = ["Readout", "ReadoutReference", "align_3d", "head_direction", "match_channels",
+           "neutral_reference", "pose_correction", "readout_features", "shipped_readout",
+           "SHIPPED_FILE"]
 
 #: the read-out shipped with the package (ICT face rig, ``mediapipe478``)
 SHIPPED_FILE = Path(__file__).parent / "data" / "readout_ict_mediapipe478.npz"
@@ -84,11 +85,81 @@ def _raw(landmarks: Tensor, fitted: Tensor, point_ids: Tensor, ref3: Tensor):
 @dataclass
 class ReadoutReference:
     """The person's neutral in the read-out's terms: the mean residual ``(K, 2)`` and the
-    mean aligned points ``(468, 3)`` over the neutral frames (:func:`neutral_reference`)."""
+    mean aligned points ``(468, 3)`` over the neutral frames (:func:`neutral_reference`);
+    and, where the run made one, the read-out's head-pose correction (:func:`pose_correction`):
+    ``pose_centre (N, 2)`` and ``pose_slope (N, 2)`` per shape (``None``: no correction)."""
 
     residual: Tensor
     points: Tensor
     frames: int = 0
+    pose_centre: Tensor | None = None
+    pose_slope: Tensor | None = None
+    pose_range: Tensor | None = None
+
+
+#: the frames below this quantile of a shape's read-out are the ones its pose correction is
+#: fitted on (those least likely to hold the shape)
+POSE_QUANTILE = 0.5
+#: the least spread (radians, about 1 degree) of the head's direction the correction takes as
+#: information: a head that turns less than this gets a slope shrunk towards 0
+POSE_SPREAD = 0.0175
+
+
+def head_direction(pose: Tensor) -> Tensor:
+    """``(T, 2)`` the ``x, y`` camera-frame components of the head's forward axis (the rig's
+    ``+z`` turned by the pose; about ``sin(yaw)`` and ``-sin(pitch)``) for ``(T, 6)`` poses
+    (axis-angle radians first). Dtype and device follow ``pose``."""
+    from torchface.geometry.camera import axis_angle_to_matrix
+
+    return axis_angle_to_matrix(pose[:, :3])[:, :2, 2]
+
+
+def pose_correction(read: Tensor, direction: Tensor, quantile: float = POSE_QUANTILE,
+                    spread: float = POSE_SPREAD) -> tuple[Tensor, Tensor]:
+    """The read-out's dependence on the head's direction, within one clip, to take out.
+
+    On frames without a shape, the read-out of it still follows the head's pitch and yaw a
+    little, with a slope that differs from person to person (the network moves its points
+    with the head's turn in a way that depends on the face): on the training renders,
+    cross-validated by take, the read-out on frames without a lowered brow correlates with
+    the true pitch by ``|r|`` 0.40 (median), with either sign. For each shape this fits a
+    line from ``direction`` to ``read`` over the frames where the shape reads lowest (below
+    its ``quantile``), which are the ones least likely to hold it; the correction
+    ``read - (direction - centre) @ slope`` is then zero on average over those frames.
+    Choosing the frames on the reading itself shrinks the slope somewhat (the frames where
+    the head's turn raises the reading are left out more often); on the training renders,
+    cross-validated, that beat re-choosing them on the line's residual (read-out MAE of the
+    lowered brow 0.075 against 0.080-0.084; 0.090 without a correction).
+
+    Args:
+        read: ``(T, N)`` the read-out's weights of a clip's frames (before clamping).
+        direction: ``(T, 2)`` the head's direction on those frames (:func:`head_direction`).
+        quantile: the share of frames, lowest first, each shape's line is fitted on.
+        spread: radians; the line's slope is shrunk towards 0 where the head's direction
+            spreads less than this over those frames (a still head says nothing of it).
+
+    Returns:
+        ``(centre (N, 2), slope (N, 2))`` in the dtype and on the device of ``read``.
+
+    Raises:
+        ValueError: shapes that do not match, or fewer than 4 frames.
+    """
+    if read.ndim != 2 or direction.shape != (read.shape[0], 2):
+        raise ValueError(f"read (T, N) and direction (T, 2) expected, got {tuple(read.shape)} "
+                         f"and {tuple(direction.shape)}")
+    if read.shape[0] < 4:
+        raise ValueError(f"a pose correction needs at least 4 frames, got {read.shape[0]}")
+    d = direction.to(read)
+    low = read <= torch.quantile(read, quantile, dim=0, keepdim=True)  # (T, N)
+    w = low.to(read) / low.sum(0, keepdim=True).clamp_min(1)
+    centre = w.T @ d  # (N, 2)
+    dc = d[:, None, :] - centre[None]  # (T, N, 2)
+    rc = read - (w * read).sum(0, keepdim=True)
+    cov = torch.einsum("tn,tni,tnj->nij", w, dc, dc)
+    cov = cov + spread ** 2 * torch.eye(2, dtype=read.dtype, device=read.device)
+    rhs = torch.einsum("tn,tni,tn->ni", w, dc, rc)
+    slope = torch.linalg.solve(cov, rhs[..., None])[..., 0]
+    return centre, slope
 
 
 def neutral_reference(solver, points: Tensor, ref3: Tensor) -> ReadoutReference:
@@ -181,7 +252,7 @@ class Readout(nn.Module):
         return None
 
     def forward(self, landmarks: Tensor, fitted: Tensor, weights: Tensor,
-                reference: ReadoutReference) -> Tensor:
+                reference: ReadoutReference, pose: Tensor | None = None) -> Tensor:
         """``(T, N)`` weights read from frames (not clamped: the caller clamps to the rig's
         bounds).
 
@@ -190,6 +261,8 @@ class Readout(nn.Module):
             fitted: ``(T, K, 2)`` the fit's projected landmark vertices, pixels.
             weights: ``(T, N)`` the fit's weights.
             reference: the person's neutral (:func:`neutral_reference`).
+            pose: ``(T, 6)`` the fit's head poses; with a reference that holds a pose
+                correction (:func:`pose_correction`), it is applied to :attr:`channels`.
 
         Returns:
             ``(T, N)`` in the dtype and on the device of ``weights``: the read-out's weights
@@ -205,6 +278,13 @@ class Readout(nn.Module):
                                  self.point_ids.to(lm.device), self.ref3.to(lm))
             z = (x - self.mean.to(x)) / self.scale.to(x)
             pred = z @ self.coef.to(x) + self.bias.to(x)
+            if pose is not None and reference.pose_slope is not None:
+                d = head_direction(self._as(pose)[ok])
+                if reference.pose_range is not None:
+                    lo, hi = reference.pose_range.to(x)
+                    d = torch.maximum(torch.minimum(d, hi), lo)
+                dc = d[:, None, :] - reference.pose_centre.to(x)[None]
+                pred = pred - (dc * reference.pose_slope.to(x)[None]).sum(-1)
             give = self._give.to(x.device)
             out[ok] = torch.where(give, pred, w[ok])
         return out.to(device=weights.device, dtype=dt)

@@ -72,6 +72,11 @@ NO_NEUTRAL_ACTIVATION = 14.0
 #: what ``rotation=`` takes: the fused rotation (:mod:`torchface.video.orientation`) or the
 #: fit's alone
 ROTATIONS = ("fused", "fit")
+#: calibration frames (evenly spaced) the read-out's head-pose correction is fitted on; a
+#: calibration with fewer face frames gets none (too few frames without each shape to fit a
+#: line on: a 36-frame clip holding a lowered brow in 20 of them read 0.12 at rest and 0.50
+#: held with one, 0.05 and 0.73 without)
+READOUT_POSE_FRAMES = 64
 #: focal lengths tried, in units of max(W, H)
 FOCAL_GRID = (0.5, 0.65, 0.8, 1.0, 1.25, 1.6, 2.0, 2.6, 3.5)
 
@@ -99,6 +104,9 @@ class SequenceTracker:
             readout_reference``), so the read-out stays on (``--resume``).
         rotation_offset: with ``neutral``, the same run's ``(3, 3)``
             ``TrackInfo.rotation_offset``, so the fused rotation stays on (``--resume``).
+        readout_pose: take the read-out's dependence on the head's direction out, fitted on
+            the calibration frames (:func:`~torchface.video.readout.pose_correction`; default;
+            a calibration with fewer than :data:`READOUT_POSE_FRAMES` face frames gets none).
 
     Attributes:
         info: the run's :class:`TrackInfo` (complete once the first chunk is out).
@@ -113,7 +121,8 @@ class SequenceTracker:
                  iterations=3, chunk_size=256, calibration_frames=300, start=0, neutral=None,
                  tracker=None, fit="joint", refit=True, estimate_focal=True,
                  basis="gain", neutral_model="free", readout="auto",
-                 readout_reference=None, rotation="fused", rotation_offset=None) -> None:
+                 readout_reference=None, rotation="fused", rotation_offset=None,
+                 readout_pose=True) -> None:
         if smooth < 0:
             raise ValueError(f"smooth must be >= 0, got {smooth}")
         if chunk_size < 1:
@@ -131,6 +140,7 @@ class SequenceTracker:
         self.start = int(start)
         self.neutral_frame, self.neutral_frames = neutral_frame, neutral_frames
         self.calibration_frames = max(int(calibration_frames), 1)
+        self.readout_pose = bool(readout_pose)
         self.stream = LandmarkStream(source, scheme, tracker)
         scheme = self.stream.resolve_scheme(rig, correspondence)
         size = self.stream.image_size
@@ -237,6 +247,30 @@ class SequenceTracker:
             self._readout, self.info.readout = None, f"off: {exc}"
         self.info.readout_reference = self._reference
 
+    def _readout_pose_correction(self, P: np.ndarray, valid: np.ndarray,
+                                 max_frames: int = READOUT_POSE_FRAMES) -> None:
+        """The read-out's head-pose correction (:func:`~torchface.video.readout.
+        pose_correction`) from ``max_frames`` evenly spaced calibration frames with all
+        points (none with fewer), kept in the read-out reference."""
+        from torchface.video.readout import head_direction, pose_correction
+
+        full = valid & np.isfinite(P).all(-1).all(-1)
+        idx = np.nonzero(full)[0]
+        if idx.size < max_frames:
+            return
+        if idx.size > max_frames:
+            idx = idx[np.linspace(0, idx.size - 1, max_frames).round().astype(int)]
+        sol = self.solver
+        pts = torch.from_numpy(P[idx])
+        r = sol.solve(pts)
+        with torch.no_grad():
+            fitted = sol.project_fitted(r["pose"], r["weights"])
+            read = self._readout(pts, fitted, r["weights"], self._reference)
+        d = head_direction(r["pose"].double())
+        centre, slope = pose_correction(read.double(), d)
+        self._reference.pose_centre, self._reference.pose_slope = centre, slope
+        self._reference.pose_range = torch.stack([d.min(0).values, d.max(0).values])
+
     def _apply_readout(self, points, pose, weights) -> np.ndarray:
         """``(B, N)`` the read-out's weights for face frames ``points (B, P, D)`` fitted with
         ``pose (B, 6)`` and ``weights (B, N)``, clamped to the rig's box (before the
@@ -244,7 +278,8 @@ class SequenceTracker:
         sol = self.solver
         with torch.no_grad():
             fitted = sol.project_fitted(pose, weights)
-            w = self._readout(torch.from_numpy(points), fitted, weights, self._reference)
+            w = self._readout(torch.from_numpy(points), fitted, weights, self._reference,
+                              pose)
         w = w.double().numpy()
         if sol.lower is not None or sol.upper is not None:
             w = np.clip(w, sol.lower, sol.upper)
@@ -376,6 +411,8 @@ class SequenceTracker:
                       neutral_frames=self.neutral_frames)
         if self._readout is not None:
             self._readout_reference(pending, P)
+        if self._readout is not None and self.readout_pose:
+            self._readout_pose_correction(P, valid)
         if self.info.rotation == "fused":
             self._rotation_offset(Pt[vt])
         self.info.neutral_frames = sol.neutral_frames
@@ -563,6 +600,7 @@ def track(
     neutral=None,
     readout="auto",
     rotation: str = "fused",
+    readout_pose: bool = True,
     progress: bool | None = False,
 ) -> TrackResult:
     r"""Blendshape weights and head pose for every frame of a face video or landmark track.
@@ -617,6 +655,11 @@ def track(
             orientation`; other schemes, or a 2D track of them, keep the fit's, and
             ``TrackInfo.rotation`` says why) or ``"fit"`` (the fit's alone; better for exact
             landmarks, which the network's errors do not trouble).
+        readout_pose: with the read-out, take out its dependence on the head's direction
+            (default): on frames without a shape, its reading of it follows the head's pitch
+            and yaw with a person-dependent slope, fitted per clip on the calibration frames
+            where the shape reads lowest (:func:`~torchface.video.readout.pose_correction`;
+            clips with fewer than 64 calibration face frames get none).
         progress: ``None``: a progress bar on a terminal, plain lines on a non-terminal
             stderr (:class:`torchface.video.progress.Progress`); ``False``: silent.
 
@@ -639,7 +682,7 @@ def track(
         iterations=iterations, chunk_size=chunk_size, calibration_frames=calibration_frames,
         tracker=tracker, fit=fit, refit=refit, estimate_focal=estimate_focal, basis=basis,
         neutral_model=neutral_model, neutral=neutral, readout=readout, rotation=rotation,
-        progress=progress, info=info))
+        readout_pose=readout_pose, progress=progress, info=info))
     sol: SequenceSolver = info["solver"]
     if chunks and not any(bool(c.face_found.any()) for c in chunks):
         warnings.warn(f"no face found in any of the {sum(len(c) for c in chunks)} frames",
