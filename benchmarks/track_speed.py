@@ -58,9 +58,41 @@ def end_to_end(video: Path, rig, scheme: str | None) -> dict:
     res = TrackResult.from_chunks(chunks, names=rig.names, scheme=info["scheme"],
                                   fps=info["fps"])
     return {"frames": n, "decode_fps": n / decode, "fps": len(res) / total,
+            "landmarks": res.landmarks, "face_found": res.face_found,
+            "image_size": info["image_size"],
             "scheme": info["scheme"], "face": float(res.face_found.float().mean()),
             "reproj_iod": res.reprojection_error(), "reproj_px":
             res.reprojection_error(normalised=False), "jitter": res.jitter()}
+
+
+def live_solve(rig, landmarks, face_found, image_size, calibration: int = 30) -> dict:
+    """One frame at a time, as ``--live`` fits it: :class:`torchface.video.live_fit.FrameFit`
+    warm from the previous frame, on the network's first 468 points of each face frame, one
+    thread; milliseconds per call (median, 95th percentile)."""
+    from torchface.video.live import LiveTracker
+
+    pts = landmarks[face_found][:, :468].float()
+    live = LiveTracker(rig, image_size, tracker=object(), scheme="mediapipe468")
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        sol = live.solver
+        n = min(calibration, len(pts))
+        sol.calibrate(pts[:n], torch.ones(n, dtype=torch.bool))
+        live.fit.sync()
+        r = sol.solve(pts[:1])
+        prev = (r["pose"][0].double().numpy(), r["weights"][0].double().numpy())
+        ids, ms = live._ids, []
+        for t in range(1, len(pts)):
+            uv = pts[t, ids, :2].double().numpy()
+            t0 = time.perf_counter()
+            p, w, _ = live.fit.solve(uv, *prev)
+            ms.append(1000 * (time.perf_counter() - t0))
+            prev = (p, w)
+    finally:
+        torch.set_num_threads(before)
+    return {"frames": len(ms), "median_ms": float(np.median(ms)),
+            "p95_ms": float(np.percentile(ms, 95))}
 
 
 def solve_stage(rig, frames: int, batch: int, iterations: int = 3, fit: str = "joint") -> dict:
@@ -155,6 +187,14 @@ def main() -> int:
           f"{e['fps']:.1f} frames/s (target >= 100; decode alone {e['decode_fps']:.0f}); face in "
           f"{100 * e['face']:.1f} % of frames; reprojection {e['reproj_px']:.2f} px = "
           f"{e['reproj_iod']:.4f} IOD; jitter {e['jitter']:.4f}")
+    try:
+        lv = live_solve(rig, e["landmarks"], e["face_found"], e["image_size"])
+    except (ValueError, KeyError) as exc:  # a rig without the 468-point correspondence
+        print(f"live solve: skipped ({exc})")
+        return 0
+    print(f"live solve (one frame at a time, warm, 468 points, 1 thread): {lv['frames']} "
+          f"frames, median {lv['median_ms']:.2f} ms, 95th percentile {lv['p95_ms']:.2f} ms "
+          "(target <= 5)")
     return 0
 
 
