@@ -362,3 +362,34 @@ def test_cli_resume_keeps_the_readout(tmp_path, capsys, feat_media, ict_face_pat
     np.testing.assert_allclose(full["weights"][:, other], w_off[:, other], atol=1e-6)
     code, err = run(*args[:-2], "--out", tmp_path / "bad", "--readout-shapes", "teeth")
     assert code == 2 and "--readout-shapes" in err and "matches none" in err
+
+
+@pytest.mark.slow
+def test_tracker_fits_the_pose_correction_on_a_real_clip(feat_media, models_dir, ict_rig):
+    """py-feat's single_face.mp4 (72 face frames) through the real detector: the tracker fits
+    one line per shape on 64 of its calibration frames, with finite slopes, a centre and a
+    range that hold the clip's head directions; it moves the read-out's shapes and no other,
+    and ``readout_pose=False`` leaves it out (the same weights as before the correction)."""
+    from torchface.video import FaceTracker, detect_landmarks
+    from torchface.video.readout import head_direction
+    from torchface.video.tracker import track
+
+    lm = detect_landmarks(str(feat_media / "single_face.mp4"),
+                          tracker=FaceTracker(models_dir=models_dir))
+    torch.set_num_threads(1)
+    on = track(lm, ict_rig, smooth=0.0)
+    off = track(lm, ict_rig, smooth=0.0, readout_pose=False)
+    ref = on.info.readout_reference
+    N = len(ict_rig.names)
+    assert ref.pose_slope.shape == ref.pose_centre.shape == (N, 2)
+    assert torch.isfinite(ref.pose_slope).all() and ref.pose_range.shape == (2, 2)
+    # the range is the fitted poses' of the 64 frames (the result's rotation is the fused one)
+    d = head_direction(on.pose.double())
+    lo, hi = ref.pose_range.double()
+    inside = ((d >= lo - 0.01) & (d <= hi + 0.01)).all(-1)
+    assert (lo < hi).all() and float(inside.double().mean()) > 0.8
+    assert off.info.readout_reference.pose_slope is None
+    given = [i for i, n in enumerate(ict_rig.names) if n in set(shipped_readout().channels)]
+    other = [i for i in range(N) if i not in given]
+    assert torch.equal(on.weights[:, other], off.weights[:, other])
+    assert (on.weights[:, given] - off.weights[:, given]).abs().max() > 0.01

@@ -87,7 +87,9 @@ class ReadoutReference:
     """The person's neutral in the read-out's terms: the mean residual ``(K, 2)`` and the
     mean aligned points ``(468, 3)`` over the neutral frames (:func:`neutral_reference`);
     and, where the run made one, the read-out's head-pose correction (:func:`pose_correction`):
-    ``pose_centre (N, 2)`` and ``pose_slope (N, 2)`` per shape (``None``: no correction)."""
+    ``pose_centre (N, 2)`` and ``pose_slope (N, 2)`` per shape, and ``pose_range (2, 2)`` the
+    least and greatest head direction it was fitted on, to which a frame's is clamped
+    (``None``: no correction)."""
 
     residual: Tensor
     points: Tensor

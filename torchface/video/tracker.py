@@ -279,7 +279,7 @@ class SequenceTracker:
         with torch.no_grad():
             fitted = sol.project_fitted(pose, weights)
             w = self._readout(torch.from_numpy(points), fitted, weights, self._reference,
-                              pose)
+                              pose if self.readout_pose else None)
         w = w.double().numpy()
         if sol.lower is not None or sol.upper is not None:
             w = np.clip(w, sol.lower, sol.upper)
