@@ -73,15 +73,9 @@ def _calibration_of(state) -> dict:
 
     from torchface.video.readout import ReadoutReference
 
-    ref = None
-    if "readout_residual" in state.files:
-        pose = {k: torch.from_numpy(state[f"readout_{k}"]) for k in
-                ("pose_centre", "pose_slope", "pose_range") if f"readout_{k}" in state.files}
-        ref = ReadoutReference(torch.from_numpy(state["readout_residual"]),
-                               torch.from_numpy(state["readout_points"]), **pose)
     offset = (torch.from_numpy(state["rotation_offset"])
               if "rotation_offset" in state.files else None)
-    return {"readout_reference": ref, "rotation_offset": offset}
+    return {"readout_reference": ReadoutReference.from_arrays(state), "rotation_offset": offset}
 
 
 class _Begun(NamedTuple):
@@ -284,11 +278,7 @@ def _save_state(state_path, info, settings) -> None:
     sol = info["solver"]
     with atomic_path(state_path) as tmp:
         ref = info.get("readout_reference")
-        extra = {} if ref is None else {"readout_residual": ref.residual.cpu().numpy(),
-                                        "readout_points": ref.points.cpu().numpy()}
-        for k in ("pose_centre", "pose_slope", "pose_range"):
-            if ref is not None and getattr(ref, k) is not None:
-                extra[f"readout_{k}"] = getattr(ref, k).cpu().numpy()
+        extra = {} if ref is None else ref.arrays()
         if info.get("rotation_offset") is not None:
             extra["rotation_offset"] = info["rotation_offset"].cpu().numpy()
         np.savez(tmp, neutral=sol.lifter.neutral.cpu().numpy(), **extra,

@@ -323,9 +323,10 @@ class FrameRotation:
     """
 
     def __init__(self, rig_points, weight: float | None = None) -> None:
-        from torchface.video.orientation import FUSION_WEIGHT, MIN_POINTS
+        from torchface.video.orientation import _IMAGE_TO_CAMERA, FUSION_WEIGHT, MIN_POINTS
 
         self.X = np.asarray(rig_points, np.float64)
+        self._to_camera = np.asarray(_IMAGE_TO_CAMERA)
         self.weight = FUSION_WEIGHT if weight is None else float(weight)
         self.min_points = MIN_POINTS
         self._sum = np.zeros((3, 3))
@@ -337,7 +338,7 @@ class FrameRotation:
         ok = np.isfinite(points).all(1)
         if int(ok.sum()) < self.min_points:
             return None
-        Y = points[ok] * np.array([1.0, -1.0, -1.0])
+        Y = points[ok] * self._to_camera
         X = self.X[ok]
         M = (Y - Y.mean(0)).T @ (X - X.mean(0))
         ray = t / max(float(np.linalg.norm(t)), 1e-12)

@@ -98,6 +98,23 @@ class ReadoutReference:
     pose_slope: Tensor | None = None
     pose_range: Tensor | None = None
 
+    _ARRAYS = ("residual", "points", "pose_centre", "pose_slope", "pose_range")
+
+    def arrays(self) -> dict:
+        """Its tensors as NumPy arrays named ``readout_<field>`` (those that are set), as a
+        ``track_state.npz`` keeps them."""
+        return {f"readout_{k}": getattr(self, k).cpu().numpy() for k in self._ARRAYS
+                if getattr(self, k) is not None}
+
+    @classmethod
+    def from_arrays(cls, arrays) -> ReadoutReference | None:
+        """The reference kept by :meth:`arrays` in ``arrays`` (a dict or an ``np.load``
+        file), or ``None`` when it holds none."""
+        names = arrays.files if hasattr(arrays, "files") else arrays.keys()
+        have = {k: torch.from_numpy(arrays[f"readout_{k}"]) for k in cls._ARRAYS
+                if f"readout_{k}" in names}
+        return cls(**have) if "residual" in have else None
+
 
 #: the frames below this quantile of a shape's read-out are the ones its pose correction is
 #: fitted on (those least likely to hold the shape)
