@@ -21,8 +21,20 @@ def test_generation_is_deterministic_and_matches_shipped_file():
         assert np.array_equal(a[k], b[k]), k
     assert BUILTIN_PATH.exists(), "run python -m torchface.builtin.generate"
     with np.load(BUILTIN_PATH) as shipped:
-        for k in ("neutral", "deltas", "faces", "landmarks_ibug68"):
+        for k in ("neutral", "faces"):
             np.testing.assert_allclose(shipped[k], a[k], atol=1e-6, err_msg=k)
+        # a landmark on the mirror plane (the lip's middle) is the nearest of two vertices
+        # mirrored in x, an exact tie that another scipy build may break the other way
+        n = shipped["neutral"]
+        i = np.flatnonzero(shipped["landmarks_ibug68"] != a["landmarks_ibug68"])
+        p, q = n[shipped["landmarks_ibug68"][i]], n[a["landmarks_ibug68"][i]]
+        np.testing.assert_allclose(p * [-1, 1, 1], q, atol=1e-6)
+        # vertices on that plane also sit at float64 near-ties of the muscles' sign tests
+        # (2 of 597,744 deltas here differ, by 2.3e-4 cm): all but 1 in 10,000 agree to
+        # float32 storage (1e-6 cm), every one to 1e-3 cm (4e-4 of the largest motion)
+        diff = np.abs(shipped["deltas"] - a["deltas"])
+        assert (diff > 1e-6).mean() < 1e-4
+        assert diff.max() <= 1e-3
 
 
 def test_contents(rig):

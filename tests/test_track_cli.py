@@ -127,7 +127,8 @@ def test_track_bad_input(tmp_path, capsys, ict_face_path, ict_rig):
     lm = tmp_path / "ok.npz"
     np.savez(lm, landmarks=np.random.default_rng(0).random((5, 68, 2)) * 100, scheme="ibug68",
              fps=30.0, image_size=np.array([640, 480]))
-    code, _, err = _run(capsys, lm, "--rig", bare, "--out", out, "--no-preview")
+    code, _, err = _run(capsys, lm, "--rig", bare, "--drive", "direct", "--out", out,
+                        "--no-preview")
     assert code == 2 and "ibug68" in err and err.count("\n") == 1
 
 

@@ -44,6 +44,7 @@ __all__ = [
     "FACS_UNITS",
     "parse_name",
     "concept",
+    "arkit_key",
     "arkit_name",
     "facs_name",
     "name_map",
@@ -111,9 +112,28 @@ def parse_name(name: str) -> tuple[str, str, str | None] | None:
     ``vocabulary`` is ``"arkit"`` (``base`` the ARKit base name, e.g. ``"eyeBlink"``) or
     ``"facs"`` (``base`` the code, e.g. ``"AU12"``); ``side`` is ``"L"``, ``"R"`` or ``None``.
     Case and side spelling are free: ``eyeBlink_L``, ``EyeBlinkLeft``, ``eyeBlink.L``,
-    ``AU12L``, ``au12_left``. Returns ``None`` for a name in neither vocabulary.
+    ``AU12L``, ``au12_left``, and so are exporters' prefixes (``blendShape1.jawOpen``,
+    ``Face:jawOpen``, ``BS_jawOpen``). Returns ``None`` for a name in neither vocabulary.
     """
     n = str(name).strip()
+    parsed = _parse_bare(n)
+    if parsed is None:
+        # exporters' prefixes: Maya's ``blendShape1.``, ``Face:``, ``mesh|``, ``BS_``
+        for sep in (".", ":", "|", "/"):
+            if sep in n:
+                parsed = _parse_bare(n.rsplit(sep, 1)[1])
+                if parsed is not None:
+                    break
+        m = _PREFIX.match(n)
+        if parsed is None and m:
+            parsed = _parse_bare(m["rest"])
+    return parsed
+
+
+_PREFIX = re.compile(r"^(?:bs|blendshape|shape|morph|target)[_\-]?\d*[_\-.]?(?P<rest>.+)$", re.I)
+
+
+def _parse_bare(n: str) -> tuple[str, str, str | None] | None:
     m = _FACS_RE.match(n)
     if m:
         return "facs", f"AU{int(m['num'])}", _side(m["side"])
@@ -124,6 +144,17 @@ def parse_name(name: str) -> tuple[str, str, str | None] | None:
         base = _ARKIT_LOWER[m["base"].lower()]
         return "arkit", base, _side(m["side"])
     return None
+
+
+def arkit_key(name: str) -> tuple[str, str | None] | None:
+    """``(base, side)`` of an ARKit-style name, the same for every spelling of one shape,
+    or ``None`` for a name that is not one.
+
+    >>> arkit_key("eyeBlink_L"), arkit_key("blendShape1.EyeBlinkLeft"), arkit_key("AU45L")
+    (('eyeBlink', 'L'), ('eyeBlink', 'L'), None)
+    """
+    p = parse_name(name)
+    return None if p is None or p[0] != "arkit" else (p[1], p[2])
 
 
 def concept(name: str) -> tuple[str, str | None] | None:

@@ -24,6 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
+    from torchface.io.rig_checks import UNITS, check_units
     from torchface.io.rigs import load_rig
 
     rig = load_rig(args.rig, units=args.units, mesh=args.mesh)
@@ -47,6 +48,11 @@ def run(args) -> int:
     dec = max(2, 3 - math.floor(math.log10(max(width, 1e-30))))
     ext = " x ".join(f"{b - a:.{dec}f}" for a, b in zip(lo, hi, strict=True))
     print(f"  extent:    {ext} {rig.units} (x, y, z)")
+    if rig.units in UNITS:
+        check = check_units(args.rig, rig, warn=False) or "ok"
+    else:
+        check = "not checked (units unknown: declare them with --units)"
+    print(f"  units check: {check}")
     print("  shapes (largest vertex displacement):")
     disp = rig.deltas.norm(dim=-1).amax(-1)
     for i, name in enumerate(rig.names):

@@ -32,9 +32,18 @@ tracked causally (see docs/video-guide.md).
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("source", help="video file, image, folder of images, or landmark file")
-    parser.add_argument("--rig", default="builtin",
-                        help="rig: .npz, ICT FaceKit folder, folder of OBJs, or 'builtin' "
-                             "(default)")
+    parser.add_argument("--rig", default="ict", metavar="AVATAR",
+                        help="the avatar to drive: .npz, .glb/.gltf, ICT FaceKit folder, folder "
+                             "of OBJs or 'builtin'; the face is tracked on the shipped tracking "
+                             "face (default 'ict': that face itself) and the avatar driven "
+                             "from it (--drive)")
+    parser.add_argument("--drive", choices=("auto", "names", "facs", "transfer", "direct"),
+                        default="auto",
+                        help="how --rig is driven: by its ARKit shape names, by FACS Action "
+                             "Units, by transfer (registered onto the tracking face, its own "
+                             "shapes fitted per frame), or direct (the avatar itself fitted "
+                             "to the landmarks, without the tracking face's read-out); auto "
+                             "(default) picks names, facs or transfer from its shape names")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--smooth", type=number(float, min=0, max=1000,
                                                 why="frames; the smoothing window grows with it"),
@@ -181,13 +190,31 @@ def run(args) -> int:
     return 0
 
 
-def track_clip(args, *, rig=None, tracker=None) -> dict:
+def load_rigs(args):
+    """``(tracking rig, driver or None)`` of ``--rig`` / ``--drive`` / ``--units`` /
+    ``--mesh`` (:func:`torchface.retarget.drive.tracking_rigs`), with the driver's one-line
+    summary on stderr."""
+    import sys
+
+    from torchface.retarget.drive import tracking_rigs
+
+    rig, driver = tracking_rigs(args.rig, drive=getattr(args, "drive", "auto"),
+                                units=args.units, mesh=args.mesh)
+    if driver is not None:
+        print(f"torchface track: driving {args.rig} by {driver.report.summary()}",
+              file=sys.stderr)
+    return rig, driver
+
+
+def track_clip(args, *, rig=None, driver=None, tracker=None) -> dict:
     """Everything ``torchface track`` does for one clip, from its parsed arguments.
 
     ``torchface batch`` calls this for each clip so that a batch gives the same weights as
-    single runs. ``rig`` (a loaded :class:`~torchface.core.rig.BlendshapeRig`) and ``tracker``
-    (a :class:`~torchface.video.FaceTracker`, reset by the caller) let a worker reuse what it
-    loaded for earlier clips; by default both are made from ``args``.
+    single runs. ``rig`` (a loaded :class:`~torchface.core.rig.BlendshapeRig`, the rig
+    tracked), ``driver`` (its :class:`~torchface.retarget.drive.AvatarDriver`, or ``None``) and
+    ``tracker`` (a :class:`~torchface.video.FaceTracker`, reset by the caller) let a worker
+    reuse what it loaded for earlier clips; by default they are made from ``args``
+    (:func:`load_rigs`).
 
     Returns:
         dict with ``frames`` (rows in ``weights.csv``), ``faces`` (rows with a face) and
@@ -201,7 +228,6 @@ def track_clip(args, *, rig=None, tracker=None) -> dict:
     from torchface.cli import CommandError
     from torchface.cli._safety import OutputLock, check_output_files, prepare_out
     from torchface.cli.track_run import OUTPUTS, run_locked
-    from torchface.io.rigs import load_rig
 
     source = Path(args.source)
     if not source.exists():
@@ -210,7 +236,7 @@ def track_clip(args, *, rig=None, tracker=None) -> dict:
     if out.exists() and not out.is_dir():
         raise CommandError(f"--out {out} is a file, not a folder")
     if rig is None:
-        rig = load_rig(args.rig, units=args.units, mesh=args.mesh)
+        rig, driver = load_rigs(args)
     src = _open_source(args, source)
     created = not out.exists()
     prepare_out(out)
@@ -223,7 +249,7 @@ def track_clip(args, *, rig=None, tracker=None) -> dict:
         raise
     try:
         check_output_files(out, OUTPUTS)
-        return run_locked(args, rig, source, src, out, tracker, lock.took_over)
+        return run_locked(args, rig, source, src, out, tracker, lock.took_over, driver=driver)
     finally:
         lock.release()
         if created:

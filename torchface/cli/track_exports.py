@@ -76,9 +76,10 @@ def export_names(out, rig, csv_path, kind: str) -> None:
             writer.close()
 
 
-def export_streamed(out, rig, csv_path, T, fps, yfov):
+def export_streamed(out, rig, csv_path, T, fps, yfov, face=None):
     """glb, curves.png and live_link.csv from weights.csv block by block: memory independent
-    of the track's length."""
+    of the track's length. ``face``: ``(tracking rig, its weights CSV)`` for Live Link where
+    an avatar is driven (default ``(rig, csv_path)``)."""
     from torchface.cli._safety import atomic_path
     from torchface.export.csv import has_live_link, iter_weights_csv, write_live_link_csv
     from torchface.export.gltf_stream import write_animation_glb_stream
@@ -99,17 +100,21 @@ def export_streamed(out, rig, csv_path, T, fps, yfov):
             fps=fps, yfov=yfov)
     with atomic_path(out / "curves.png") as tmp, _plot_memory():
         write_curves_png(tmp, w, rig.names, t, f)
-    wrote_ll = has_live_link(rig.names)
+    ll_rig, ll_csv = face or (rig, csv_path)
+    wrote_ll = has_live_link(ll_rig.names)
     if wrote_ll:
         with atomic_path(out / "live_link.csv") as tmp:
-            for i, d in enumerate(rows(csv_path)):
-                write_live_link_csv(tmp, rig.names, d["time_s"], d["weights"], d["pose"], fps,
-                                    append=i > 0)
+            for i, d in enumerate(rows(ll_csv)):
+                write_live_link_csv(tmp, ll_rig.names, d["time_s"], d["weights"], d["pose"],
+                                    fps, append=i > 0)
     return n_found[0], wrote_ll
 
 
-def export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc, preview_frames=None):
-    """All exports with the preview video (which needs every frame's landmarks anyway)."""
+def export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc, preview_frames=None,
+                 face=None):
+    """All exports with the preview video (which needs every frame's landmarks anyway).
+    ``face``: ``(tracking rig, its weights CSV)`` where an avatar (``rig``) is driven: Live
+    Link and the preview's overlay are the tracking face's, its side panel the avatar."""
     import numpy as np
     import torch
 
@@ -120,6 +125,8 @@ def export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc, preview_frame
 
     data = read_weights_csv(csv_path)
     found = data["face_found"]
+    face_rig, face_csv = face or (rig, csv_path)
+    fdata = data if face_csv == csv_path else read_weights_csv(face_csv)
     with atomic_path(out / "animation.glb") as tmp:
         write_animation_glb(tmp, rig, data["weights"], pose=data["pose"], fps=fps,
                             times=data["time_s"], yfov=yfov)
@@ -127,8 +134,8 @@ def export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc, preview_frame
     with atomic_path(out / "curves.png") as tmp, _plot_memory():
         write_curves_png(tmp, w, rig.names, t, f)
     with atomic_path(out / "live_link.csv") as tmp:
-        wrote_ll = write_live_link_csv(tmp, rig.names, data["time_s"], data["weights"],
-                                       data["pose"], fps)
+        wrote_ll = write_live_link_csv(tmp, face_rig.names, fdata["time_s"],
+                                       fdata["weights"], fdata["pose"], fps)
     lm = fit = None
     if acc["frames"]:
         frames = np.concatenate(acc["frames"])
@@ -142,14 +149,15 @@ def export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc, preview_frame
         # frames from an earlier run (--resume): their fitted landmarks from the CSV
         miss = ~np.isfinite(fit).all((1, 2))
         if miss.any():
-            w_m = torch.from_numpy(data["weights"][miss]).to(rig.dtype)
-            p_m = torch.from_numpy(data["pose"][miss]).to(rig.dtype)
+            w_m = torch.from_numpy(fdata["weights"][miss]).to(face_rig.dtype)
+            p_m = torch.from_numpy(fdata["pose"][miss]).to(face_rig.dtype)
             fit[miss] = sol.project_fitted(p_m, w_m).numpy()
     with atomic_path(out / "preview.mp4") as tmp:
         images = info.get("frame_source")
         if images is None:  # --faces all: a face's landmarks, drawn over the source's frames
             images = preview_frames
-        write_preview(tmp, rig, data["weights"], data["pose"], sol.camera,
+        write_preview(tmp, face_rig, fdata["weights"], fdata["pose"], sol.camera,
                       info["image_size"], fps=fps, frames=images,
-                      face_found=found, landmarks=lm, fitted=fit, progress=None)
+                      face_found=found, landmarks=lm, fitted=fit, progress=None,
+                      panel=None if face is None or face_rig is rig else (rig, data["weights"]))
     return int(found.sum()), wrote_ll

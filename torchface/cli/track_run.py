@@ -14,7 +14,9 @@ __all__ = ["DERIVED", "OUTPUTS", "run_locked"]
 #: everything a run writes into OUT (removed before a fresh run, so none is left over)
 OUTPUTS = ("weights.csv", "live_link.csv", "animation.glb", "preview.mp4", "curves.png",
            "track_state.npz", "run.json", "weights_arkit.csv", "weights_facs.csv",
-           "confidence.csv")
+           "confidence.csv", "face_weights.csv")
+#: the tracking face's own weights, beside the avatar's weights.csv when an avatar is driven
+FACE_CSV = "face_weights.csv"
 #: what is rebuilt from weights.csv at the end of every run (removed first on --resume too)
 DERIVED = ("live_link.csv", "animation.glb", "preview.mp4", "curves.png", "weights_arkit.csv",
            "weights_facs.csv")
@@ -80,19 +82,23 @@ def _calibration_of(state) -> dict:
 
 class _Begun(NamedTuple):
     """Where a run starts: its ``weights.csv`` writer, the first frame to track, the neutral
-    of the run it resumes (``None`` for a fresh run), whether it resumes, and the rest of the
-    resumed run's calibration (:func:`_calibration_of`)."""
+    of the run it resumes (``None`` for a fresh run), whether it resumes, the rest of the
+    resumed run's calibration (:func:`_calibration_of`), and the ``face_weights.csv`` writer
+    of a driven avatar (else ``None``)."""
 
     writer: object
     start: int
     neutral: object
     resuming: bool
     calibration: dict = {}
+    face_writer: object = None
 
 
-def run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> dict:
+def run_locked(args, rig, source, src, out, tracker=None, took_over=None, driver=None) -> dict:
     """Track ``src`` (a path or a landmark stream of ``source``) with ``rig`` into ``out``,
-    which the caller has locked (``took_over``: the holder of a stale lock it took over).
+    which the caller has locked (``took_over``: the holder of a stale lock it took over);
+    ``driver`` (:class:`~torchface.retarget.drive.AvatarDriver`): the avatar driven from
+    ``rig``'s weights, whose weights go to ``weights.csv`` (``rig``'s to ``face_weights.csv``).
 
     Returns:
         dict with ``frames``, ``faces`` and ``out`` (see :func:`~torchface.cli.track.track_clip`).
@@ -103,7 +109,7 @@ def run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> dic
     from torchface.cli._safety import describe_holder
 
     settings = _settings(args)
-    begun = _begin(args, rig, source, src, out, settings)
+    begun = _begin(args, rig, source, src, out, settings, driver)
     if took_over:
         print(f"torchface track: note: took over the lock of a run that is gone "
               f"({describe_holder(took_over)})", file=sys.stderr)
@@ -116,11 +122,11 @@ def run_locked(args, rig, source, src, out, tracker=None, took_over=None) -> dic
     if begun.neutral is not None:
         extra.pop("neutral", None)
         extra.update(begun.calibration)
-    info, acc = _track(args, rig, src, out, tracker, begun, settings, extra)
-    return _finish(args, rig, src, out, begun.writer, info, acc)
+    info, acc = _track(args, rig, src, out, tracker, begun, settings, extra, driver)
+    return _finish(args, rig, src, out, begun.writer, info, acc, driver)
 
 
-def _begin(args, rig, source, src, out, settings) -> _Begun:
+def _begin(args, rig, source, src, out, settings, driver=None) -> _Begun:
     """A fresh run: its outputs cleared, ``run.json`` written, a new ``weights.csv``; with
     ``--resume``: the same run checked against ``run.json``, the rebuilt outputs cleared and
     ``weights.csv`` continued, with the neutral and camera of ``track_state.npz``."""
@@ -149,9 +155,12 @@ def _begin(args, rig, source, src, out, settings) -> _Begun:
     manifest = {
         "version": 1, "command": "track",
         "source": source_fingerprint(source),
-        "rig": {"spec": str(args.rig), "sha256": rig_fingerprint(rig)},
+        "rig": {"spec": str(args.rig),
+                "sha256": rig_fingerprint(rig if driver is None else driver.avatar)},
         "options": options,
+        "drive": _drive_record(args, rig, driver),
     }
+    names = rig.names if driver is None else driver.names
 
     neutral, start, calibration = None, 0, {}
     resuming = bool(args.resume and csv_path.exists())
@@ -165,7 +174,17 @@ def _begin(args, rig, source, src, out, settings) -> _Begun:
             raise CommandError(f"cannot resume {out}: {why}; run again without --resume or "
                                "with the same source, rig and options")
         remove_outputs(out, DERIVED)
-        writer = WeightsCSVWriter(csv_path, rig.names, resume=True)
+        writer = WeightsCSVWriter(csv_path, names, resume=True)
+        face_writer = None
+        if driver is not None:
+            face_writer = WeightsCSVWriter(out / FACE_CSV, rig.names, resume=True)
+            if face_writer.next_frame != writer.next_frame:  # killed between the two writes
+                stop = min(face_writer.next_frame, writer.next_frame)
+                writer.close()
+                face_writer.close()
+                writer = WeightsCSVWriter(csv_path, names, resume=True, stop_at=stop)
+                face_writer = WeightsCSVWriter(out / FACE_CSV, rig.names, resume=True,
+                                               stop_at=stop)
         start = writer.next_frame
         if state_path.exists():
             try:
@@ -175,6 +194,8 @@ def _begin(args, rig, source, src, out, settings) -> _Begun:
                     camera = np.array(st["camera"]) if "camera" in st.files else None
             except Exception as exc:  # noqa: BLE001 - any damage is the same one line
                 writer.close()
+                if face_writer is not None:
+                    face_writer.close()
                 raise CommandError(
                     f"cannot resume {out}: {state_path.name} is damaged ({type(exc).__name__}: "
                     f"{exc}); run again without --resume") from None
@@ -185,11 +206,22 @@ def _begin(args, rig, source, src, out, settings) -> _Begun:
             print(f"torchface track: nothing to resume in {out}; starting afresh", file=sys.stderr)
         remove_outputs(out, OUTPUTS)
         write_text_atomic(out / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
-        writer = WeightsCSVWriter(csv_path, rig.names)
-    return _Begun(writer, start, neutral, resuming, calibration)
+        writer = WeightsCSVWriter(csv_path, names)
+        face_writer = None if driver is None else WeightsCSVWriter(out / FACE_CSV, rig.names)
+    return _Begun(writer, start, neutral, resuming, calibration, face_writer)
 
 
-def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra):
+def _drive_record(args, rig, driver) -> dict:
+    """How the avatar is driven, for ``run.json``: the mode and what matched."""
+    from torchface.cli._safety import rig_fingerprint
+
+    if driver is None:
+        mode = "direct" if getattr(args, "drive", "auto") == "direct" else "none"
+        return {"mode": mode, "tracking_face": rig_fingerprint(rig)}
+    return {**driver.report.to_dict(), "tracking_face": rig_fingerprint(rig)}
+
+
+def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra, driver=None):
     """The tracking loop: rows of ``weights.csv`` and ``confidence.csv`` as chunks finish,
     ``track_state.npz`` after the first chunk of a fresh run. Returns the tracker's ``info``
     and, unless ``--no-preview``, every frame's landmarks (``acc``) for the preview."""
@@ -223,8 +255,14 @@ def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra):
                                 **{"neutral": neutral, **extra}, progress=None, info=info):
             if n_rows == 0 and neutral is None:
                 _save_state(out / "track_state.npz", info, settings)
-            writer.write(chunk.frames, chunk.times, chunk.face_found, chunk.pose,
-                         chunk.weights)
+            if driver is None:
+                writer.write(chunk.frames, chunk.times, chunk.face_found, chunk.pose,
+                             chunk.weights)
+            else:  # the tracking face's row first: on resume the avatar's never runs ahead
+                begun.face_writer.write(chunk.frames, chunk.times, chunk.face_found,
+                                        chunk.pose, chunk.weights)
+                writer.write(chunk.frames, chunk.times, chunk.face_found,
+                             driver.pose(chunk.pose), driver(chunk.weights))
             if conf is None:
                 from torchface.export.confidence import ConfidenceCSVWriter
                 from torchface.video.tracker import EYE_CORNERS
@@ -245,6 +283,8 @@ def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra):
         ok = True
     finally:
         writer.close()
+        if begun.face_writer is not None:
+            begun.face_writer.close()
         if not ok and n_rows == 0 and not begun.resuming:
             # a run that tracked nothing leaves nothing behind
             remove_outputs(out, OUTPUTS)
@@ -288,7 +328,7 @@ def _save_state(state_path, info, settings) -> None:
                  **{k: np.asarray(v) for k, v in settings.items()})
 
 
-def _finish(args, rig, src, out, writer, info, acc) -> dict:
+def _finish(args, rig, src, out, writer, info, acc, driver=None) -> dict:
     """The checks and warnings after the loop, the exports, the summary line."""
     import sys
 
@@ -313,16 +353,19 @@ def _finish(args, rig, src, out, writer, info, acc) -> dict:
     fps = float(info["fps"])
     yfov = 2.0 * float(np.arctan(info["image_size"][1] / (2.0 * float(sol.camera[1, 1]))))
 
+    # the avatar's weights.csv drives the glb and curves; the tracking face's gives Live Link
+    avatar = rig if driver is None else driver.avatar
+    face = (rig, csv_path if driver is None else out / FACE_CSV)
     if args.no_preview:
-        n_found, wrote_ll = export_streamed(out, rig, csv_path, T, fps, yfov)
+        n_found, wrote_ll = export_streamed(out, avatar, csv_path, T, fps, yfov, face=face)
     else:
-        n_found, wrote_ll = export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc,
-                                         getattr(args, "_preview_frames", None))
+        n_found, wrote_ll = export_whole(out, avatar, csv_path, T, fps, yfov, sol, info, acc,
+                                         getattr(args, "_preview_frames", None), face=face)
     if n_found == 0:
         print(f"torchface track: warning: no face found in any of the {T} frames",
               file=sys.stderr)
     if args.names is not None:
-        export_names(out, rig, csv_path, args.names)
+        export_names(out, *face, args.names)
     extra = ", live_link.csv" if wrote_ll else ""
     print(f"tracked {T} frames ({n_found} with a face) -> {out}/weights.csv{extra}, "
           f"animation.glb, curves.png" + ("" if args.no_preview else ", preview.mp4"))

@@ -59,6 +59,8 @@ class WeightsCSVWriter:
         names: the rig's shape names (columns after the pose, in rig order).
         resume: continue an existing file (its header must match); otherwise the file is
             created (or overwritten).
+        stop_at: with ``resume``, drop the rows from this frame on (a file written beside
+            another that stopped earlier).
 
     Attributes:
         next_frame: the first frame index not yet in the file (0 for a new file).
@@ -71,13 +73,14 @@ class WeightsCSVWriter:
         ...     out.write(frames, times, found, pose, weights)
     """
 
-    def __init__(self, path, names: Sequence[str], *, resume: bool = False) -> None:
+    def __init__(self, path, names: Sequence[str], *, resume: bool = False,
+                 stop_at: int | None = None) -> None:
         self.path = Path(path)
         self.names = [str(n) for n in names]
         self.header = ",".join([*_LEAD, *self.names])
         self.next_frame = 0
         if resume and self.path.exists() and self.path.stat().st_size > 0:
-            self._prepare_resume()
+            self._prepare_resume(stop_at)
             self._file = open(self.path, "a", newline="")
         else:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -85,7 +88,7 @@ class WeightsCSVWriter:
             self._file.write(self.header + "\n")
             self._file.flush()
 
-    def _prepare_resume(self) -> None:
+    def _prepare_resume(self, stop_at: int | None = None) -> None:
         # line by line: a long track's CSV is not read into memory
         ncol = len(self.header.split(","))
         keep, expect, line_no = 0, 0, 0
@@ -119,6 +122,9 @@ class WeightsCSVWriter:
                         f"{self.path}, line {line_no}: frame {fields[0][:20]!r} is not a frame "
                         "number (the file was edited or damaged); run again without "
                         "--resume") from None
+                if stop_at is not None and frame >= stop_at:
+                    torn = True  # rows past the other file's: cut here
+                    break
                 if frame != expect:
                     raise ValueError(
                         f"{self.path}, line {line_no}: frame {frame} where frame {expect} "

@@ -124,7 +124,7 @@ class _Composer:
     """
 
     def __init__(self, rig, weights, pose, camera, image_size, face_found, landmarks, fitted,
-                 max_height: int) -> None:
+                 max_height: int, panel=None) -> None:
         import torch
 
         from torchface.geometry.camera import fit_camera
@@ -153,10 +153,22 @@ class _Composer:
                               stacklevel=3)
             else:
                 self.renderer = PreviewRenderer(rig, channels="bgr")
-                self.side_cam = fit_camera(rig.neutral, (self.panel, self.panel),
+                self.side = self._panel(rig, weights, panel, PreviewRenderer)
+                self.side_cam = fit_camera(self.side[0].neutral, (self.panel, self.panel),
                                            margin=0.08)
         self.gaze = gaze_offsets(_np(weights), list(rig.names))
         self.failed: list = []
+
+    def _panel(self, rig, weights, panel, renderer_class):
+        """``(rig, weights, renderer, gaze)`` of the side panel: ``panel``'s avatar or ``rig``."""
+        import torch
+
+        if panel is None or not panel[0].faces.numel():
+            return rig, self.W, self.renderer, None
+        avatar, w = panel
+        w = torch.as_tensor(_np(w), dtype=avatar.dtype)
+        return avatar, w, renderer_class(avatar, channels="bgr"), gaze_offsets(
+            _np(w), list(avatar.names))
 
     @property
     def size(self) -> tuple[int, int]:
@@ -176,6 +188,7 @@ class _Composer:
         with torch.no_grad():
             verts = self.rig(self.W[t])
         g = None if self.gaze is None else self.gaze[t]
+        side_rig, side_w, side_renderer, side_gaze = self.side
         if self.found[t]:
             cam = PinholeCamera.from_pose(self.P[t], self.K, scale=self.s)
             self.renderer.render(verts, cam, (self.w1, self.h1), background=left, gaze=g,
@@ -183,7 +196,11 @@ class _Composer:
         # the rig, head rotation only, framed once for the whole video
         rot = OrthographicCamera(scale=self.side_cam.scale, center=self.side_cam.center,
                                  rotation=axis_angle_to_matrix(self.P[t, :3]).float())
-        self.renderer.render(verts, rot, (self.panel, self.panel), background=right, gaze=g,
+        if side_rig is not self.rig:
+            with torch.no_grad():
+                verts = side_rig(side_w[t].nan_to_num(0.0))
+            g = None if side_gaze is None else side_gaze[t]
+        side_renderer.render(verts, rot, (self.panel, self.panel), background=right, gaze=g,
                              inplace=True)
 
     def __call__(self, t: int, image) -> np.ndarray:
@@ -233,6 +250,7 @@ def write_preview(
     progress: bool | None = False,
     workers: int | None = None,
     progress_stream=None,
+    panel=None,
 ) -> Path:
     """Write the preview video.
 
@@ -257,6 +275,8 @@ def write_preview(
         progress: ``None``: a bar on a terminal, plain lines otherwise; ``False``: silent.
         workers: rendering threads (default: the CPU count, at most 4).
         progress_stream: where progress lines go (default stderr).
+        panel: ``(avatar rig, its weights (T, M))`` to show on the right instead of ``rig``
+            (an avatar driven from ``rig``'s weights).
 
     Returns:
         The path written.
@@ -272,7 +292,7 @@ def write_preview(
     from torchface.video.progress import Progress
 
     compose = _Composer(rig, weights, pose, camera, image_size, face_found, landmarks, fitted,
-                        max_height)
+                        max_height, panel)
     T = compose.W.shape[0]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,8 @@ dtypes (numbers only), shapes, index ranges and what the rig itself refuses (NaN
 of the neutral), each problem one ``ValueError`` naming the file; :func:`check_range` and
 :func:`warn_zero_shapes` look at the rig built, for the dtype asked for;
 :func:`check_vertex_order` catches a shape file whose vertices are in another order than
-the neutral's.
+the neutral's; :func:`check_units` warns of a face whose size is far from a human face's in
+the units it declares.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ __all__ = [
     "UNITS",
     "build_rig",
     "check_range",
+    "check_units",
     "check_vertex_order",
     "numeric_array",
     "vertex_index_array",
@@ -34,6 +36,80 @@ MAX_RIG_BYTES = 4 << 30
 
 #: length units a rig may declare
 UNITS = ("m", "cm", "mm")
+
+
+#: metres per declared unit
+_METRES = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+_UNIT_WORDS = {"m": "metres", "cm": "centimetres", "mm": "millimetres"}
+
+#: plausible sizes in metres, and a typical one (for the choice between units): the outer eye
+#: corners (iBUG 68 points 36 and 45) are 9-10 cm apart on a human (8.9 cm on the ICT face,
+#: 9.2 cm on the built-in rig); a face region spans 15-25 cm and a whole head 20-35 cm across.
+#: Each range spans less than a factor 10, so at most one of m / cm / mm fits.
+EYE_RANGE_M = (0.04, 0.25, 0.095)
+FACE_RANGE_M = (0.05, 0.80, 0.22)
+
+
+def _face_measures(rig: BlendshapeRig) -> list[tuple[float, str, tuple]]:
+    """``(size in the rig's units, what was measured, plausible range in metres)``, most
+    trusted first: the outer-eye-corner distance (``ibug68`` landmarks), the largest extent
+    of the region the shapes move (a face even on a whole-body mesh), the neutral's largest
+    extent."""
+    v = rig.neutral.detach().double().cpu()
+    out = []
+    lm = rig.landmarks.get("ibug68")
+    if lm is not None and lm.numel() == 68:
+        i, j = int(lm[36]), int(lm[45])
+        if max(i, j) < len(v):
+            out.append((float((v[i] - v[j]).norm()), "between the outer eye corners",
+                        EYE_RANGE_M))
+    motion = rig.deltas.detach().double().cpu().norm(dim=-1).amax(0)
+    top = float(motion.max()) if motion.numel() else 0.0
+    if top > 0:
+        moved = v[motion > 0.01 * top]
+        out.append((float((moved.amax(0) - moved.amin(0)).max()), "across", FACE_RANGE_M))
+    if len(v):
+        out.append((float((v.amax(0) - v.amin(0)).max()), "across", FACE_RANGE_M))
+    return [m for m in out if m[0] > 0 and np.isfinite(m[0])]
+
+
+def check_units(where, rig: BlendshapeRig, *, warn: bool = True) -> str | None:
+    """Whether the face's size is a human face's in the units the rig declares (``rig.units``,
+    ``"m"``, ``"cm"`` or ``"mm"``; ``"unknown"`` is not checked).
+
+    Measured, most trusted first: the outer-eye-corner distance where the rig has ``ibug68``
+    landmarks (plausible 4-25 cm), the largest extent of the region the shapes move and the
+    neutral's largest extent (plausible 5-80 cm: a face region to a whole head, a
+    whole-body avatar's face). The declared unit is fine when any measure is plausible in it.
+    Otherwise, where another of m / cm / mm makes one plausible, one ``UserWarning`` (when
+    ``warn``) names it and ``units=`` / ``--units`` to declare it. A face that no unit makes
+    plausible (a toy or non-human mesh) is not warned of. Positions are never rescaled: units
+    are a label.
+
+    Returns:
+        the warning's text, or ``None`` when the size is plausible (or cannot be judged).
+    """
+    declared = rig.units
+    if declared not in _METRES:
+        return None
+    measures = _face_measures(rig)
+
+    def fits(size, rng, unit):
+        return rng[0] <= size * _METRES[unit] <= rng[1]
+
+    if not measures or any(fits(s, rng, declared) for s, _, rng in measures):
+        return None
+    for size, what, rng in measures:
+        cands = [u for u in _METRES if u != declared and fits(size, rng, u)]
+        if cands:
+            best = min(cands, key=lambda u: abs(np.log(size * _METRES[u] / rng[2])))
+            msg = (f"{where}: the face measures {size:.3g} {declared} {what} in its declared "
+                   f"units ({declared}); it looks like {_UNIT_WORDS[best]}: load it with "
+                   f"units={best!r} (CLI: --units {best})")
+            if warn:
+                warnings.warn(msg, UserWarning, stacklevel=3)
+            return msg
+    return None
 
 
 def check_range(where, rig: BlendshapeRig, dtype) -> None:

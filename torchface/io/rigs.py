@@ -10,7 +10,9 @@ Formats read by :func:`load_rig`:
   ``vertex_indices.json``, one OBJ per expression; a partial kit loads the expressions present);
 * a folder of OBJ files: ``neutral.obj`` (any case: ``Neutral.obj``) plus one OBJ per shape,
   the file stem is the name; optional ``landmarks.json`` and ``units.txt``;
-* ``"builtin"``: the rig the project makes itself (:mod:`torchface.builtin`).
+* ``"builtin"``: the rig the project makes itself (:mod:`torchface.builtin`);
+* ``"ict"``: the tracking face, the ICT FaceKit face rig shipped in the package
+  (:mod:`torchface.builtin.ict`).
 
 ``landmarks.json`` (OBJ folders) is either an object ``{"ibug68": [ids...], "eyes": [...]}``
 (landmark set name -> 0-based vertex indices) or a plain list of 68 indices, the iBUG 68
@@ -42,6 +44,7 @@ from torchface.io.rig_checks import (
     UNITS,
     build_rig,
     check_range,
+    check_units,
     check_vertex_order,
     warn_zero_shapes,
 )
@@ -80,7 +83,7 @@ def load_rig(
 
     Args:
         path: a ``.npz`` file, a ``.glb`` / ``.gltf`` file, an ICT FaceKit ``FaceXModel``
-            folder, a folder of OBJs, or ``"builtin"``.
+            folder, a folder of OBJs, ``"builtin"`` or ``"ict"`` (the shipped tracking face).
         expressions: for folders, load only these shapes (in this order; a missing one is an
             error); default all (for the ICT kit, every expression its ``vertex_indices.json``
             lists whose OBJ is present, with a warning naming the missing ones).
@@ -104,7 +107,9 @@ def load_rig(
 
     Warns:
         UserWarning: shapes that do not move any vertex (all-zero deltas); expressions of a
-        partial ICT kit that are missing.
+        partial ICT kit that are missing; a face whose size is far from a human face's in
+        its declared units (naming the likely unit and ``units=``; see
+        :func:`~torchface.io.rig_checks.check_units`).
     """
     if units is not None and units not in UNITS:
         raise ValueError(f"units must be one of {UNITS}, got {units!r}")
@@ -113,6 +118,11 @@ def load_rig(
 
         rig = load_builtin_rig()
         where = "builtin"
+    elif isinstance(path, str) and path == "ict":
+        from torchface.builtin.ict import load_ict_rig
+
+        rig = load_ict_rig()
+        where = "ict"
     else:
         p = Path(path)
         where = p
@@ -140,10 +150,11 @@ def load_rig(
         else:
             raise ValueError(
                 f"{p}: unknown rig format {p.suffix!r} (expected .npz, .glb, .gltf, a folder "
-                "of OBJs, an ICT FaceKit folder, or 'builtin')"
+                "of OBJs, an ICT FaceKit folder, 'builtin' or 'ict')"
             )
     if units is not None:
         rig.units = units
+    check_units(where, rig)
     check_range(where, rig, dtype)
     warn_zero_shapes(where, rig)
     return rig.to(device=device, dtype=dtype)

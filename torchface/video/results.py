@@ -140,6 +140,33 @@ class TrackResult(TrackChunk):
         """Mean absolute second difference of the weights over face frames (:func:`jitter`)."""
         return jitter(self.weights, self.face_found)
 
+    def drive(self, avatar, mode: str = "auto") -> Tensor:
+        """The avatar's weights ``(T, M)`` (its shape order, on the weights' device and
+        dtype), driven from these weights (:mod:`torchface.retarget.drive`), as
+        ``torchface track --rig AVATAR`` writes them.
+
+        Args:
+            avatar: a :class:`~torchface.core.rig.BlendshapeRig`, a spec
+                :func:`~torchface.io.rigs.load_rig` reads, or an
+                :class:`~torchface.retarget.drive.AvatarDriver` already planned.
+            mode: ``"auto"``, ``"names"``, ``"facs"`` or ``"transfer"`` (for a rig).
+
+        Raises:
+            ValueError: the driver was planned for another tracking rig; what
+                :func:`~torchface.retarget.drive.plan_drive` raises.
+        """
+        from torchface.retarget.drive import AvatarDriver, plan_drive
+
+        driver = avatar
+        if not isinstance(avatar, AvatarDriver):
+            from torchface.video.tracker import as_rig
+
+            driver = plan_drive(self.info.solver.rig, as_rig(avatar), mode)
+        if driver.source_names != list(self.names):
+            raise ValueError("the driver was planned for another tracking rig (its source "
+                             "shape names differ from this result's)")
+        return driver.to(self.weights.device)(self.weights)
+
     @classmethod
     def from_chunks(cls, chunks, **meta) -> TrackResult:
         chunks = list(chunks)

@@ -134,7 +134,7 @@ class SequenceTracker:
             if not 0 <= a < b:
                 raise ValueError(f"neutral_frames must be A:B with 0 <= A < B, got {a}:{b}")
             neutral_frames = (a, b)
-        self.rig = rig
+        self.rig = rig = as_rig(rig)
         self.smooth = float(smooth)
         self.chunk_size = int(chunk_size)
         self.start = int(start)
@@ -542,7 +542,17 @@ class SequenceTracker:
             yield chunk
 
 
-def track_iter(source, rig, *, progress: bool | None = False, info: dict | None = None,
+def as_rig(rig):
+    """A rig, or the rig :func:`~torchface.io.rigs.load_rig` reads from a spec (``"ict"``,
+    a path)."""
+    if isinstance(rig, (str, bytes)) or hasattr(rig, "__fspath__"):
+        from torchface.io.rigs import load_rig
+
+        return load_rig(rig)
+    return rig
+
+
+def track_iter(source, rig="ict", *, progress: bool | None = False, info: dict | None = None,
                **options) -> Iterator[TrackChunk]:
     r"""Track a sequence chunk by chunk, with bounded memory (:class:`SequenceTracker`).
 
@@ -577,7 +587,7 @@ def track_iter(source, rig, *, progress: bool | None = False, info: dict | None 
 
 def track(
     source,
-    rig,
+    rig="ict",
     *,
     smooth: float = 1.0,
     neutral_frame: int | None = None,
@@ -611,7 +621,10 @@ def track(
             landmark track (anything with ``landmarks (T, P, 2|3)``, ``scheme``, ``fps``,
             ``image_size`` and optional ``valid (T,)`` and ``camera (3, 3)``, e.g. a
             :class:`torchface.video.LandmarkTrack`).
-        rig: the :class:`~torchface.core.rig.BlendshapeRig` to drive.
+        rig: the :class:`~torchface.core.rig.BlendshapeRig` to fit, or a spec
+            :func:`~torchface.io.rigs.load_rig` reads; default ``"ict"``, the shipped tracking
+            face (the one the read-out and the video defaults are for). Drive an avatar from
+            the result with :meth:`TrackResult.drive`.
         smooth: temporal smoothing time scale in frames (0: off).
         neutral_frame: a frame showing the person's neutral face.
         neutral_frames: ``(a, b)``: frames ``a <= i < b`` show the neutral face (default: the
@@ -671,11 +684,12 @@ def track(
             scheme, a rig without the needed landmarks, bad options.
 
     Example:
-        >>> result = track("face.mp4", load_rig("ict_face.npz"))         # doctest: +SKIP
+        >>> result = track("face.mp4")                                    # doctest: +SKIP
         >>> result.weights.shape, result.pose.shape                       # doctest: +SKIP
         (torch.Size([472, 53]), torch.Size([472, 6]))
     """
     info: dict = {}
+    rig = as_rig(rig)
     chunks = list(track_iter(
         source, rig, smooth=smooth, neutral_frame=neutral_frame, neutral_frames=neutral_frames,
         solver=solver, lam=lam, gamma=gamma, focal=focal, fov=fov, scheme=scheme,
