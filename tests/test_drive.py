@@ -257,3 +257,70 @@ def test_track_a_real_clip_with_nothing_but_the_package(tmp_path, capsys, feat_m
         assert "readout_mean" in st.files or any(k.startswith("readout_") for k in st.files)
     run = json.loads((tmp_path / "wolfgang" / "run.json").read_text())
     assert run["rig"]["spec"] == "ict" and run["drive"]["mode"] == "none"
+    # the built-in rig driven from it (as --rig builtin writes it): shut eyes close its lids
+    import torchface
+
+    builtin = torchface.load_rig("builtin")
+    au = plan_drive(torchface.load_rig("ict"), builtin)(torch.as_tensor(W)).numpy()
+    lids = [builtin.names.index("AU45L"), builtin.names.index("AU45R")]
+    assert au[20:60][:, lids].mean() >= 0.6
+
+
+@pytest.mark.slow
+def test_builtin_rig_driven_from_a_face_at_rest(tmp_path, capsys, feat_media, models_dir):
+    """single_face.mp4 holds a man at rest for its first 16 frames (viewed), then smiling:
+    the built-in rig driven from it rests there, nothing near a bound, and smiles after."""
+    from torchface.export.csv import read_weights_csv
+
+    out = tmp_path / "sf"
+    code, _, err = _run(capsys, feat_media / "single_face.mp4", "--rig", "builtin", "--out",
+                        out, "--no-preview")
+    assert code == 0, err
+    d = read_weights_csv(out / "weights.csv")
+    W, names = d["weights"], d["names"]
+    assert W[:16].max() < 0.5 and not (W[:16] >= 0.999).any(), W[:16].max()
+    smile = [names.index("AU12L"), names.index("AU12R")]
+    assert W[30:70][:, smile].mean() > 0.8 > W[:16][:, smile].max() + 0.5
+
+
+def test_track_drives_an_arkit_gltf_avatar(tmp_path, capsys, face_file, remeshed_avatar):
+    """A glTF avatar with Apple's ARKit names behind a Maya prefix, in centimetres written as
+    glTF metres: the units warning names the fix, ``--units cm`` takes it, the names path
+    drives it, and the outputs are in its terms (its names in weights.csv, its mesh and
+    morph targets in animation.glb)."""
+    from torchface.export.csv import read_weights_csv
+    from torchface.export.gltf import write_animation_glb
+    from torchface.io.rigs import load_rig
+
+    W_true, path = face_file
+    src = remeshed_avatar
+    cm = BlendshapeRig(src.neutral / 10, src.deltas / 10, src.faces,
+                       ["blendShape1." + (arkit_name(n) or n) for n in _ict_names()], {},
+                       units="m")  # centimetre numbers, written as glTF's metres unscaled
+    glb = write_animation_glb(tmp_path / "avatar.glb", cm, np.zeros((1, cm.num_shapes)),
+                              fps=30.0)
+    with pytest.warns(UserWarning, match="centimetres"):
+        load_rig(glb)
+    out = tmp_path / "out"
+    code, _, err = _run(capsys, path, "--rig", glb, "--units", "cm", "--out", out,
+                        "--no-preview")
+    assert code == 0, err
+    assert "by names" in err and "looks like" not in err
+    avatar = read_weights_csv(out / "weights.csv")
+    face = read_weights_csv(out / "face_weights.csv")
+    assert avatar["names"] == cm.names
+    i, j = cm.names.index("blendShape1.jawOpen"), face["names"].index("jawOpen")
+    np.testing.assert_allclose(avatar["weights"][:, i], face["weights"][:, j], atol=1e-6)
+    assert np.corrcoef(avatar["weights"][:, i], W_true[:, j].numpy())[0, 1] > 0.9
+    # the pose's translation in the avatar's units (cm, as the tracking face's)
+    np.testing.assert_allclose(avatar["pose"], face["pose"], atol=1e-5)
+    back = load_rig(out / "animation.glb")  # the export in true metres: no warning
+    assert back.names == cm.names and back.num_vertices == cm.num_vertices
+    ext = lambda v: v.amax(0) - v.amin(0)  # noqa: E731 - posed by the first frame, same size
+    torch.testing.assert_close(ext(back.neutral), ext(cm.neutral) / 100, rtol=0.02, atol=1e-3)
+
+
+def _ict_names():
+    import torchface
+
+    return torchface.load_rig("ict").names

@@ -178,3 +178,17 @@ def test_track_live_cli(tmp_path, capsys, feat_media, models_dir):
     assert rows[0].startswith("frame,source_frame,time_s,latency_ms") and len(rows) == 16
     data = read_weights_csv(out / "weights.csv")
     assert len(data["frame"]) == 15 and data["face_found"].all()
+    assert data["names"][0] == "browDown_L"  # the tracking face by default
+
+    # an avatar is driven frame by frame: its AUs in weights.csv, the face's beside
+    out = tmp_path / "live_builtin"
+    code = main(["track", str(feat_media / "single_face.mp4"), "--live", "--max-frames", "8",
+                 "--rig", "builtin", "--out", str(out)])
+    cap = capsys.readouterr()
+    assert code == 0, cap.err
+    avatar, face = read_weights_csv(out / "weights.csv"), read_weights_csv(out / "face_weights.csv")
+    assert avatar["names"][0] == "AU1L" and face["names"][0] == "browDown_L"
+    assert len(avatar["frame"]) == len(face["frame"]) == 8
+    i45, ib = avatar["names"].index("AU45L"), face["names"].index("eyeBlink_L")
+    np.testing.assert_allclose(avatar["weights"][:, i45], face["weights"][:, ib], atol=1e-6)
+    assert (out / "live_link.csv").exists()

@@ -86,10 +86,10 @@ def _alive(pid: int) -> bool:
 
 def file_key(path) -> list:
     """What identifies a file or folder's content cheaply: ``[path, size, mtime_ns]`` (a folder:
-    its file count, total size and newest mtime); ``["builtin"]`` for the built-in rig and
-    ``[path, None]`` for a missing path."""
-    if str(path) == "builtin":
-        return ["builtin"]
+    its file count, total size and newest mtime); ``["builtin"]`` / ``["ict"]`` for the rigs
+    in the package and ``[path, None]`` for a missing path."""
+    if str(path) in ("builtin", "ict"):
+        return [str(path)]
     p = Path(path)
     try:
         if p.is_dir():
@@ -168,18 +168,19 @@ def _one_thread() -> None:
 
 
 def _rig(args):
-    """The clip's rig, loaded as ``torchface track`` loads it, kept while its file and the
+    """The clip's ``(tracking rig, driver)``, loaded as ``torchface track`` loads them
+    (:func:`torchface.retarget.drive.tracking_rigs`), kept while the rig's file and the
     loading options stay the same."""
     units, mesh = getattr(args, "units", None), getattr(args, "mesh", None)
-    key = (tuple(file_key(args.rig)), units, tuple(file_key(mesh)) if mesh else None)
-    rig = _RIGS.get(key)
-    if rig is None:
-        from torchface.io.rigs import load_rig
+    drive = getattr(args, "drive", "auto")
+    key = (tuple(file_key(args.rig)), units, tuple(file_key(mesh)) if mesh else None, drive)
+    rigs = _RIGS.get(key)
+    if rigs is None:
+        from torchface.retarget.drive import tracking_rigs
 
         _RIGS.clear()  # a new version of the rig file replaces the old one
-        extra = {k: v for k, v in (("units", units), ("mesh", mesh)) if v is not None}
-        rig = _RIGS[key] = load_rig(args.rig, **extra)
-    return rig
+        rigs = _RIGS[key] = tracking_rigs(args.rig, drive=drive, units=units, mesh=mesh)
+    return rigs
 
 
 def _tracker(args):
@@ -239,16 +240,16 @@ def run_clip(task: dict) -> dict:
     log = io.StringIO()
     try:
         with redirect_stdout(log), redirect_stderr(log):
-            rig = _rig(args)
+            rig, driver = _rig(args)
             try:
-                r = track_clip(args, rig=rig, tracker=_tracker(args))
+                r = track_clip(args, rig=rig, driver=driver, tracker=_tracker(args))
             except Exception:
                 if not args.resume:
                     raise
                 # a partial folder that cannot be resumed (other settings, a torn state file)
                 # is tracked afresh
                 args.resume = False
-                r = track_clip(args, rig=rig, tracker=_tracker(args))
+                r = track_clip(args, rig=rig, driver=driver, tracker=_tracker(args))
         if r["faces"] == 0:
             result = _result(task, "failed", f"no face found in any of the {r['frames']} frames",
                              r["frames"], 0, time.perf_counter() - t0)

@@ -55,9 +55,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("inputs", nargs="+", metavar="INPUT",
                         help="video, folder, landmark file, or manifest (.csv with a 'path' "
                              "column, .jsonl)")
-    parser.add_argument("--rig", default="builtin",
-                        help="rig: .npz, ICT FaceKit folder, folder of OBJs, or 'builtin' "
-                             "(default)")
+    parser.add_argument("--rig", default="ict", metavar="AVATAR",
+                        help="the avatar to drive, as for track: .npz, .glb/.gltf, ICT FaceKit "
+                             "folder, folder of OBJs or 'builtin' (default 'ict', the tracking "
+                             "face itself)")
     parser.add_argument("--out", required=True, help="output folder (one folder per clip)")
     parser.add_argument("--engine", choices=("local", "ray"), default=None,
                         help="local: a process pool here (default); ray: Ray tasks")
@@ -116,7 +117,7 @@ def _tasks(args, out, rig) -> list[dict]:
         if str(getattr(ns, "faces", "largest")).strip().lower() == "all":
             raise CommandError(f"{clip.origin}: --faces all is not for batch (it makes one "
                                "output folder per face); use largest or a face id")
-        if ns.rig != "builtin":
+        if ns.rig not in ("builtin", "ict"):
             ns.rig = str(Path(ns.rig).expanduser().absolute())
         settings = {k: v for k, v in vars(ns).items()
                     if k not in ("source", "out", "rig", "resume")}
@@ -148,7 +149,7 @@ def run(args) -> int:
         except ImportError:
             raise CommandError(RAY_MISSING) from None
     rig = args.rig
-    if rig != "builtin":
+    if rig not in ("builtin", "ict"):
         if not Path(rig).expanduser().exists():
             raise CommandError(f"--rig {rig}: no such rig file or folder")
         rig = str(Path(rig).expanduser().absolute())

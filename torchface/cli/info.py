@@ -53,9 +53,26 @@ def run(args) -> int:
     else:
         check = "not checked (units unknown: declare them with --units)"
     print(f"  units check: {check}")
+    print(f"  track --rig: {_drive_line(args.rig, rig)}")
     print("  shapes (largest vertex displacement):")
     disp = rig.deltas.norm(dim=-1).amax(-1)
     for i, name in enumerate(rig.names):
         label = f"  {facs(name)}" if facs is not None else ""
         print(f"    {i:3d} {name:<18s} {float(disp[i]):{dec + 4}.{dec}f} {rig.units}{label}")
     return 0
+
+
+def _drive_line(spec, rig) -> str:
+    """How ``torchface track --rig`` would drive this rig (``--drive auto``)."""
+    from torchface.builtin.ict import TRACKING_FACE
+    from torchface.retarget.drive import choose_mode, plan_drive
+
+    if str(spec) == TRACKING_FACE:
+        return "the tracking face itself (nothing to drive)"
+    mode = choose_mode(rig.names)
+    if mode == "transfer":
+        return ("driven by transfer (no ARKit or FACS names: registered onto the tracking "
+                "face on the first run, then cached)")
+    from torchface.io.rigs import load_rig
+
+    return "driven by " + plan_drive(load_rig(TRACKING_FACE), rig, mode).report.summary()

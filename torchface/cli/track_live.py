@@ -5,7 +5,9 @@ tracked causally as it arrives (:class:`torchface.video.live.LiveTracker`); a li
 stdout gives its latency (arrival to result), and OUT gets ``weights.csv`` (one row per
 processed frame, written as it goes), ``live.csv`` (``frame,source_frame,time_s,latency_ms,
 face_found,score,residual_px``: which source frame each row is, its latency and confidence),
-``live_link.csv`` for ARKit-named rigs, and a latency summary at the end. Stop a camera with
+``live_link.csv`` (the tracking face's ARKit curves), and a latency summary at the end; with
+``--rig AVATAR`` the avatar's weights, driven per frame, are ``weights.csv`` and the tracking
+face's ``face_weights.csv``. Stop a camera with
 Ctrl-C (or ``--max-frames``); what was tracked is kept.
 """
 
@@ -18,10 +20,11 @@ from pathlib import Path
 def run_live(args) -> int:
     """The ``--live`` run of ``torchface track``."""
     import numpy as np
+    import torch
 
     from torchface.cli import CommandError
+    from torchface.cli.track import load_rigs
     from torchface.export.csv import WeightsCSVWriter, write_live_link_csv
-    from torchface.io.rigs import load_rig
     from torchface.video.live import LiveSource, LiveTracker
 
     if getattr(args, "resume", False):
@@ -32,14 +35,16 @@ def run_live(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CommandError(f"--out {out} is a file, not a folder")
-    rig = load_rig(args.rig, units=getattr(args, "units", None), mesh=getattr(args, "mesh", None))
+    rig, driver = load_rigs(args)
     source = LiveSource(args.source, realtime=True)
     tracker = LiveTracker(rig, source.size, latency=latency_ms / 1e3, focal=args.focal,
                           lam=args.lam, gamma=args.gamma, scheme=args.scheme,
                           rotation=getattr(args, "rotation", "fused"))
     tracker.warm_up()
     out.mkdir(parents=True, exist_ok=True)
-    writer = WeightsCSVWriter(out / "weights.csv", rig.names)
+    writer = WeightsCSVWriter(out / "weights.csv", rig.names if driver is None else driver.names)
+    face_writer = None if driver is None else WeightsCSVWriter(out / "face_weights.csv",
+                                                               rig.names)
     rows, lat = [], []
     print(f"torchface track: live from {source.kind} {args.source} ({source.size[0]}x"
           f"{source.size[1]}, {source.fps:g} frames/s); Ctrl-C stops", file=sys.stderr)
@@ -47,7 +52,15 @@ def run_live(args) -> int:
         with open(out / "live.csv", "w", newline="") as log:
             log.write("frame,source_frame,time_s,latency_ms,face_found,score,residual_px\n")
             for n, fr in enumerate(tracker.run(source, max_frames=args.max_frames)):
-                writer.write([n], [fr.time_s], [fr.face_found], fr.pose[None], fr.weights[None])
+                if face_writer is None:
+                    writer.write([n], [fr.time_s], [fr.face_found], fr.pose[None],
+                                 fr.weights[None])
+                else:
+                    face_writer.write([n], [fr.time_s], [fr.face_found], fr.pose[None],
+                                      fr.weights[None])
+                    w = torch.as_tensor(fr.weights[None])
+                    writer.write([n], [fr.time_s], [fr.face_found],
+                                 driver.pose(torch.as_tensor(fr.pose[None])), driver(w))
                 ms = 1e3 * fr.latency_s
                 lat.append(ms)
                 rows.append((fr.time_s, fr.weights, fr.pose))
@@ -60,6 +73,8 @@ def run_live(args) -> int:
         print("torchface track: stopped", file=sys.stderr)
     finally:
         writer.close()
+        if face_writer is not None:
+            face_writer.close()
         source.close()
     if not rows:
         raise CommandError(f"{args.source}: no frames")
