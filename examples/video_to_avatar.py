@@ -1,19 +1,21 @@
 """A face video -> per-frame AU weights (CSV) and an animated avatar (glTF).
 
-    python examples/video_to_avatar.py VIDEO [--rig builtin|RIG.npz|ICT_FOLDER] [--out DIR]
+    python examples/video_to_avatar.py VIDEO [--rig ict|builtin|AVATAR.glb|RIG.npz] [--out DIR]
         [--max-frames N] [--smooth S] [--no-curves]
 
 VIDEO is a video file, an image folder, or a landmark file (``.npz`` / OpenFace ``.csv``).
 DIR (default ``./avatar``) gets ``weights.csv`` (a row per frame: frame, time, face found,
-head pose, one column per shape), ``animation.glb`` (the rig with its shapes as morph targets,
-animated by the weights and head pose; opens in Blender or any glTF viewer) and
+head pose, one column per shape of the avatar), ``animation.glb`` (the avatar with its shapes
+as morph targets, animated by the weights and head pose; opens in Blender or any glTF viewer)
+and
 ``curves.png`` (the main weights over time). Videos and images need the face models once:
 ``torchface models install``.
 
 This is what ``torchface track`` does, in a few calls of the library: ``track_iter`` streams
-the video chunk by chunk (memory stays bounded however long it is) and each chunk's rows go
-to the CSV as soon as they are done; ``torchface.track(source, rig)`` does the same in one
-call and returns a ``TrackResult`` with every frame.
+the video chunk by chunk on the shipped tracking face (memory stays bounded however long it
+is), an :class:`~torchface.retarget.drive.AvatarDriver` turns each chunk's weights into the
+avatar's, and the rows go to the CSV as soon as they are done; ``torchface.track(source)``
+does the tracking in one call and ``result.drive(avatar)`` the driving.
 """
 
 import argparse
@@ -28,6 +30,7 @@ import torchface
 from torchface.export.csv import WeightsCSVWriter
 from torchface.export.gltf import write_animation_glb
 from torchface.export.video import main_shapes, write_curves_png
+from torchface.retarget.drive import plan_drive
 from torchface.video import (
     ModelNotInstalledError,
     detect_landmarks,
@@ -50,7 +53,9 @@ def first_frames(source, n):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("video", metavar="VIDEO", help="video file, image folder or landmark file")
-    p.add_argument("--rig", default="builtin", help="'builtin' (default), .npz or ICT folder")
+    p.add_argument("--rig", default="ict",
+                   help="the avatar: 'ict' (default: the tracking face itself), 'builtin', a "
+                        ".glb/.gltf, .npz or rig folder")
     p.add_argument("--out", default="avatar", help="output folder (default ./avatar)")
     p.add_argument("--max-frames", type=int, default=None, metavar="N",
                    help="track only the first N frames")
@@ -61,7 +66,11 @@ def main(argv=None):
     if args.max_frames is not None and args.max_frames < 1:
         p.error("--max-frames must be >= 1")
 
-    rig = torchface.load_rig(args.rig)
+    tracking = torchface.load_rig("ict")  # the face the video is solved on
+    rig = tracking if args.rig == "ict" else torchface.load_rig(args.rig)
+    driver = None if rig is tracking else plan_drive(tracking, rig)
+    if driver is not None:
+        print(f"driving {args.rig} by {driver.report.summary()}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -72,13 +81,16 @@ def main(argv=None):
         info = {}  # filled by track_iter: fps, image size, scheme, the solver (camera)
         times, found, pose, weights = [], [], [], []
         with WeightsCSVWriter(out / "weights.csv", rig.names) as csv:
-            for chunk in track_iter(source, rig, smooth=args.smooth, progress=None, info=info):
-                csv.write(chunk.frames, chunk.times, chunk.face_found, chunk.pose,
-                          chunk.weights)
+            for chunk in track_iter(source, tracking, smooth=args.smooth, progress=None,
+                                    info=info):
+                w, p_ = chunk.weights, chunk.pose
+                if driver is not None:
+                    w, p_ = driver(w), driver.pose(p_)
+                csv.write(chunk.frames, chunk.times, chunk.face_found, p_, w)
                 times.append(chunk.times)
                 found.append(chunk.face_found)
-                pose.append(chunk.pose)
-                weights.append(chunk.weights)
+                pose.append(p_)
+                weights.append(w)
     except ModelNotInstalledError as e:
         p.exit(2, f"{p.prog}: error: {e} (run `torchface models install`)\n")
     except ValueError as e:  # unreadable video, no frames, a rig without landmarks, ...

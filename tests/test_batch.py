@@ -189,7 +189,8 @@ def test_manifest(tmp_path, capsys, ict_face_path):
                          ("path,id\nv/a.npz,../up\n", "id '../up'"),
                          ("path,id\nv/a.npz,x\nv/b.npz,x\n", "listed twice"),
                          ("path,faces\nv/a.npz,all\n", "--faces all is not for batch"),
-                         ("path,live\nv/a.npz,1\n", "column 'live'")):
+                         ("path,live\nv/a.npz,1\n", "column 'live'"),
+                         ("path,drive\nv/a.npz,bones\n", "m2.csv:2: argument --drive")):
         (tmp_path / "m2.csv").write_text(text)
         code, _, err = _batch(capsys, tmp_path / "m2.csv", "--rig", ict_face_path, "--out",
                               tmp_path / "out2")

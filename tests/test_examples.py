@@ -108,8 +108,8 @@ def test_check_avatar_export(tmp_path, capsys):
     pose = np.tile([0.0, 0.1, 0.0, 0.0, 0.0, -45.0], (T, 1))
     lt = synthesize_landmarks(rig, w, pose, image_size=(320, 240), noise_px=0.3, seed=2)
     out = tmp_path / "o"
-    assert main(["track", str(write_landmarks(tmp_path / "lm.npz", lt)), "--out", str(out),
-                 "--no-preview"]) == 0
+    assert main(["track", str(write_landmarks(tmp_path / "lm.npz", lt)), "--rig", "builtin",
+                 "--drive", "direct", "--out", str(out), "--no-preview"]) == 0
     capsys.readouterr()
     text = _run("check_avatar_export.py", [str(out)], capsys)
     assert f"{rig.num_shapes} morph targets (AU1L" in text

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -262,6 +263,9 @@ def test_full_disk_leaves_no_half_file(tmp_path, sketch_obj, short_track):
              preexec_fn=_limited(150_000))
     _, err = p.communicate(timeout=300)
     assert p.returncode == 2 and "File too large" in err and "Traceback" not in err, err
+    last = err.strip().splitlines()[-1]  # the error names the file it could not write
+    assert re.match(rf"torchface track: error: {re.escape(str(out))}/\S+: File too large", last)
+    assert "tracking: 60 frames in" in err  # the finished stage, then the error
     assert not (out / "animation.glb").exists()
     assert not [q for q in out.iterdir() if q.name.startswith(".")]
 

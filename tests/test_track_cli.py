@@ -91,6 +91,17 @@ def test_track_resume_no_duplicates_or_gaps(tmp_path, capsys, ict_face_path, lan
     again = read_weights_csv(out / "weights.csv")
     np.testing.assert_array_equal(again["frame"], np.arange(90))
     np.testing.assert_allclose(again["weights"], full["weights"], atol=2e-3)
+    # killed at a chunk boundary (rows 0..47 whole, as kill -9 between chunks leaves them):
+    # the resumed run re-solves the smoother's margin before frame 48 from a cold start where
+    # the whole run had a warm one, so its Gauss-Newton fit ends a few digits apart; the
+    # stated tolerance (docs/cli.md): weights within 1e-5, pose within 1e-3 (radians, rig
+    # units), frames before the cut untouched
+    (out / "weights.csv").write_text("".join(lines[:49]))
+    assert _run(capsys, *args, "--resume")[0] == 0
+    cut = read_weights_csv(out / "weights.csv")
+    np.testing.assert_array_equal(cut["weights"][:48], full["weights"][:48])
+    np.testing.assert_allclose(cut["weights"], full["weights"], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(cut["pose"], full["pose"], rtol=0, atol=1e-3)
     # resuming a finished run changes nothing
     assert _run(capsys, *args, "--resume")[0] == 0
     np.testing.assert_array_equal(read_weights_csv(out / "weights.csv")["frame"], np.arange(90))

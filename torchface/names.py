@@ -116,18 +116,16 @@ def parse_name(name: str) -> tuple[str, str, str | None] | None:
     ``Face:jawOpen``, ``BS_jawOpen``). Returns ``None`` for a name in neither vocabulary.
     """
     n = str(name).strip()
-    parsed = _parse_bare(n)
-    if parsed is None:
-        # exporters' prefixes: Maya's ``blendShape1.``, ``Face:``, ``mesh|``, ``BS_``
-        for sep in (".", ":", "|", "/"):
-            if sep in n:
-                parsed = _parse_bare(n.rsplit(sep, 1)[1])
-                if parsed is not None:
-                    break
-        m = _PREFIX.match(n)
-        if parsed is None and m:
+    # exporters' prefixes: Maya's ``blendShape1.``, ``Face:``, ``mesh|``, ``BS_``
+    tails = [n] + [n.rsplit(sep, 1)[1] for sep in (".", ":", "|", "/") if sep in n]
+    for tail in tails:
+        parsed = _parse_bare(tail)
+        m = _PREFIX.match(tail) if parsed is None else None
+        if m:
             parsed = _parse_bare(m["rest"])
-    return parsed
+        if parsed is not None:
+            return parsed
+    return None
 
 
 _PREFIX = re.compile(r"^(?:bs|blendshape|shape|morph|target)[_\-]?\d*[_\-.]?(?P<rest>.+)$", re.I)

@@ -105,7 +105,11 @@ def main(argv: list[str] | None = None) -> int:
     if debug:
         return int(args._run(args) or 0)
 
+    import os
     import warnings
+
+    # FFmpeg's own lines about a broken file would come before torchface's one-line error
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
     def show(message, category, filename, lineno, file=None, line=None):
         print(f"{prog}: warning: {_one_line(message)}", file=sys.stderr)

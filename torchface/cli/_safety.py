@@ -277,7 +277,12 @@ def atomic_path(path):
     path = Path(path)
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
     try:
-        yield tmp
+        try:
+            yield tmp
+        except OSError as exc:  # a writer's failure without a file name (a full disk)
+            from torchface.export.csv import named_os_error
+
+            raise named_os_error(tmp, exc) from None
         if tmp.exists():
             with open(tmp, "rb+") as f:
                 os.fsync(f.fileno())
@@ -362,7 +367,8 @@ def manifest_mismatch(old: dict, new: dict) -> str | None:
         return str(h)[:12]
 
     checks = [("source", "source file", lambda m: m.get("source", {}).get("sha256")),
-              ("rig", "rig", lambda m: m.get("rig", {}).get("sha256"))]
+              ("rig", "rig", lambda m: m.get("rig", {}).get("sha256")),
+              ("drive", "tracking face", lambda m: m.get("drive", {}).get("tracking_face"))]
     for _key, label, get in checks:
         a, b = get(old), get(new)
         if a != b:

@@ -34,7 +34,8 @@ def _settings(args) -> dict:
             "readout": str(getattr(args, "readout", "auto")),
             "readout_shapes": str(getattr(args, "readout_shapes", None) or ""),
             "readout_pose": str(getattr(args, "readout_pose", "on")),
-            "rotation": str(getattr(args, "rotation", "fused"))}
+            "rotation": str(getattr(args, "rotation", "fused")),
+            "drive": str(getattr(args, "drive", "auto"))}
 
 
 def _neutral_options(args, rig) -> dict:

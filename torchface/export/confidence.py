@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from torchface.export.csv import named_os_error
+
 __all__ = ["ConfidenceCSVWriter", "ScoreRecorder"]
 
 HEADER = "frame,face_found,score,residual_px,residual_iod,rms"
@@ -58,7 +60,7 @@ class ConfidenceCSVWriter:
     """
 
     def __init__(self, path, eye_corners, *, resume: bool = False) -> None:
-        path = Path(path)
+        self.path = path = Path(path)
         fresh = not (resume and path.exists())
         self.file = open(path, "w" if fresh else "a", newline="")
         if fresh:
@@ -74,6 +76,12 @@ class ConfidenceCSVWriter:
         res = chunk.residual_px.double().numpy()
         rms = chunk.rms.double().numpy()
         found = chunk.face_found.numpy()
+        try:
+            self._write_rows(chunk, scores, iod, res, rms, found)
+        except OSError as exc:
+            raise named_os_error(self.path, exc) from None
+
+    def _write_rows(self, chunk, scores, iod, res, rms, found) -> None:
         for k, frame in enumerate(chunk.frames.tolist()):
             s = None
             if scores is not None:
@@ -86,4 +94,7 @@ class ConfidenceCSVWriter:
         self.file.flush()
 
     def close(self) -> None:
-        self.file.close()
+        try:
+            self.file.close()
+        except OSError as exc:
+            raise named_os_error(self.path, exc) from None

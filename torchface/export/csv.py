@@ -51,6 +51,14 @@ def _fmt(x: float) -> str:
     return f"{x:.6g}"
 
 
+def named_os_error(path, exc: OSError) -> OSError:
+    """``exc`` with ``path`` as its file where it has none (a write to an open file that
+    fails, e.g. on a full disk, says only ``No space left on device``)."""
+    if exc.filename is not None or exc.errno is None:
+        return exc
+    return type(exc)(exc.errno, exc.strerror or str(exc), str(path))
+
+
 class WeightsCSVWriter:
     """Append per-frame rows to ``weights.csv``, flushed after each chunk.
 
@@ -173,14 +181,20 @@ class WeightsCSVWriter:
             vals += [_fmt(v) for v in pose[i]]
             vals += [_fmt(v) for v in weights[i]]
             lines.append(",".join(vals))
-        self._file.write("\n".join(lines) + "\n")
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        try:
+            self._file.write("\n".join(lines) + "\n")
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        except OSError as exc:
+            raise named_os_error(self.path, exc) from None
         self.next_frame = int(frames[-1]) + 1
 
     def close(self) -> None:
         if not self._file.closed:
-            self._file.close()
+            try:
+                self._file.close()
+            except OSError as exc:
+                raise named_os_error(self.path, exc) from None
 
     def __enter__(self):
         return self

@@ -95,13 +95,16 @@ class Progress:
             msg += f", about {(self.total - self.n) / rate:.0f} s left"
         print(msg, file=self.stream, flush=True)
 
-    def close(self) -> None:
-        """End the step (a last line with the count and the rate)."""
+    def close(self, summary: bool = True) -> None:
+        """End the step (a last line with the count and the rate; ``summary=False``, on an
+        error, ends it without one, so that the error line is the last word)."""
         if self.bar is not None:
             self.bar.close()
             self.bar = None
         elif self.lines:
             self.lines = False
+            if not summary:
+                return
             dt = time.perf_counter() - self.t0
             done = self.n - self.start_n
             print(f"torchface: {self.desc}: {done} {self._plural(done)} in {dt:.1f} s "

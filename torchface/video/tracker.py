@@ -573,14 +573,16 @@ def track_iter(source, rig="ict", *, progress: bool | None = False, info: dict |
 
     run = SequenceTracker(source, rig, **options)
     bar = Progress(run.stream.length, "tracking", initial=run.start, enabled=progress)
+    ok = False
     try:
         for chunk in run:
             if info is not None:
                 info.update(run.info.as_dict())
             bar.update(len(chunk))
             yield chunk
+        ok = True
     finally:
-        bar.close()
+        bar.close(summary=ok and bar.n > bar.start_n)  # no count line before an error
     if info is not None:
         info.update(run.info.as_dict())
 

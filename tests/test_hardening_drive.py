@@ -1,0 +1,142 @@
+"""The new surfaces under the same rules: avatars given to ``--rig`` when they are driven
+(units, names that match nothing, a mesh without triangles), their names fuzzed, the driver's
+inputs; each mistake one line naming what is wrong."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import torchface
+from torchface.cli import main
+from torchface.names import ARKIT_SHAPES, arkit_key, parse_name
+from torchface.retarget.drive import AvatarDriver, arkit_map, choose_mode, plan_drive
+
+
+@pytest.fixture(scope="module")
+def tracking():
+    return torchface.load_rig("ict")
+
+
+@pytest.fixture(scope="module")
+def still_face(tracking, tmp_path_factory):
+    from torchface.synthetic import synthesize_landmarks
+    from torchface.video import write_landmarks
+
+    pose = torch.zeros(12, 6)
+    pose[:, 5] = -60.0
+    lt = synthesize_landmarks(tracking, torch.zeros(12, tracking.num_shapes), pose,
+                              noise_px=0.5, seed=1)
+    return write_landmarks(tmp_path_factory.mktemp("lm") / "still.npz", lt)
+
+
+def _avatar(tmp_path, tracking, name, *, names=None, faces=True, scale=1.0, units="cm"):
+    arrays = {"neutral": tracking.neutral.numpy() * scale,
+              "deltas": tracking.deltas.numpy() * scale,
+              "names": np.array(names or [f"Face:{n}" for n in tracking.names]),
+              "units": units}
+    if faces:
+        arrays["faces"] = tracking.faces.numpy()
+    path = tmp_path / f"{name}.npz"
+    np.savez(path, **arrays)
+    return path
+
+
+def _track(capsys, *argv):
+    code = main(["track", *map(str, argv)])
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err
+
+
+def _one_error_line(err):
+    lines = [ln for ln in err.splitlines() if not ln.startswith("torchface: tracking")]
+    errors = [ln for ln in lines if ": error: " in ln]
+    assert len(errors) == 1 and lines[-1] == errors[0] and "Traceback" not in err, err
+    return errors[0]
+
+
+def test_driven_avatar_mistakes_are_one_line(tmp_path, capsys, tracking, still_face):
+    out = tmp_path / "o"
+    # no triangles and no known names: the transfer cannot register it
+    bare = _avatar(tmp_path, tracking, "bare", names=[f"s{k}" for k in range(53)],
+                   faces=False)
+    code, _, err = _track(capsys, still_face, "--rig", bare, "--out", out, "--no-preview")
+    assert code == 2 and "no triangles" in _one_error_line(err) and "--drive direct" in err
+    # names that match nothing, asked to drive by name
+    code, _, err = _track(capsys, still_face, "--rig", bare, "--drive", "names", "--out", out,
+                          "--no-preview")
+    assert code == 2 and "ARKit name" in _one_error_line(err)
+    code, _, err = _track(capsys, still_face, "--rig", bare, "--drive", "facs", "--out", out,
+                          "--no-preview")
+    assert code == 2 and "FACS name" in _one_error_line(err)
+    with pytest.raises(SystemExit) as exc:  # argparse's own usage line and error
+        _track(capsys, still_face, "--rig", bare, "--drive", "bones", "--out", out)
+    assert exc.value.code == 2 and "invalid choice: 'bones'" in capsys.readouterr().err
+    assert not out.exists()  # nothing was made for a refused run
+
+
+def test_driven_avatar_in_wrong_units_warns_once_and_runs(tmp_path, capsys, tracking,
+                                                          still_face):
+    mm = _avatar(tmp_path, tracking, "mm", scale=10.0, units="m")  # mm numbers, said metres
+    out = tmp_path / "o"
+    code, _, err = _track(capsys, still_face, "--rig", mm, "--out", out, "--no-preview")
+    assert code == 0, err
+    warns = [ln for ln in err.splitlines() if "warning" in ln]
+    assert len(warns) == 1 and "millimetres" in warns[0] and "--units mm" in warns[0]
+    code, _, err = _track(capsys, still_face, "--rig", mm, "--units", "mm", "--out",
+                          tmp_path / "o2", "--no-preview")
+    assert code == 0 and "warning" not in err
+    from torchface.export.csv import read_weights_csv
+
+    a = read_weights_csv(tmp_path / "o2" / "weights.csv")
+    f = read_weights_csv(tmp_path / "o2" / "face_weights.csv")
+    np.testing.assert_allclose(a["pose"][:, 3:], 10 * f["pose"][:, 3:], rtol=1e-5)  # cm -> mm
+
+
+names = st.one_of(
+    st.text(max_size=40),
+    st.sampled_from(ARKIT_SHAPES).map(str.upper),
+    st.tuples(st.sampled_from(["", "blendShape1.", "Face:", "BS_", "mesh|", "x.y."]),
+              st.sampled_from(ARKIT_SHAPES)).map("".join),
+)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(names, min_size=1, max_size=30))
+def test_any_avatar_names_give_a_sound_map(tracking, avatar_names):
+    """Whatever the avatar calls its shapes: no crash, each row of the name map sums to 1
+    (matched) or 0 (not), weights stay in [0, 1], and a prefix never changes a match."""
+    for n in avatar_names:
+        p = parse_name(n)
+        assert p is None or p[0] in ("arkit", "facs")
+        k = arkit_key(n)
+        if k is not None:
+            assert arkit_key("blendShape1." + n) == k
+    M = arkit_map(tracking.names, avatar_names)
+    rows = M.sum(1)
+    assert torch.all(((rows - 1).abs() < 1e-9) | (rows == 0))
+    assert choose_mode(avatar_names) in ("names", "facs", "transfer")
+    w = torch.rand(5, tracking.num_shapes, generator=torch.Generator().manual_seed(0))
+    out = w.double() @ M.T
+    assert out.min() >= 0 and out.max() <= 1 + 1e-12
+
+
+def test_driver_refuses_inconsistent_parts(tracking):
+    builtin = torchface.load_rig("builtin")
+    with pytest.raises(ValueError, match="matrix must be"):
+        AvatarDriver("names", builtin, tracking.names, torch.zeros(3, 3))
+    with pytest.raises(ValueError, match="needs its gram"):
+        AvatarDriver("transfer", builtin, tracking.names,
+                     torch.zeros(builtin.num_shapes, tracking.num_shapes))
+    with pytest.raises(ValueError, match="unknown drive mode"):
+        AvatarDriver("bones", builtin, tracking.names,
+                     torch.zeros(builtin.num_shapes, tracking.num_shapes))
+    driver = plan_drive(tracking, builtin)
+    for bad in (torch.zeros(()), torch.zeros(4, 52), torch.zeros(2, 3, 54)):
+        with pytest.raises(ValueError, match="53"):
+            driver(bad)
+    assert driver(torch.zeros(0, 53)).shape == (0, builtin.num_shapes)
+    assert driver(torch.zeros(53, dtype=torch.int64)).dtype == torch.float32
