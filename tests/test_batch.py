@@ -54,11 +54,18 @@ def clips(tmp_path_factory, feat_media, ict_face_path):
     write_landmarks(d / "wolfgang.npz", lt)
     (d / "corrupt.mp4").write_bytes(np.random.default_rng(0).bytes(4000))
     refs = {}
-    for name in ("single_face.mp4", "wolfgang.npz"):
-        out = tmp_path_factory.mktemp("ref") / name
-        assert main(["track", str(d / name), "--rig", str(ict_face_path), "--out", str(out),
-                     "--no-preview"]) == 0
-        refs[name] = out
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as a batch worker runs: a sum's order (its last digit) follows it
+    try:
+        for name in ("single_face.mp4", "wolfgang.npz"):
+            out = tmp_path_factory.mktemp("ref") / name
+            assert main(["track", str(d / name), "--rig", str(ict_face_path), "--out",
+                         str(out), "--no-preview"]) == 0
+            refs[name] = out
+    finally:
+        torch.set_num_threads(threads)
     return d, refs
 
 

@@ -140,3 +140,43 @@ def test_driver_refuses_inconsistent_parts(tracking):
             driver(bad)
     assert driver(torch.zeros(0, 53)).shape == (0, builtin.num_shapes)
     assert driver(torch.zeros(53, dtype=torch.int64)).dtype == torch.float32
+
+
+def _avi(path, frames, feat_media):
+    import cv2
+
+    cap = cv2.VideoCapture(str(feat_media / "single_face.mp4"))
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30, (640, 360))
+    for _ in range(frames):
+        out.write(cap.read()[1])
+    out.release()
+    return path
+
+
+@pytest.mark.slow
+def test_live_source_that_vanishes_keeps_what_was_tracked(tmp_path, capsys, feat_media,
+                                                          models_dir):
+    """A live file cut off half-way (a stream that ends mid-play): the frames that came are
+    tracked and written, the run ends with its summary; one whose bytes hold no frame at all
+    is one line and leaves nothing behind."""
+    from torchface.export.csv import read_weights_csv
+
+    clip = _avi(tmp_path / "clip.avi", 24, feat_media)
+    data = clip.read_bytes()
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(data[: len(data) // 2])
+    out = tmp_path / "live"
+    code, stdout, err = _track(capsys, cut, "--live", "--rig", "builtin", "--out", out)
+    assert code == 0, err
+    rows = read_weights_csv(out / "weights.csv")
+    live = (out / "live.csv").read_text().splitlines()[1:]
+    assert 6 <= len(rows["frame"]) == len(live) <= 12 and "latency median" in stdout
+    assert len(read_weights_csv(out / "face_weights.csv")["frame"]) == len(rows["frame"])
+
+    empty = tmp_path / "empty.avi"
+    empty.write_bytes(data[:4096])  # the header, no whole frame
+    out = tmp_path / "none"
+    code, _, err = _track(capsys, empty, "--live", "--out", out)
+    line = _one_error_line(err)
+    assert code == 2 and str(empty) in line and ("no frames" in line or "cannot open" in line)
+    assert not out.exists()

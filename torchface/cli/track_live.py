@@ -13,6 +13,7 @@ Ctrl-C (or ``--max-frames``); what was tracked is kept.
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from pathlib import Path
 
@@ -41,6 +42,7 @@ def run_live(args) -> int:
                           lam=args.lam, gamma=args.gamma, scheme=args.scheme,
                           rotation=getattr(args, "rotation", "fused"))
     tracker.warm_up()
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     writer = WeightsCSVWriter(out / "weights.csv", rig.names if driver is None else driver.names)
     face_writer = None if driver is None else WeightsCSVWriter(out / "face_weights.csv",
@@ -76,7 +78,12 @@ def run_live(args) -> int:
         if face_writer is not None:
             face_writer.close()
         source.close()
-    if not rows:
+    if not rows:  # nothing tracked: nothing left behind
+        for name in ("weights.csv", "face_weights.csv", "live.csv"):
+            (out / name).unlink(missing_ok=True)
+        if created:
+            with contextlib.suppress(OSError):
+                out.rmdir()
         raise CommandError(f"{args.source}: no frames")
     times = np.array([r[0] for r in rows])
     W = np.stack([r[1] for r in rows])
