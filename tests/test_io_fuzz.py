@@ -132,7 +132,9 @@ def test_fuzz_ict_folder_json(tmp_path):
     (tmp_path / "generic_neutral_mesh.obj").write_text(_obj_text(NEUTRAL))
     for n, d in zip(NAMES, DELTAS, strict=True):
         (tmp_path / f"{n}.obj").write_text(_obj_text(NEUTRAL + d))
-    meta = json.dumps({"expressions": NAMES, "idx_to_landmark_verts": [0, 1, 2, 3, 4, 5]})
+    # an ibug68 set has its 68 entries (load_rig refuses another count, as track does)
+    meta = json.dumps({"expressions": NAMES,
+                       "idx_to_landmark_verts": [i % V for i in range(68)]})
     (tmp_path / "vertex_indices.json").write_text(meta)
     assert _check(tmp_path, region=None) == "loaded"
     seen = set()

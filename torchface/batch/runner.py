@@ -172,14 +172,16 @@ def _rig(args):
     (:func:`torchface.retarget.drive.tracking_rigs`), kept while the rig's file and the
     loading options stay the same."""
     units, mesh = getattr(args, "units", None), getattr(args, "mesh", None)
-    drive = getattr(args, "drive", "auto")
-    key = (tuple(file_key(args.rig)), units, tuple(file_key(mesh)) if mesh else None, drive)
+    drive, cap = getattr(args, "drive", "auto"), getattr(args, "max_rig_mb", None)
+    key = (tuple(file_key(args.rig)), units, tuple(file_key(mesh)) if mesh else None, drive,
+           cap)
     rigs = _RIGS.get(key)
     if rigs is None:
         from torchface.retarget.drive import tracking_rigs
 
         _RIGS.clear()  # a new version of the rig file replaces the old one
-        rigs = _RIGS[key] = tracking_rigs(args.rig, drive=drive, units=units, mesh=mesh)
+        rigs = _RIGS[key] = tracking_rigs(args.rig, drive=drive, units=units, mesh=mesh,
+                                          max_mb=cap)
     return rigs
 
 

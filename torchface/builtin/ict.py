@@ -52,7 +52,7 @@ def _checked_rig():
         raise ValueError(f"{ICT_PATH}: the shipped tracking face is damaged ({size} bytes, "
                          f"expected {ICT_SIZE} with sha256 {ICT_SHA256[:12]}...); reinstall "
                          "torchface")
-    return load_npz_rig(ICT_PATH)
+    return load_npz_rig(ICT_PATH, max_bytes=1 << 40)  # its size is checked above, not capped
 
 
 def load_ict_rig(*, dtype: torch.dtype = torch.float32, device=None):

@@ -269,6 +269,15 @@ def describe_holder(holder: dict) -> str:
 # --------------------------------------------------------------------------------------------
 # writing
 # --------------------------------------------------------------------------------------------
+def add_max_rig_mb(parser) -> None:
+    """``--max-rig-mb``: raise (or lower) the memory a rig may declare before it is read."""
+    parser.add_argument("--max-rig-mb", type=number(float, min=0, min_open=True, max=1e7,
+                                                    why="megabytes"),
+                        default=None, metavar="MB",
+                        help="the most memory a rig's arrays may declare before it is read "
+                             "(default 1024, or $TORCHFACE_MAX_RIG_MB)")
+
+
 @contextlib.contextmanager
 def atomic_path(path):
     """Yield a temporary path beside ``path`` (same suffix, so writers that go by the suffix

@@ -78,6 +78,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the rig's length units, where its files do not say")
     parser.add_argument("--mesh", default=None,
                         help="glTF rig: the mesh whose morph targets are the shapes")
+    from torchface.cli._safety import add_max_rig_mb
+
+    add_max_rig_mb(parser)
     parser.add_argument("--landmark-set", default="ibug68",
                         help="with --neutral: the rig's landmark set the --landmarks FILE "
                              "follows (default ibug68; any set of 5+ points the rig has)")
@@ -325,7 +328,8 @@ def _fit(args, out, lam, gammas, atomic_path) -> int:
     from torchface.io.obj import read_obj, write_obj
     from torchface.io.rigs import load_rig
 
-    rig = load_rig(args.rig, units=args.units, mesh=args.mesh)
+    rig = load_rig(args.rig, units=args.units, mesh=args.mesh,
+                   max_mb=getattr(args, "max_rig_mb", None))
     sketch_v, sketch_f = read_obj(args.sketch)
     if args.neutral is not None:
         fit = _fit_intermediate(args, rig, sketch_v, sketch_f, lam, gammas)

@@ -21,13 +21,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mesh", default=None,
                         help="glTF: the mesh whose morph targets are the shapes (default: the "
                              "one with the most)")
+    from torchface.cli._safety import add_max_rig_mb
+
+    add_max_rig_mb(parser)
 
 
 def run(args) -> int:
     from torchface.io.rig_checks import UNITS, check_units
     from torchface.io.rigs import load_rig
 
-    rig = load_rig(args.rig, units=args.units, mesh=args.mesh)
+    rig = load_rig(args.rig, units=args.units, mesh=args.mesh, max_mb=args.max_rig_mb)
     facs = None
     if args.rig == "builtin":
         from torchface.builtin import facs_name

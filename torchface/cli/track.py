@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from torchface.cli._safety import image_size, number
+from torchface.cli._safety import add_max_rig_mb, image_size, number
 
 HELP = "track a face video, images or a landmark file: weights per frame, glTF, preview"
 DESCRIPTION = """\
@@ -108,6 +108,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the rig's length units, where its files do not say")
     parser.add_argument("--mesh", default=None,
                         help="glTF rig: the mesh whose morph targets are the shapes")
+    add_max_rig_mb(parser)
     parser.add_argument("--names", choices=("arkit", "facs"), default=None,
                         help="also write weights_arkit.csv / weights_facs.csv: the weights in "
                              "ARKit or FACS AU names (torchface.names)")
@@ -199,7 +200,8 @@ def load_rigs(args):
     from torchface.retarget.drive import tracking_rigs
 
     rig, driver = tracking_rigs(args.rig, drive=getattr(args, "drive", "auto"),
-                                units=args.units, mesh=args.mesh)
+                                units=args.units, mesh=args.mesh,
+                                max_mb=getattr(args, "max_rig_mb", None))
     if driver is not None:
         print(f"torchface track: driving {args.rig} by {driver.report.summary()}",
               file=sys.stderr)

@@ -18,9 +18,14 @@ shapes are the morph targets of one mesh. What :func:`read_gltf_rig` reads:
 * units: glTF's metre (``rig.units == "m"``), unless ``units=`` says otherwise.
 
 Every size a file declares (buffers, views, accessors) is checked against the data it really
-has before anything is read, and a rig larger than :data:`torchface.io.rigs.MAX_RIG_BYTES`
-is refused, so a damaged or hostile file fails with one ``ValueError`` that names the file, the
-item and what was expected.
+has before anything is read, and a rig larger than the cap
+(:func:`~torchface.io.rig_checks.rig_byte_cap`: :data:`torchface.io.rigs.MAX_RIG_BYTES`,
+1 GiB, ``$TORCHFACE_MAX_RIG_MB`` or ``load_rig(max_mb=...)``) is refused before any buffer
+is decoded: the file's size, the buffers' ``byteLength`` and the chosen mesh's accessor counts
+(its morph targets times its vertices), so a damaged or hostile file fails with one
+``ValueError`` that names the file, the item and what was expected. The shapes are filled
+target by target into one array (float32 for :func:`~torchface.io.rigs.load_rig`, unless
+float64 is asked for).
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+
+from torchface.io.rig_checks import ShapeStack, rig_byte_cap, too_large
 
 __all__ = ["read_gltf_rig", "gltf_meshes", "write_morph_gltf"]
 
@@ -57,6 +64,17 @@ class _Reader:
         if self.g is None:
             raise ValueError(f"{path}: cannot read as glTF (not a glTF 2.0 file)")
         self._buffers: dict[int, bytes] = {}
+
+    def check_buffers(self) -> None:
+        """The buffers' declared ``byteLength`` together against the cap (before any is
+        decoded)."""
+        total = 0
+        for b in self.g.buffers or []:
+            n = b.byteLength
+            if isinstance(n, int) and not isinstance(n, bool) and n > 0:
+                total += n
+        if total > self.max_bytes:
+            raise too_large(self.path, "its buffers declare", total, self.max_bytes)
 
     def fail(self, what: str):
         raise ValueError(f"{self.path}: {what}")
@@ -127,6 +145,8 @@ class _Reader:
         if width is None:
             self.fail(f"{what}: accessor {i} has type {a.type!r}")
         dt = np.dtype(_COMPONENT[ct]).newbyteorder("<")
+        if not isinstance(a.count, (int, type(None))) or isinstance(a.count, bool):
+            self.fail(f"{what}: accessor {i} has count {a.count!r} (expected a whole number)")
         count = int(a.count or 0)
         if count < 0 or count * width * 8 > self.max_bytes:
             self.fail(f"{what}: accessor {i} declares {count} elements, more than a rig is "
@@ -243,17 +263,21 @@ def gltf_meshes(path) -> list[tuple[str, int, int]]:
     return out
 
 
-def read_gltf_rig(path, *, mesh: str | None = None, max_bytes: int | None = None):
+def read_gltf_rig(path, *, mesh: str | None = None, max_bytes: int | None = None,
+                  dtype=np.float64):
     """The arrays of a glTF rig (see the module's description for what is read).
 
     Args:
         path: a ``.glb`` or ``.gltf`` file (external buffers beside it).
         mesh: the name of the mesh to read (default: the one with the most morph targets).
-        max_bytes: refuse files, buffers and accessors declaring more (default
+        max_bytes: refuse files, buffers and meshes declaring more (default
+            :func:`~torchface.io.rig_checks.rig_byte_cap`: ``$TORCHFACE_MAX_RIG_MB`` or
             :data:`torchface.io.rigs.MAX_RIG_BYTES`).
+        dtype: of ``neutral`` and ``deltas`` (each target is transformed in float64, then
+            stored; a value float32 cannot hold makes them float64).
 
     Returns:
-        dict with ``neutral (V, 3)``, ``deltas (N, V, 3)`` float64 (metres, node transform
+        dict with ``neutral (V, 3)``, ``deltas (N, V, 3)`` in ``dtype`` (metres, node transform
         applied), ``faces (F, 3)`` int64, ``names`` and ``mesh`` (the mesh's name).
 
     Raises:
@@ -267,15 +291,23 @@ def read_gltf_rig(path, *, mesh: str | None = None, max_bytes: int | None = None
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no such glTF file")
-    r = _Reader(p, MAX_RIG_BYTES if max_bytes is None else int(max_bytes))
+    cap = rig_byte_cap(max_bytes, MAX_RIG_BYTES)
+    # the whole file is read to parse it: a .glb is its buffers plus JSON, a .gltf's buffers
+    # may be base64 in it (4/3 of their size); 16 MB spare for the JSON
+    size = p.stat().st_size
+    allowed = (cap if p.suffix.lower() == ".glb" else cap * 4 // 3) + (16 << 20)
+    if size > allowed:
+        raise too_large(p, "the file is", size, cap)
+    r = _Reader(p, cap)
     try:
-        return _read(r, p, mesh)
+        r.check_buffers()
+        return _read(r, p, mesh, np.dtype(dtype))
     except (TypeError, AttributeError, KeyError, IndexError, OverflowError) as exc:
         # fields of the wrong JSON type (a string count, a list where a number goes)
         raise ValueError(f"{p}: malformed glTF ({type(exc).__name__}: {exc})") from None
 
 
-def _read(r: _Reader, p: Path, mesh: str | None) -> dict:
+def _read(r: _Reader, p: Path, mesh: str | None, dtype: np.dtype) -> dict:
     meshes = r.g.meshes or []
     listing = []
     for i, m in enumerate(meshes):
@@ -314,9 +346,31 @@ def _read(r: _Reader, p: Path, mesh: str | None) -> dict:
     m = meshes[mi]
     mname = listing[mi][1]
     n_t = listing[mi][2]
-    verts, tris, deltas = [], [], []
+    prims = m.primitives or []
+    if not prims:
+        r.fail(f"mesh {mname!r} has no primitives")
+    # the rig's size from the accessors' counts, before any buffer is decoded
+    accs = r.g.accessors or []
+    counts = []
+    for k, pr in enumerate(prims):
+        pos = getattr(pr.attributes, "POSITION", None)
+        n = accs[pos].count if isinstance(pos, int) and 0 <= pos < len(accs) else 0
+        if not isinstance(n, (int, type(None))) or isinstance(n, bool):
+            r.fail(f"mesh {mname!r} primitive {k} POSITION: accessor {pos} has count {n!r}")
+        counts.append(max(int(n or 0), 0))
+    n_v = sum(counts)
+    nbytes = (n_t + 1) * n_v * 3 * dtype.itemsize
+    if nbytes > r.max_bytes:
+        raise too_large(p, f"mesh {mname!r} declares {n_t} morph targets of {n_v} vertices:",
+                        nbytes, r.max_bytes, f" as {dtype.name}")
+    M = _world_matrix(r.g, mi)
+    if not np.isfinite(M).all():
+        r.fail(f"the node transform of mesh {mname!r} has NaN or Inf")
+    A, t = M[:3, :3], M[:3, 3]
+    stack = ShapeStack(n_t, n_v, dtype)
+    verts, tris = [], []
     base = 0
-    for k, pr in enumerate(m.primitives or []):
+    for k, pr in enumerate(prims):
         where = f"mesh {mname!r} primitive {k}"
         targets = pr.targets or []
         if len(targets) != n_t:
@@ -325,6 +379,8 @@ def _read(r: _Reader, p: Path, mesh: str | None) -> dict:
         if pos_i is None:
             r.fail(f"{where} has no POSITION attribute")
         v = r.accessor(pos_i, what=f"{where} POSITION")
+        if len(v) != counts[k]:
+            r.fail(f"{where} POSITION has {len(v)} vertices, its accessor declares {counts[k]}")
         if v.shape[1] != 3:
             r.fail(f"{where} POSITION must be VEC3, got width {v.shape[1]}")
         mode = 4 if pr.mode is None else int(pr.mode)
@@ -346,34 +402,28 @@ def _read(r: _Reader, p: Path, mesh: str | None) -> dict:
             r.fail(f"{where} has mode {mode} (points or lines): a rig needs triangles")
         if f.size and (f.min() < 0 or f.max() >= len(v)):
             r.fail(f"{where}: triangle indices outside 0..{len(v) - 1}")
-        d = np.zeros((n_t, len(v), 3))
-        for t, tgt in enumerate(targets):
+        rows = slice(base, base + len(v))
+        for ti_, tgt in enumerate(targets):
             ti = tgt.get("POSITION") if isinstance(tgt, dict) else getattr(tgt, "POSITION", None)
             if ti is None:
                 continue  # a target that moves only normals or colours
-            dt = r.accessor(ti, what=f"{where} target {t} POSITION", expect=len(v))
+            dt = r.accessor(ti, what=f"{where} target {ti_} POSITION", expect=len(v))
             if dt.shape != v.shape:
-                r.fail(f"{where} target {t} POSITION has {dt.shape[0]} x {dt.shape[1]} values, "
-                       f"the base mesh {v.shape[0]} x 3")
-            d[t] = dt
+                r.fail(f"{where} target {ti_} POSITION has {dt.shape[0]} x {dt.shape[1]} "
+                       f"values, the base mesh {v.shape[0]} x 3")
+            dt = dt @ A.T
+            if not np.isfinite(dt).all():
+                r.fail(f"mesh {mname!r} has NaN or Inf positions")
+            stack.put((ti_, rows), dt)
         verts.append(v)
         tris.append(f + base)
-        deltas.append(d)
         base += len(v)
-    if not verts:
-        r.fail(f"mesh {mname!r} has no primitives")
-    neutral = np.concatenate(verts)
-    deltas = np.concatenate(deltas, axis=1)
+    neutral = np.concatenate(verts) @ A.T + t
     faces = np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
-    M = _world_matrix(r.g, mi)
-    if not np.isfinite(M).all():
-        r.fail(f"the node transform of mesh {mname!r} has NaN or Inf")
-    A, t = M[:3, :3], M[:3, 3]
-    neutral = neutral @ A.T + t
-    deltas = deltas @ A.T
-    if not (np.isfinite(neutral).all() and np.isfinite(deltas).all()):
+    if not np.isfinite(neutral).all():
         r.fail(f"mesh {mname!r} has NaN or Inf positions")
-    return {"neutral": neutral, "deltas": deltas, "faces": faces,
+    neutral = stack.cast(neutral)
+    return {"neutral": neutral, "deltas": stack.array, "faces": faces,
             "names": _target_names(m, n_t), "mesh": mname}
 
 

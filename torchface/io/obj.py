@@ -11,23 +11,39 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["read_obj", "write_obj"]
+__all__ = ["ObjLimitError", "read_obj", "write_obj"]
 
 
 #: OBJ files larger than this are refused before reading (a face rig's OBJ is a few MB; the
-#: ICT head, 26,719 vertices, is 2 MB). Raise it for a larger scan.
+#: ICT head, 26,719 vertices, is 2 MB). Raise it for a larger scan; the rig folder loaders
+#: read files up to the larger of this and the rig's cap (``TORCHFACE_MAX_RIG_MB``).
 MAX_OBJ_BYTES = 1 << 30
 #: a longer line is not an OBJ line (the longest real ones, faces of big polygons, are < 1 KB)
 MAX_LINE_BYTES = 1 << 16
 
 
-def read_obj(path, *, return_polygons: bool = False):
+class ObjLimitError(ValueError):
+    """:func:`read_obj` met more vertices than ``max_vertices`` (``what == "vertices"``) or
+    more triangles than ``max_triangles`` (``"triangles"``), and stopped reading there."""
+
+    def __init__(self, message: str, what: str):
+        super().__init__(message)
+        self.what = what
+
+
+def read_obj(path, *, return_polygons: bool = False, max_vertices: int | None = None,
+             max_triangles: int | None = None, max_bytes: int | None = None):
     """Read an OBJ file's vertices and faces.
 
     Args:
         path: the ``.obj`` file.
         return_polygons: also return ``(F,)`` int64, the index of the polygon (``f`` line,
             0-based) each triangle came from.
+        max_vertices, max_triangles: stop with :class:`ObjLimitError` at the first vertex
+            (triangle) past this many (a rig loader's bound: the neutral's counts, or what
+            its memory cap allows), so a file that cannot fit is not read to its end.
+        max_bytes: the largest file read (default :data:`MAX_OBJ_BYTES`; the rig loaders pass
+            the rig's cap where that is larger).
 
     Returns:
         ``vertices`` ``(V, 3)`` float64 (the file's units) and ``faces`` ``(F, 3)`` int64,
@@ -36,10 +52,11 @@ def read_obj(path, *, return_polygons: bool = False):
 
     Raises:
         FileNotFoundError: no such file.
-        ValueError: the file is larger than :data:`MAX_OBJ_BYTES` or has a line longer than
-            :data:`MAX_LINE_BYTES` (checked before the data is held in memory); no vertices,
-            malformed lines, face indices out of range, NaN/Inf. The message names the file
-            (and the line).
+        ValueError: the file is larger than ``max_bytes`` (:data:`MAX_OBJ_BYTES`) or has a
+            line longer than :data:`MAX_LINE_BYTES` (checked before the data is held in
+            memory); more vertices or triangles than ``max_vertices`` / ``max_triangles``
+            (:class:`ObjLimitError`); no vertices, malformed lines, face indices out of range,
+            NaN/Inf. The message names the file (and the line).
     """
     from array import array
 
@@ -47,11 +64,12 @@ def read_obj(path, *, return_polygons: bool = False):
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such OBJ file")
     size = path.stat().st_size
-    if size > MAX_OBJ_BYTES:
+    limit = MAX_OBJ_BYTES if max_bytes is None else int(max_bytes)
+    if size > limit:
         raise ValueError(
-            f"{path}: {size / 2**20:.0f} MB is larger than the {MAX_OBJ_BYTES / 2**20:.0f} MB "
+            f"{path}: {size / 2**20:.0f} MB is larger than the {limit / 2**20:.0f} MB "
             "an OBJ face mesh is read up to (raise torchface.io.obj.MAX_OBJ_BYTES for a bigger "
-            "mesh)"
+            "mesh; for a rig folder, TORCHFACE_MAX_RIG_MB or --max-rig-mb)"
         )
     # flat typed arrays: 8 bytes a number, where lists of Python floats take 4 times that
     coords = array("d")
@@ -85,6 +103,9 @@ def read_obj(path, *, return_polygons: bool = False):
                         f"{path}:{lineno}: malformed vertex line {_show(raw)}"
                     ) from None
                 nverts += 1
+                if max_vertices is not None and nverts > max_vertices:
+                    raise ObjLimitError(f"{path}:{lineno}: more than {max_vertices} vertices",
+                                        "vertices")
             elif toks[0] == b"f":
                 try:
                     idx = [int(tok.split(b"/", 1)[0]) for tok in toks[1:]]
@@ -102,16 +123,20 @@ def read_obj(path, *, return_polygons: bool = False):
                     faces.extend((idx[0], idx[k], idx[k + 1]))
                     polys.append(npoly)
                 npoly += 1
+                if max_triangles is not None and len(polys) > max_triangles:
+                    raise ObjLimitError(f"{path}:{lineno}: more than {max_triangles} triangles",
+                                        "triangles")
     if not nverts:
         raise ValueError(f"{path}: no vertices ('v' lines) in the OBJ file")
-    v = np.frombuffer(coords, dtype=np.float64).reshape(-1, 3).copy()
+    # views of the typed arrays (writable, they own the memory): no second copy of the mesh
+    v = np.frombuffer(coords, dtype=np.float64).reshape(-1, 3)
     if not np.isfinite(v).all():
         raise ValueError(f"{path}: vertex positions contain NaN or Inf")
-    f = np.frombuffer(faces, dtype=np.int64).reshape(-1, 3).copy()
+    f = np.frombuffer(faces, dtype=np.int64).reshape(-1, 3)
     if f.size and (f.min() < 0 or f.max() >= len(v)):
         raise ValueError(f"{path}: face indices outside 1..{len(v)}")
     if return_polygons:
-        return v, f, np.frombuffer(polys, dtype=np.int64).copy()
+        return v, f, np.frombuffer(polys, dtype=np.int64)
     return v, f
 
 

@@ -6,6 +6,14 @@
 * Ours: ``neutral.obj`` (any case) plus one OBJ per shape, the file stem is the name; optional
   ``landmarks.json`` (:func:`read_landmarks_json`) and ``units.txt`` (one word: ``m``, ``cm``
   or ``mm``).
+
+Memory: the rig's size is known from the neutral's vertex count and the number of shape files
+before any shape file is parsed, and a rig larger than the cap
+(:func:`~torchface.io.rig_checks.rig_byte_cap`: 1 GiB, ``$TORCHFACE_MAX_RIG_MB`` or
+``load_rig(max_mb=...)``) is refused then (the neutral is read only up to the vertex count
+the cap allows; a shape file only up to the neutral's vertex and triangle counts). The shapes
+are filled one by one into one float32 array (float64 when that is the dtype asked for), and
+JSON files are read up to an eighth of the cap.
 """
 
 from __future__ import annotations
@@ -15,10 +23,24 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import torch
 
+import torchface.io.obj as _obj
 from torchface.core.rig import BlendshapeRig
-from torchface.io.obj import read_obj
-from torchface.io.rig_checks import UNITS, build_rig, check_vertex_order, vertex_index_array
+from torchface.io.obj import ObjLimitError, read_obj
+from torchface.io.rig_checks import (
+    RAISE_HINT,
+    UNITS,
+    ShapeStack,
+    build_rig,
+    check_landmarks,
+    check_vertex_order,
+    mb_text,
+    rig_byte_cap,
+    storage_dtype,
+    too_large,
+    vertex_index_array,
+)
 
 __all__ = [
     "ICT_FACE_POLYGONS",
@@ -55,17 +77,65 @@ def find_neutral_obj(p: Path) -> Path | None:
     return hits[0] if hits else None
 
 
-def _read_json(f: Path):
+def _read_json(f: Path, max_bytes: int | None = None):
+    """The JSON of ``f``, read when it is at most an eighth of the cap (parsed JSON takes
+    several times its text)."""
+    limit = max(1 << 20, rig_byte_cap(max_bytes) // 8)
+    size = f.stat().st_size
+    if size > limit:
+        raise ValueError(f"{f}: {mb_text(size)} MB of JSON, more than the {mb_text(limit)} MB "
+                         f"a rig's JSON file is read up to (an eighth of the rig's cap; "
+                         f"{RAISE_HINT})")
     try:
         return json.loads(f.read_text(encoding="utf-8"))
     except (ValueError, UnicodeDecodeError) as exc:
         raise ValueError(f"{f}: not valid JSON ({exc})") from None
 
 
-def load_ict_folder(p: Path, expressions, region) -> BlendshapeRig:
-    """The rig of an ICT FaceKit folder (see :func:`torchface.io.rigs.load_rig`)."""
+def _read_neutral(p: Path, f: Path, n_shapes: int, itemsize: int, cap: int, **kw):
+    """The neutral OBJ ``f`` of a rig of ``n_shapes`` shapes, read only up to the vertex count
+    the cap allows (neutral and shapes in ``itemsize``-byte floats)."""
+    per_vertex = (max(n_shapes, 1) + 1) * 3 * itemsize
+    vmax = cap // per_vertex
+    try:
+        return read_obj(f, max_vertices=vmax, max_bytes=max(_obj.MAX_OBJ_BYTES, cap), **kw)
+    except ObjLimitError:
+        raise ValueError(
+            f"{p}: {n_shapes} shapes of {f.name}'s vertices (more than {vmax}) take more than "
+            f"the {mb_text(cap)} MB a rig is read up to as float{itemsize * 8} ({RAISE_HINT})"
+        ) from None
+
+
+def _check_size(p: Path, n_shapes: int, n_vertices: int, itemsize: int, cap: int) -> None:
+    nbytes = (n_shapes + 1) * n_vertices * 3 * itemsize
+    if nbytes > cap:
+        raise too_large(p, f"{n_shapes} shapes of {n_vertices} vertices take", nbytes, cap,
+                        f" as float{itemsize * 8}")
+
+
+def _read_shape(f: Path, neutral: np.ndarray, faces: np.ndarray, mismatch: str, cap: int):
+    """A shape OBJ, read only up to the neutral's vertex and triangle counts."""
+    try:
+        return read_obj(f, max_vertices=len(neutral), max_triangles=len(faces),
+                        max_bytes=max(_obj.MAX_OBJ_BYTES, cap))
+    except ObjLimitError as exc:
+        if exc.what == "vertices":
+            raise ValueError(f"{f}: more than the {len(neutral)} vertices of {mismatch}") \
+                from None
+        raise ValueError(f"{f}: more than the {len(faces)} triangles of {mismatch}") from None
+
+
+def load_ict_folder(p: Path, expressions, region, *, max_bytes: int | None = None,
+                    dtype=torch.float32) -> BlendshapeRig:
+    """The rig of an ICT FaceKit folder (see :func:`torchface.io.rigs.load_rig`; ``max_bytes``:
+    the cap, default :func:`~torchface.io.rig_checks.rig_byte_cap`; ``dtype``: the one asked
+    for, float64 keeps the shapes in float64, else float32)."""
+    cap = rig_byte_cap(max_bytes)
+    st = storage_dtype(dtype)
+    if region not in ("face", None):
+        raise ValueError(f"region must be 'face' or None, got {region!r}")
     vi = p / "vertex_indices.json"
-    meta = _read_json(vi)
+    meta = _read_json(vi, cap)
     if not isinstance(meta, dict):
         raise ValueError(
             f"{vi}: expected a JSON object with 'expressions' (a list of names) and "
@@ -91,41 +161,56 @@ def load_ict_folder(p: Path, expressions, region) -> BlendshapeRig:
             )
     if not names:
         raise ValueError(f"{vi}: lists no expressions")
-    neutral, faces, polys = read_obj(p / "generic_neutral_mesh.obj", return_polygons=True)
-    deltas = []
-    for name in names:
+    neutral_file = p / "generic_neutral_mesh.obj"
+    if region is None:
+        neutral, faces, polys = _read_neutral(p, neutral_file, len(names), st.itemsize, cap,
+                                              return_polygons=True)
+        keep = len(neutral)
+    else:
+        neutral, faces, polys = read_obj(neutral_file, return_polygons=True,
+                                         max_bytes=max(_obj.MAX_OBJ_BYTES, cap))
+        keep = ICT_FACE_VERTICES
+        if len(neutral) < keep:
+            raise ValueError(f"{p}: the neutral has {len(neutral)} vertices, fewer than the "
+                             f"kit's {keep}-vertex face region (pass region=None)")
+    _check_size(p, len(names), keep, st.itemsize, cap)
+    stack = ShapeStack(len(names), keep, st)
+    for i, name in enumerate(names):
         f = p / f"{name}.obj"
         if not f.exists():
             raise FileNotFoundError(
                 f"{f}: expression {name!r} is listed but its OBJ is missing "
                 "(pass expressions=[...] to load a subset)"
             )
-        v, fc = read_obj(f)
+        v, fc = _read_shape(f, neutral, faces,
+                            "generic_neutral_mesh.obj (the topology differs)", cap)
         if v.shape != neutral.shape or not np.array_equal(fc, faces):
             raise ValueError(f"{f}: topology differs from generic_neutral_mesh.obj")
         check_vertex_order(neutral, faces, v, name=str(f))
-        deltas.append(v - neutral)
-    deltas = np.stack(deltas)
+        stack.put(i, (v - neutral)[:keep])
     landmarks = {}
     if "idx_to_landmark_verts" in meta:
-        landmarks["ibug68"] = vertex_index_array(vi, "idx_to_landmark_verts",
-                                       np.asarray(meta["idx_to_landmark_verts"]))
+        ids = vertex_index_array(vi, "idx_to_landmark_verts",
+                                 np.asarray(meta["idx_to_landmark_verts"]))
+        # checked on the whole head: ids past it (or an ibug68 of other than 68) are an error
+        landmarks = check_landmarks(vi, {"ibug68": ids}, len(neutral))
     if region == "face":
-        n = ICT_FACE_VERTICES
-        if len(neutral) < n:
-            raise ValueError(f"{p}: the neutral has {len(neutral)} vertices, fewer than the "
-                             f"kit's {n}-vertex face region (pass region=None)")
-        neutral, deltas = neutral[:n], deltas[:, :n]
         faces = faces[polys < ICT_FACE_POLYGONS]
-        landmarks = {k: v for k, v in landmarks.items() if v.size and (v < n).all()}
-    elif region is not None:
-        raise ValueError(f"region must be 'face' or None, got {region!r}")
-    return build_rig(p, neutral, deltas, faces, names, landmarks, "cm")
+        for k, v in list(landmarks.items()):
+            if v.size and (v >= keep).any():
+                j = int(np.flatnonzero(v >= keep)[0])
+                warnings.warn(
+                    f"{vi}: landmarks {k!r} leave the kit's face region (entry {j} is vertex "
+                    f"{int(v[j])}, the region is 0..{keep - 1}): dropped; pass region=None "
+                    "to keep them", UserWarning, stacklevel=3)
+                del landmarks[k]
+    return build_rig(p, stack.cast(neutral[:keep]), stack.array, faces, names, landmarks, "cm")
 
 
-def read_landmarks_json(f: Path) -> dict[str, np.ndarray]:
-    """A ``landmarks.json``: ``{"set": [ids]}`` or a plain list of the 68 iBUG points."""
-    data = _read_json(f)
+def read_landmarks_json(f: Path, max_bytes: int | None = None) -> dict[str, np.ndarray]:
+    """A ``landmarks.json``: ``{"set": [ids]}`` or a plain list of the 68 iBUG points (ranges
+    and counts are checked with the rig: :func:`~torchface.io.rig_checks.check_landmarks`)."""
+    data = _read_json(f, max_bytes)
     if isinstance(data, list):
         if len(data) != 68:
             raise ValueError(
@@ -157,21 +242,27 @@ def _read_units(f: Path) -> str:
     return text
 
 
-def load_obj_folder(p: Path, neutral_file: Path, expressions) -> BlendshapeRig:
-    """The rig of a folder of OBJs: ``neutral_file`` and one OBJ per shape."""
-    neutral, faces = read_obj(neutral_file)
+def load_obj_folder(p: Path, neutral_file: Path, expressions, *, max_bytes: int | None = None,
+                    dtype=torch.float32) -> BlendshapeRig:
+    """The rig of a folder of OBJs: ``neutral_file`` and one OBJ per shape (``max_bytes``,
+    ``dtype``: as for :func:`load_ict_folder`)."""
+    cap = rig_byte_cap(max_bytes)
+    st = storage_dtype(dtype)
     if expressions is None:
         files = [f for f in _obj_files(p) if f != neutral_file]
     else:
         by_stem = {f.stem: f for f in _obj_files(p)}
         files = [by_stem.get(n, p / f"{n}.obj") for n in expressions]
+    neutral, faces = _read_neutral(p, neutral_file, len(files), st.itemsize, cap)
     if not files:
         raise ValueError(f"{p}: no shape OBJs beside {neutral_file.name} (the rig would be empty)")
-    deltas, names = [], []
-    for f in files:
+    _check_size(p, len(files), len(neutral), st.itemsize, cap)
+    stack = ShapeStack(len(files), len(neutral), st)
+    names = []
+    for i, f in enumerate(files):
         if not f.exists():
             raise FileNotFoundError(f"{f}: shape OBJ is missing")
-        v, fc = read_obj(f)
+        v, fc = _read_shape(f, neutral, faces, f"{neutral_file.name} (topology mismatch)", cap)
         if v.shape != neutral.shape:
             raise ValueError(
                 f"{f}: {len(v)} vertices, but {neutral_file.name} has {len(neutral)} "
@@ -180,11 +271,11 @@ def load_obj_folder(p: Path, neutral_file: Path, expressions) -> BlendshapeRig:
         if fc.shape != faces.shape or not np.array_equal(fc, faces):
             raise ValueError(f"{f}: faces differ from {neutral_file.name} (topology mismatch)")
         check_vertex_order(neutral, faces, v, name=str(f))
-        deltas.append(v - neutral)
+        stack.put(i, v - neutral)
         names.append(f.stem)
     landmarks = {}
     lm = p / "landmarks.json"
     if lm.exists():
-        landmarks = read_landmarks_json(lm)
+        landmarks = read_landmarks_json(lm, cap)
     units = _read_units(p / "units.txt") if (p / "units.txt").exists() else "unknown"
-    return build_rig(p, neutral, np.stack(deltas), faces, names, landmarks, units)
+    return build_rig(p, stack.cast(neutral), stack.array, faces, names, landmarks, units)

@@ -2,13 +2,17 @@
 ``names (N,)``, ``faces (F,3)``, optional ``landmarks_<scheme> (K,)``, optional ``units``,
 optional ``identity_modes (C,V,3)``: the rig's identity modes, kept on the rig).
 
-The archive's members are sized from their headers before anything is decompressed
-(:data:`~torchface.io.rig_checks.MAX_RIG_BYTES`), and nothing is unpickled.
+The archive's members are sized from the zip directory and their ``.npy`` headers before
+anything is decompressed, against the cap (:func:`~torchface.io.rig_checks.rig_byte_cap`:
+:data:`~torchface.io.rig_checks.MAX_RIG_BYTES`, 1 GiB, ``$TORCHFACE_MAX_RIG_MB`` or
+``load_rig(max_mb=...)``), so a decompression bomb is refused from its directory; nothing is
+unpickled. The arrays are read once each, in their own dtype.
 """
 
 from __future__ import annotations
 
 import json
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -16,14 +20,16 @@ import numpy as np
 
 from torchface.core.rig import BlendshapeRig
 from torchface.io.npy import npy_header
-from torchface.io.rig_checks import MAX_RIG_BYTES, build_rig
+from torchface.io.rig_checks import MAX_RIG_BYTES, build_rig, rig_byte_cap, too_large
 
 __all__ = ["load_npz_rig", "npz_members"]
 
 
-def npz_members(p: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+def npz_members(p: Path, max_bytes: int | None = None
+                ) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
     """Shape and dtype of each array of a ``.npz``, from the headers only (no decompression
-    of the data), with the declared sizes checked against :data:`MAX_RIG_BYTES`."""
+    of the data), with the sizes the zip directory declares checked against ``max_bytes``
+    (default :func:`~torchface.io.rig_checks.rig_byte_cap`) before any member is opened."""
     with open(p, "rb") as fh:
         magic = fh.read(6)
     if magic == b"\x93NUMPY":
@@ -33,20 +39,15 @@ def npz_members(p: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
         )
     if not zipfile.is_zipfile(p):
         raise ValueError(f"{p}: not a .npz archive (expected a zip file from numpy.savez)")
+    cap = rig_byte_cap(max_bytes, MAX_RIG_BYTES)
     out = {}
-    total = 0
     with zipfile.ZipFile(p) as z:
-        for info in z.infolist():
-            if not info.filename.endswith(".npy"):
-                continue
+        infos = [i for i in z.infolist() if i.filename.endswith(".npy")]
+        total = sum(i.file_size for i in infos)
+        if total > cap:
+            raise too_large(p, "its arrays declare", total, cap, " uncompressed")
+        for info in infos:
             key = info.filename[:-4]
-            total += info.file_size
-            if total > MAX_RIG_BYTES:
-                raise ValueError(
-                    f"{p}: its arrays declare {total / 2**20:.0f} MB uncompressed, more than "
-                    f"the {MAX_RIG_BYTES / 2**20:.0f} MB a rig is read up to "
-                    "(torchface.io.rigs.MAX_RIG_BYTES)"
-                )
             with z.open(info) as fh:
                 shape, _, dt = npy_header(fh)
             nbytes = int(np.prod(shape, dtype=np.float64)) * dt.itemsize
@@ -62,10 +63,12 @@ def npz_members(p: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
     return out
 
 
-def load_npz_rig(p: Path) -> BlendshapeRig:
-    """The rig of our ``.npz`` at ``p`` (sized first, never unpickled)."""
+def load_npz_rig(p: Path, max_bytes: int | None = None) -> BlendshapeRig:
+    """The rig of our ``.npz`` at ``p`` (sized first against ``max_bytes``, default
+    :func:`~torchface.io.rig_checks.rig_byte_cap`; never unpickled)."""
+    cap = rig_byte_cap(max_bytes, MAX_RIG_BYTES)
     try:
-        members = npz_members(p)
+        members = npz_members(p, cap)
         missing = [k for k in ("neutral", "deltas") if k not in members]
         if missing:
             raise ValueError(
@@ -99,11 +102,28 @@ def load_npz_rig(p: Path) -> BlendshapeRig:
             raise ValueError(f"{p}: units must be a 0-d string (e.g. 'cm'), got shape "
                              f"{u.shape} dtype {u.dtype}")
         units = str(u)
-    if units is None and "meta_json" in arrays:
-        try:
-            meta = json.loads(str(arrays["meta_json"]))
-            units = "cm" if "centimetre" in str(meta.get("units", "")) else meta.get("units")
-        except (ValueError, TypeError, AttributeError):
-            units = None
+    meta = _meta(p, arrays["meta_json"]) if "meta_json" in arrays else None
+    if units is None and meta is not None:
+        units = "cm" if "centimetre" in str(meta.get("units", "")) else meta.get("units")
     return build_rig(p, neutral, deltas, faces, names, landmarks, str(units or "unknown"),
                      arrays.get("identity_modes"))
+
+
+def _meta(p: Path, a: np.ndarray) -> dict | None:
+    """The ``meta_json`` member: a JSON object, else one warning naming ``p`` and ``None``."""
+    why = None
+    if a.ndim != 0 or a.dtype.kind not in "US":
+        why = f"not a 0-d string (shape {a.shape}, dtype {a.dtype})"
+    else:
+        text = a.item()
+        text = text.decode("utf-8", "replace") if isinstance(text, bytes) else str(text)
+        try:
+            meta = json.loads(text)
+        except ValueError as exc:
+            why = f"not valid JSON ({exc})"
+        else:
+            if isinstance(meta, dict):
+                return meta
+            why = f"a JSON {type(meta).__name__}, not an object"
+    warnings.warn(f"{p}: meta_json is {why}; ignored", UserWarning, stacklevel=4)
+    return None

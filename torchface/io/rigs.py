@@ -18,12 +18,16 @@ Formats read by :func:`load_rig`:
 (landmark set name -> 0-based vertex indices) or a plain list of 68 indices, the iBUG 68
 points in iBUG order. ``units.txt`` holds one word, ``m``, ``cm`` or ``mm``.
 
-Everything read is checked before it is used: declared array sizes against
-:data:`MAX_RIG_BYTES` (before decompressing), dtypes (no pickled objects: every ``np.load``
+Everything read is checked before it is used: the sizes a file declares (``.npz`` member
+headers, glTF accessor counts and buffer lengths, OBJ vertex counts) against the cap, before
+anything is decompressed or parsed (:data:`MAX_RIG_BYTES`, 1 GiB; ``$TORCHFACE_MAX_RIG_MB``
+or ``load_rig(max_mb=...)`` raise it), dtypes (no pickled objects: every ``np.load``
 runs with ``allow_pickle=False``), shapes, index ranges, NaN/Inf, magnitudes the requested
 dtype can hold, shapes that are copies of the neutral, and shape files whose vertex order
-differs from the neutral's. Each problem is one ``ValueError`` naming the file, the item and
-what was expected.
+differs from the neutral's, landmark sets (ids in range; ``ibug68`` with the 68 points
+``track`` and ``fit`` need). Each problem is one ``ValueError`` naming the file, the item and
+what was expected. A rig loads in about its own size plus a fraction: the arrays are checked
+shape by shape in the dtype they were read in, then cast once to the dtype asked for.
 
 This module is the front door (:func:`load_rig`, :func:`save_rig`); the readers are
 :mod:`torchface.io.rig_npz`, :mod:`torchface.io.rig_folders` and :mod:`torchface.io.gltf`,
@@ -41,11 +45,14 @@ import torch
 from torchface.core.rig import BlendshapeRig
 from torchface.io.rig_checks import (
     MAX_RIG_BYTES,
+    MAX_RIG_ENV,
     UNITS,
     build_rig,
     check_range,
     check_units,
     check_vertex_order,
+    mb_to_bytes,
+    storage_dtype,
     warn_zero_shapes,
 )
 from torchface.io.rig_folders import (
@@ -61,6 +68,7 @@ from torchface.io.rig_npz import load_npz_rig
 __all__ = [
     "ICT_FACE_VERTICES",
     "MAX_RIG_BYTES",
+    "MAX_RIG_ENV",
     "UNITS",
     "check_vertex_order",
     "load_rig",
@@ -78,6 +86,7 @@ def load_rig(
     mesh: str | None = None,
     dtype: torch.dtype = torch.float32,
     device=None,
+    max_mb: float | None = None,
 ) -> BlendshapeRig:
     """Load a blendshape rig.
 
@@ -95,24 +104,34 @@ def load_rig(
         mesh: for glTF, the name of the mesh whose morph targets are the shapes (default the
             mesh with the most targets).
         dtype, device: of the returned rig's buffers.
+        max_mb: the most MB (2**20 bytes) of arrays a rig file may declare, checked before
+            anything is decompressed or parsed (the CLI's ``--max-rig-mb``). Default
+            ``$TORCHFACE_MAX_RIG_MB`` where set, else :data:`MAX_RIG_BYTES` (1 GiB: a
+            300,000-vertex mesh with 300 shapes in float32; the ICT head is 17 MB). Overrides
+            both; not applied to the shipped ``"builtin"`` and ``"ict"``.
 
     Returns:
         :class:`~torchface.core.rig.BlendshapeRig`.
 
     Raises:
         FileNotFoundError: the path or a listed expression OBJ is missing (named).
-        ValueError: an unknown format, a damaged or oversized file, topology mismatch, NaN/Inf,
-            no shapes, duplicate names or neutrals, shapes in another vertex order, magnitudes
-            ``dtype`` cannot hold (the message names the file and the problem).
+        ValueError: an unknown format, a damaged file, one that declares more than the cap
+            (``max_mb``; the message names the size, the cap and how to raise it), topology
+            mismatch, NaN/Inf, no shapes, duplicate names or neutrals, shapes in another vertex
+            order, landmark ids out of range, an ``ibug68`` set of other than 68 points,
+            magnitudes ``dtype`` cannot hold (the message names the file and the problem); a
+            ``max_mb`` or ``$TORCHFACE_MAX_RIG_MB`` that is not a positive number.
 
     Warns:
         UserWarning: shapes that do not move any vertex (all-zero deltas); expressions of a
         partial ICT kit that are missing; a face whose size is far from a human face's in
         its declared units (naming the likely unit and ``units=``; see
-        :func:`~torchface.io.rig_checks.check_units`).
+        :func:`~torchface.io.rig_checks.check_units`); landmark sets an ICT kit's face
+        region cuts; a ``.npz``'s ``meta_json`` that is not a JSON object (ignored).
     """
     if units is not None and units not in UNITS:
         raise ValueError(f"units must be one of {UNITS}, got {units!r}")
+    cap = None if max_mb is None else mb_to_bytes(max_mb, "max_mb")
     if isinstance(path, str) and path == "builtin":
         from torchface.builtin import load_builtin_rig
 
@@ -130,7 +149,7 @@ def load_rig(
             raise FileNotFoundError(f"{p}: no such rig file or folder")
         if p.is_dir():
             if is_ict_folder(p):
-                rig = load_ict_folder(p, expressions, region)
+                rig = load_ict_folder(p, expressions, region, max_bytes=cap, dtype=dtype)
             else:
                 neutral = find_neutral_obj(p)
                 if neutral is None:
@@ -139,13 +158,13 @@ def load_rig(
                         "or an ICT FaceKit folder with generic_neutral_mesh.obj and "
                         "vertex_indices.json)"
                     )
-                rig = load_obj_folder(p, neutral, expressions)
+                rig = load_obj_folder(p, neutral, expressions, max_bytes=cap, dtype=dtype)
         elif p.suffix.lower() == ".npz":
-            rig = load_npz_rig(p)
+            rig = load_npz_rig(p, max_bytes=cap)
         elif p.suffix.lower() in (".glb", ".gltf"):
             from torchface.io.gltf import read_gltf_rig
 
-            d = read_gltf_rig(p, mesh=mesh)
+            d = read_gltf_rig(p, mesh=mesh, max_bytes=cap, dtype=storage_dtype(dtype))
             rig = build_rig(p, d["neutral"], d["deltas"], d["faces"], d["names"], {}, "m")
         else:
             raise ValueError(

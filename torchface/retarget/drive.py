@@ -382,14 +382,15 @@ def _still(avatar) -> list[str]:
 
 
 def tracking_rigs(spec="ict", *, drive: str = "auto", units: str | None = None,
-                  mesh: str | None = None) -> tuple[BlendshapeRig, AvatarDriver | None]:
+                  mesh: str | None = None, max_mb: float | None = None
+                  ) -> tuple[BlendshapeRig, AvatarDriver | None]:
     """The rig to track on and the driver of the avatar ``spec``, as ``torchface track --rig
     SPEC --drive DRIVE`` uses them.
 
     ``spec`` ``"ict"`` (the tracking face itself) or ``drive="direct"``: that rig is tracked
     and nothing is driven (``(rig, None)``); any other avatar: the tracking face is tracked
-    and the avatar driven from it (:func:`plan_drive`). ``units`` / ``mesh`` are the avatar's
-    (:func:`torchface.io.rigs.load_rig`).
+    and the avatar driven from it (:func:`plan_drive`). ``units`` / ``mesh`` / ``max_mb`` are
+    the avatar's (:func:`torchface.io.rigs.load_rig`).
 
     Raises:
         ValueError, FileNotFoundError: what :func:`~torchface.io.rigs.load_rig` and
@@ -402,9 +403,9 @@ def tracking_rigs(spec="ict", *, drive: str = "auto", units: str | None = None,
         raise ValueError(f"unknown drive mode {drive!r}; expected one of {DRIVE_MODES}")
     spec = TRACKING_FACE if spec is None else spec
     if str(spec) == TRACKING_FACE or drive == "direct":
-        return load_rig(spec, units=units, mesh=mesh), None
+        return load_rig(spec, units=units, mesh=mesh, max_mb=max_mb), None
     tracking = load_rig(TRACKING_FACE)
-    avatar = load_rig(spec, units=units, mesh=mesh)
+    avatar = load_rig(spec, units=units, mesh=mesh, max_mb=max_mb)
     if (avatar.names == tracking.names and avatar.num_vertices == tracking.num_vertices
             and torch.equal(avatar.neutral, tracking.neutral)
             and torch.equal(avatar.deltas, tracking.deltas)):

@@ -169,8 +169,13 @@ def _need_ibug68(rig) -> Tensor:
             "the rig has no 'ibug68' landmarks (it has: "
             f"{have}); add them with rig.add_landmarks('ibug68', vertex_ids)"
         )
-    if ids.numel() != 68:
-        raise ValueError(f"the rig's 'ibug68' landmarks have {ids.numel()} entries, expected 68")
+    from torchface.io.rig_checks import landmark_count_problem
+
+    # the one wording of load_rig's check (torchface.io.rig_checks.check_landmarks), which
+    # refuses such a rig file already; this catches a rig built in code
+    problem = landmark_count_problem("ibug68", ids.numel())
+    if problem is not None:
+        raise ValueError(problem)
     return ids
 
 
@@ -389,7 +394,10 @@ def scheme_vertices(rig, scheme: str, *, method: str = "auto", models_dir=None) 
         own = lms.get("mediapipe468")  # the 478 points start with the 468 of the mesh
     if own is not None:
         if own.numel() != FACE_POINTS:
-            raise ValueError(f"the rig's {scheme!r} landmarks have {own.numel()} entries, "
+            from torchface.io.rig_checks import landmark_count_problem
+
+            raise ValueError(landmark_count_problem(scheme, own.numel())
+                             or f"the rig's {scheme!r} landmarks have {own.numel()} entries, "
                              f"expected {FACE_POINTS}")
         return torch.arange(FACE_POINTS, device=device), own.to(device).long()
     if method == "auto":
