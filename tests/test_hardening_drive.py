@@ -180,3 +180,41 @@ def test_live_source_that_vanishes_keeps_what_was_tracked(tmp_path, capsys, feat
     line = _one_error_line(err)
     assert code == 2 and str(empty) in line and ("no frames" in line or "cannot open" in line)
     assert not out.exists()
+
+
+manifest_cells = st.one_of(st.text(max_size=12), st.sampled_from(
+    ["v/a.npz", "../x", "", "yes", "0", "nan", "1e999", "-3", "all", "transfer", "bones", "\t"]))
+
+
+@settings(max_examples=150, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(st.lists(st.sampled_from(["path", "id", "focal", "drive", "rig", "smooth", "faces",
+                                 "no_preview", "x", "PATH", ""]), min_size=1, max_size=5),
+       st.lists(st.lists(manifest_cells, max_size=6), max_size=4),
+       st.sampled_from(["csv", "jsonl"]))
+def test_fuzzed_manifests_are_clips_or_one_line(tmp_path_factory, columns, rows, kind):
+    """Any manifest, CSV or JSON lines, with any columns and cells: the batch's clips and
+    their track options, or one ``ValueError`` / ``CommandError`` line naming the manifest;
+    never another exception."""
+    import json
+
+    from torchface.batch.clips import collect_clips
+    from torchface.cli import CommandError, build_parser
+    from torchface.cli.batch import _tasks
+
+    root = tmp_path_factory.mktemp("m")
+    (root / "v").mkdir()
+    (root / "v" / "a.npz").write_bytes(b"")
+    path = root / f"m.{kind}"
+    if kind == "csv":
+        path.write_text("\n".join([",".join(columns)] + [",".join(r) for r in rows]) + "\n")
+    else:
+        path.write_text("\n".join(json.dumps(dict(zip(columns, r, strict=False)))
+                                  for r in rows) + "\n")
+    try:
+        collect_clips([path])
+        args = build_parser().parse_args(["batch", str(path), "--out", str(root / "out")])
+        _tasks(args, root / "out", "ict")
+    except (ValueError, CommandError) as exc:
+        text = str(exc)
+        assert "\n" not in text.strip() and text
