@@ -218,3 +218,54 @@ def test_fuzzed_manifests_are_clips_or_one_line(tmp_path_factory, columns, rows,
     except (ValueError, CommandError) as exc:
         text = str(exc)
         assert "\n" not in text.strip() and text
+
+
+@pytest.mark.slow
+def test_live_stream_that_stalls_ends_and_keeps_its_frames(tmp_path, capsys, feat_media,
+                                                           models_dir):
+    """A local MJPEG stream (loopback only) that sends 12 frames and then goes silent: the
+    live run does not hang on it; it ends after the stall limit with a note, the frames that
+    came tracked and written."""
+    import threading
+    import time
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    import cv2
+
+    from torchface.export.csv import read_weights_csv
+
+    cap = cv2.VideoCapture(str(feat_media / "single_face.mp4"))
+    jpegs = [cv2.imencode(".jpg", cap.read()[1])[1].tobytes() for _ in range(12)]
+    quiet = threading.Event()
+
+    class Stream(BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 - http.server's name
+            self.send_response(200)
+            self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
+            self.end_headers()
+            for j in jpegs:
+                self.wfile.write(b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: "
+                                 + str(len(j)).encode() + b"\r\n\r\n" + j + b"\r\n")
+                self.wfile.flush()
+                time.sleep(1 / 30)
+            quiet.wait(60)  # silent, the connection open
+
+        def log_message(self, *args):
+            pass
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), Stream)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{server.server_address[1]}/face.mjpg"
+        out = tmp_path / "live"
+        t0 = time.perf_counter()
+        code, stdout, err = _track(capsys, url, "--live", "--out", out)
+        took = time.perf_counter() - t0
+    finally:
+        quiet.set()
+        server.shutdown()
+    assert code == 0, err
+    assert took < 30, took  # the stall limit (5 s) ends it, not FFmpeg's own wait
+    assert "stopped sending frames" in err and "latency median" in stdout
+    rows = read_weights_csv(out / "weights.csv")
+    assert 6 <= len(rows["frame"]) <= 12

@@ -110,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # FFmpeg's own lines about a broken file would come before torchface's one-line error
     os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")  # and OpenCV's (a stream's timeout)
 
     def show(message, category, filename, lineno, file=None, line=None):
         print(f"{prog}: warning: {_one_line(message)}", file=sys.stderr)

@@ -78,6 +78,10 @@ def run_live(args) -> int:
         if face_writer is not None:
             face_writer.close()
         source.close()
+    if source.stalled and rows:
+        print(f"torchface track: note: {args.source} stopped sending frames (silent for "
+              f"{source.stall_s:g} s, or closed); the {len(rows)} frames tracked are kept",
+              file=sys.stderr)
     if not rows:  # nothing tracked: nothing left behind
         for name in ("weights.csv", "face_weights.csv", "live.csv"):
             (out / name).unlink(missing_ok=True)

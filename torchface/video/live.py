@@ -45,16 +45,20 @@ class LiveSource:
             ``True``; ``False`` delivers every frame as fast as it is asked for). Cameras and
             streams are real time anyway.
         fps: frame rate to assume where the source does not report one (default 30).
+        stall_s: a stream that sends no frame for this long has ended (its :attr:`stalled`
+            is set); a camera or file is read without a limit.
 
     Attributes:
         kind: ``"camera"``, ``"stream"`` or ``"file"``; fps; size ``(W, H)``; dropped: frames
-            skipped so far because they were late.
+            skipped so far because they were late; stalled: a stream stopped sending (it
+            stalled for ``stall_s`` or closed) after its first frame.
 
     Raises:
         ValueError: the source cannot be opened or gives no frame.
     """
 
-    def __init__(self, source, *, realtime: bool = True, fps: float | None = None) -> None:
+    def __init__(self, source, *, realtime: bool = True, fps: float | None = None,
+                 stall_s: float = 5.0) -> None:
         import cv2
 
         s = str(source).strip()
@@ -67,7 +71,14 @@ class LiveSource:
                 raise ValueError(f"{s}: no such video file (or camera index / stream URL)")
             self.kind, target = "file", s
         self.source = target
-        self.cap = cv2.VideoCapture(target)
+        self.stalled, self.stall_s = False, float(stall_s)
+        if self.kind == "stream":  # FFmpeg's own wait for a silent stream is half a minute
+            ms = int(1000 * stall_s)
+            self.cap = cv2.VideoCapture(target, cv2.CAP_FFMPEG,
+                                        [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, max(ms, 10_000),
+                                         cv2.CAP_PROP_READ_TIMEOUT_MSEC, ms])
+        else:
+            self.cap = cv2.VideoCapture(target)
         if not self.cap.isOpened():
             raise ValueError(f"{s}: cannot open this {self.kind} with OpenCV")
         own = float(self.cap.get(cv2.CAP_PROP_FPS) or 0.0)
@@ -116,6 +127,7 @@ class LiveSource:
             ok, image = self.cap.read()
             arrived = time.perf_counter()
             if not ok:
+                self.stalled = self.kind == "stream" and index >= 0
                 return
             index += 1
             if start is None:
