@@ -5,6 +5,7 @@ imports inside functions count too).
     core                the paper, eq 1-15: geometry only
     retarget, video, render, io, export, builtin, synthetic: build on core and geometry
     cli                 the command, on top of everything
+    names, lazy         beside the folders: import nothing else of torchface
 
 Nothing in the package imports from ``tests``, and no module imports a private name (``_x``)
 from another top-level subpackage: what crosses a boundary is public.
@@ -25,6 +26,9 @@ FORBIDDEN = {
     "core": ABOVE_CORE,
     **{layer: {"cli"} for layer in ("retarget", "video", "render", "io", "export", "builtin",
                                      "synthetic")},
+    # the top-level modules beside the folders: names is a vocabulary, lazy a mechanism
+    "names": ABOVE_CORE | {"core", "geometry", "batch", "lazy"},
+    "lazy": ABOVE_CORE | {"core", "geometry", "batch", "names"},
 }
 
 
