@@ -55,7 +55,7 @@ TRANSFER_LAMBDA = 1e-4
 #: length units in centimetres (for the pose's translation)
 _CM = {"m": 100.0, "cm": 1.0, "mm": 0.1}
 
-DRIVE_VERSION = "drive-v1"
+DRIVE_VERSION = "drive-v2"
 
 
 @dataclass
@@ -114,9 +114,8 @@ class AvatarDriver(nn.Module):
     """
 
     def __init__(self, mode: str, avatar: BlendshapeRig, source_names, matrix: Tensor, *,
-                 gram=None,
-                 lam: float = 0.0, scale: float = 1.0, report: DriveReport | None = None,
-                 rotation=None):
+                 gram=None, lam: float = 0.0, scale: float = 1.0,
+                 report: DriveReport | None = None):
         super().__init__()
         if mode not in ("names", "facs", "transfer"):
             raise ValueError(f"unknown drive mode {mode!r}; expected names, facs or transfer")
@@ -134,9 +133,6 @@ class AvatarDriver(nn.Module):
         if mode == "transfer" and self.gram is None:
             raise ValueError("the transfer mode needs its gram (M, M)")
         self.lam, self.scale = float(lam), float(scale)
-        #: (3, 3) the tracking face's frame -> the avatar's (identity by name)
-        self.register_buffer("rotation", torch.eye(3, dtype=torch.float64) if rotation is None
-                             else torch.as_tensor(rotation, dtype=torch.float64))
         self.report = report or DriveReport(mode)
 
     @property
@@ -173,7 +169,8 @@ class AvatarDriver(nn.Module):
 
     def pose(self, pose: Tensor) -> Tensor:
         """``(..., 6)`` head poses ``(rx, ry, rz, tx, ty, tz)`` of the tracking face -> the
-        avatar's: the translation in the avatar's units (the rotation is the head's own)."""
+        avatar's: the translation in the avatar's units (the rotation is the head's own: an
+        avatar faces ``+z`` with ``y`` up, as the tracking face does)."""
         p = torch.as_tensor(pose).clone()
         p[..., 3:] = p[..., 3:] * self.scale
         return p
@@ -293,9 +290,7 @@ def landmark_pairs(tracking: BlendshapeRig, avatar: BlendshapeRig) -> tuple[Tens
     from torchface.video.models import landmarker_installed
     from torchface.video.schemes import scheme_vertices
 
-    if avatar.faces.numel() == 0:
-        raise ValueError("the avatar has no triangles: it cannot be registered (--drive "
-                         "transfer); give it a mesh, or use --drive direct")
+    _need_triangles(avatar)
     if landmarker_installed() or "ibug68" not in avatar.landmarks:
         tp, tv = scheme_vertices(tracking, "mediapipe478", method="render")
         ap, av = scheme_vertices(avatar, "mediapipe478", method="render")
@@ -321,31 +316,54 @@ def _key(tracking, avatar, pairs) -> str:
     return h.hexdigest()[:20]
 
 
-def _plan_transfer(tracking, avatar, pairs, cache, progress, t0) -> AvatarDriver:
-    import copy
-
-    from torchface.retarget.intermediate import IntermediateSpace
-    from torchface.video.schemes import default_cache_dir
-
+def _need_triangles(avatar) -> None:
     if avatar.faces.numel() == 0:
         raise ValueError("the avatar has no triangles: it cannot be registered (--drive "
                          "transfer); give it a mesh, or use --drive direct")
+
+
+def _plan_transfer(tracking, avatar, pairs, cache, progress, t0) -> AvatarDriver:
+    from torchface.video.schemes import default_cache_dir
+
+    _need_triangles(avatar)
     if pairs is None:
         pairs = landmark_pairs(tracking, avatar)
     t_ids, a_ids = (torch.as_tensor(p).long().cpu() for p in pairs)
-    key = _key(tracking, avatar, (t_ids, a_ids))
-    disk = default_cache_dir() / f"drive_{key}.npz"
-    if cache and disk.is_file():
+    disk = default_cache_dir() / f"drive_{_key(tracking, avatar, (t_ids, a_ids))}.npz"
+    found = _read_cached(disk) if cache else None
+    C, Q, s = found or _transfer_system(tracking, avatar, t_ids, a_ids, progress)
+    if cache and found is None:
         try:
-            with np.load(disk, allow_pickle=False) as z:
-                C, Q, R, s = z["C"], z["Q"], z["rotation"], float(z["scale"])
-            report = DriveReport("transfer", unmatched=_still(avatar), cached=True,
-                                 seconds=time.perf_counter() - t0)
-            return AvatarDriver("transfer", avatar, tracking.names, torch.as_tensor(C),
-                                gram=torch.as_tensor(Q), lam=TRANSFER_LAMBDA, scale=s,
-                                rotation=torch.as_tensor(R), report=report)
-        except Exception:  # noqa: BLE001 - a broken cache file is recomputed
+            disk.parent.mkdir(parents=True, exist_ok=True)
+            tmp = disk.with_suffix(".tmp.npz")
+            np.savez(tmp, C=C.numpy(), Q=Q.numpy(), scale=np.float64(s))
+            os.replace(tmp, disk)
+        except OSError:  # a read-only home: plan again next time
             pass
+    report = DriveReport("transfer", unmatched=_still(avatar), cached=found is not None,
+                         seconds=time.perf_counter() - t0)
+    return AvatarDriver("transfer", avatar, tracking.names, C, gram=Q, lam=TRANSFER_LAMBDA,
+                        scale=s, report=report)
+
+
+def _read_cached(disk):
+    """``(C, Q, scale)`` of a cached transfer, or ``None`` (absent or unreadable)."""
+    if not disk.is_file():
+        return None
+    try:
+        with np.load(disk, allow_pickle=False) as z:
+            return torch.as_tensor(z["C"]), torch.as_tensor(z["Q"]), float(z["scale"])
+    except Exception:  # noqa: BLE001 - a broken cache file is recomputed
+        return None
+
+
+def _transfer_system(tracking, avatar, t_ids, a_ids, progress):
+    """``(C (M, N), Q (M, M), scale)``: eq 9 of the avatar's shapes against the tracking face's
+    shapes carried onto its vertices (registration, deformation transfer, the map back)."""
+    import copy
+
+    from torchface.retarget.intermediate import IntermediateSpace
+
     src = copy.deepcopy(tracking).cpu().to(torch.float64)
     src.add_landmarks("drive_pairs", t_ids)
     space = IntermediateSpace(src, (avatar.neutral.detach().cpu().double().numpy(),
@@ -355,24 +373,12 @@ def _plan_transfer(tracking, avatar, pairs, cache, progress, t0) -> AvatarDriver
     carried = space.target_mesh_rig().deltas.detach().double()  # (N, Va, 3), tracking frame
     R = torch.as_tensor(space.rotation, dtype=torch.float64)
     carried = float(space.scale) * carried @ R.T  # the avatar's frame and units
-    av = copy.deepcopy(avatar).cpu().to(torch.float64)
-    sysm = system(av)
+    sysm = system(copy.deepcopy(avatar).cpu().to(torch.float64))
     ns2 = sysm.num_vertices * sysm.s2.double()
-    C = 2.0 * (sysm.basis64 @ carried.reshape(len(tracking.names), -1).T) / ns2  # (M, N)
+    C = 2.0 * (sysm.basis64 @ carried.reshape(len(tracking.names), -1).T) / ns2
     Q = 2.0 * sysm.gram / ns2
     Q = Q + 1e-9 * torch.diagonal(Q).mean() * torch.eye(Q.shape[0], dtype=Q.dtype)
-    s = float(space.scale)
-    if cache:
-        try:
-            disk.parent.mkdir(parents=True, exist_ok=True)
-            tmp = disk.with_suffix(".tmp.npz")
-            np.savez(tmp, C=C.numpy(), Q=Q.numpy(), rotation=R.numpy(), scale=np.float64(s))
-            os.replace(tmp, disk)
-        except OSError:  # a read-only home: plan again next time
-            pass
-    report = DriveReport("transfer", unmatched=_still(avatar), seconds=time.perf_counter() - t0)
-    return AvatarDriver("transfer", avatar, tracking.names, C, gram=Q,
-                        lam=TRANSFER_LAMBDA, scale=s, rotation=R, report=report)
+    return C, Q, float(space.scale)
 
 
 def _still(avatar) -> list[str]:
