@@ -34,3 +34,23 @@ def test_cli_user_error_is_one_line(capsys, tmp_path):
     code = main(["info", str(tmp_path / "missing.npz")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "missing.npz" in err[0]
+
+
+def test_package_data_ships_every_data_file():
+    """What the package reads from its own folders is declared as package data, so a wheel
+    (not only this source tree) has it: the tracking face and its licence notice, the
+    built-in rig, the read-out, the report page."""
+    import fnmatch
+    from pathlib import Path
+
+    tomllib = pytest.importorskip("tomllib", reason="Python 3.11's TOML reader")
+
+    root = Path(__file__).resolve().parents[1]
+    patterns = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "package-data"]["torchface"]
+    data = [p.relative_to(root / "torchface").as_posix()
+            for p in (root / "torchface").rglob("*")
+            if p.is_file() and p.suffix not in (".py", ".pyc") and "__pycache__" not in p.parts]
+    assert "builtin/ICT-FaceKit-LICENSE.txt" in data and "builtin/ict_face.npz" in data
+    missing = [f for f in data if not any(fnmatch.fnmatch(f, pat) for pat in patterns)]
+    assert not missing, f"not in [tool.setuptools.package-data]: {missing}"
