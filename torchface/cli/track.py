@@ -14,12 +14,14 @@ from torchface.cli._safety import add_max_rig_mb, image_size, number
 HELP = "track a face video, images or a landmark file: weights per frame, glTF, preview"
 DESCRIPTION = """\
 Track the face in SOURCE (a video, an image, a folder of images, or a landmark file .npz /
-OpenFace .csv) and reproduce it frame by frame with the rig's blendshapes.
+OpenFace .csv) and reproduce it frame by frame on the shipped tracking face (the ICT FaceKit
+face rig); --rig AVATAR drives your avatar from it (--drive picks how).
 
 Writes into OUT: weights.csv (frame,time_s,face_found,rx,ry,rz,tx,ty,tz, then one column per
-shape; written as frames finish), live_link.csv (Live Link Face layout, for ARKit-named rigs),
+shape of the avatar; written as frames finish), face_weights.csv (the tracking face's, when an
+avatar is driven), live_link.csv (Live Link Face layout, the tracking face's 52 curves),
 animation.glb (glTF 2.0: mesh, morph targets, weights and head-pose animation), preview.mp4
-(video with landmarks and the fitted face beside the animated rig), curves.png (main weights),
+(video with landmarks and the fitted face beside the animated avatar), curves.png (main weights),
 track_state.npz (the calibration, for --resume), run.json (what identifies the run: source and
 rig content hashes, the options), confidence.csv (per frame: face-mesh score, reprojection
 error). OUT is locked while a run writes into it; an earlier run's outputs in OUT are removed
