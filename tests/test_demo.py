@@ -22,7 +22,14 @@ def test_demo_writes_everything(tmp_path, capsys):
         img = mpimg.imread(p)
         assert img.shape[0] > 50 and img.std() > 0.02, p
     res = json.loads((out / "results.json").read_text())
-    assert res["extreme anger (full mesh)"]["best_gamma"] >= 0
+    anger = res["extreme anger (full mesh)"]
+    # the suggested gamma is the swept one of least e_rms, and the curve is the 101 gammas
+    assert len(anger["gammas"]) == len(anger["rms"]) == 101
+    assert anger["best_gamma"] == anger["gammas"][anger["best_index"]]
+    assert anger["best_rms"] == min(anger["rms"]) == anger["rms"][anger["best_index"]]
+    # past the AU peaks the fit saturates at the bound on the shapes the sketch pushed
+    w = dict(zip(anger["names"], anger["weights"], strict=True))
+    assert min(w[n] for n in anger["true_weights"]) > 0.5, w
     html = (out / "report.html").read_text()
     assert html.count('type="range"') == 6 and "https://" not in html
 

@@ -84,8 +84,8 @@ def test_track_all_faces_cli(tmp_path, capsys, feat_media, models_dir):
     assert head == "frame,face_found,score,residual_px,residual_iod,rms"
     frame, found, score, res, res_iod, rms = row.split(",")
     assert (frame, found) == ("0", "1") and 0.5 < float(score) <= 1
-    # one photo is its own neutral: the fit is exact there
-    assert 0 <= float(res_iod) < 0.2 and float(res) >= 0 and float(rms) >= 0
+    # one photo is its own neutral: the fit is exact there (a fraction of a pixel, about 0)
+    assert 0 <= float(res_iod) < 0.01 and 0 <= float(res) < 0.5 and 0 <= float(rms) < 1e-3
     assert main(["track", str(feat_media / "multi_face.jpg"), "--faces", "x", "--out",
                  str(tmp_path / "x")]) == 2
     assert "--faces must be" in capsys.readouterr().err
