@@ -159,5 +159,23 @@ def export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc, preview_frame
         write_preview(tmp, face_rig, fdata["weights"], fdata["pose"], sol.camera,
                       info["image_size"], fps=fps, frames=images,
                       face_found=found, landmarks=lm, fitted=fit, progress=None,
-                      panel=None if face is None or face_rig is rig else (rig, data["weights"]))
+                      panel=None if face is None or face_rig is rig
+                      else (_with_eyes(rig), data["weights"]))
     return int(found.sum()), wrote_ll
+
+
+def _with_eyes(avatar):
+    """The avatar for the preview's panel: where it has no iBUG-68 landmarks, a copy with
+    them placed on a render (so the panel paints its eyes and inner mouth, not holes)."""
+    if "ibug68" in avatar.landmarks:
+        return avatar
+    from torchface.video.schemes import ibug68_from_render
+
+    ids = ibug68_from_render(avatar)
+    if ids is None:
+        return avatar
+    import copy
+
+    shown = copy.deepcopy(avatar)
+    shown.add_landmarks("ibug68", ids)
+    return shown

@@ -49,6 +49,7 @@ __all__ = [
     "MEDIAPIPE_TO_IBUG68",
     "SCHEMES",
     "default_cache_dir",
+    "ibug68_from_render",
     "mediapipe_correspondence",
     "convert_scheme",
     "mediapipe_to_ibug68",
@@ -354,6 +355,23 @@ def mediapipe_correspondence(rig, models_dir=None, *, cache: bool = True,
         except OSError:  # a read-only home: the memory cache still holds it
             pass
     return result
+
+
+def ibug68_from_render(rig, models_dir=None) -> Tensor | None:
+    """``(68,)`` vertex ids of the iBUG-68 points on a rig that has none, placed by the
+    landmark network on a render of its neutral (:func:`mediapipe_correspondence`, cached), or
+    ``None`` where that cannot be done (no triangles, no models, a point left off the mesh, a
+    render the network does not see as a face)."""
+    if rig.faces.numel() == 0:
+        return None
+    try:
+        corr = mediapipe_correspondence(rig, models_dir, scheme="mediapipe478")
+    except Exception:  # noqa: BLE001 - no models, no face seen: the caller goes without
+        return None
+    at = dict(zip(corr["point_ids"].tolist(), corr["vertex_ids"].tolist(), strict=True))
+    if not all(int(p) in at for p in MEDIAPIPE_TO_IBUG68):
+        return None
+    return torch.as_tensor([at[int(p)] for p in MEDIAPIPE_TO_IBUG68], device=rig.device)
 
 
 def scheme_vertices(rig, scheme: str, *, method: str = "auto", models_dir=None) -> tuple:
