@@ -344,3 +344,21 @@ def test_mediapipe468_auto_without_triangles(ict_rig):
     torch.testing.assert_close(sub.neutral[verts], ict_rig.neutral[ids])
     with pytest.raises(ValueError, match="no triangles"):
         scheme_vertices(sub, "mediapipe468", method="render")
+
+
+def test_ibug68_placed_on_a_render(ict_rig, models_dir):
+    """A rig without iBUG-68 landmarks (the preview's panel of a driven avatar) gets them
+    from the landmark network on a render: on the ICT face, the eye and mouth corners and the
+    nose tip land within 2 mm of the kit's own points (the jaw line follows the network's
+    face oval instead, as MEDIAPIPE_TO_IBUG68 says)."""
+    from torchface.core.rig import BlendshapeRig
+    from torchface.video.schemes import ibug68_from_render
+
+    bare = BlendshapeRig(ict_rig.neutral, ict_rig.deltas, ict_rig.faces, ict_rig.names, {},
+                         units="cm")
+    ids = ibug68_from_render(bare)
+    assert ids is not None and ids.shape == (68,)
+    n = ict_rig.neutral
+    d = (n[ids] - n[ict_rig.landmarks["ibug68"]]).norm(dim=-1)
+    assert d[[30, 36, 39, 42, 45, 48, 54]].max() < 0.2, d
+    assert ibug68_from_render(BlendshapeRig(ict_rig.neutral, ict_rig.deltas)) is None
