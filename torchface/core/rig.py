@@ -126,9 +126,10 @@ class BlendshapeRig(nn.Module):
             raise ValueError("the rig has no blendshapes (deltas is (0, V, 3))")
         if not torch.isfinite(neutral).all():
             raise ValueError("neutral has NaN or Inf vertex positions")
-        bad = (~torch.isfinite(deltas)).flatten(1).any(1)
-        if bad.any():
-            raise ValueError(f"deltas of shapes {bad.nonzero().flatten().tolist()} have NaN or Inf")
+        # shape by shape: a test of the whole array at once would take about twice its size
+        bad = [i for i in range(deltas.shape[0]) if not bool(torch.isfinite(deltas[i]).all())]
+        if bad:
+            raise ValueError(f"deltas of shapes {bad} have NaN or Inf")
         n_shapes, n_verts = deltas.shape[0], neutral.shape[0]
         if names is None:
             names = [f"shape{i}" for i in range(n_shapes)]

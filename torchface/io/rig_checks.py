@@ -475,28 +475,6 @@ def build_rig(p, neutral, deltas, faces, names, landmarks, units,
     deltas = torch.from_numpy(deltas.astype(common, copy=False))
     faces = None if faces is None else torch.from_numpy(faces)
     try:
-        if not (neutral.shape[0] and deltas.shape[0]):
-            return BlendshapeRig(neutral, deltas, faces, names, lms, units, identity_modes)
-        # BlendshapeRig's own checks, in its order, with the NaN/Inf test of the deltas shape
-        # by shape: its test of the whole array at once (torch.isfinite: an abs() copy and
-        # three boolean arrays) would take about twice the deltas' size again
-        if not torch.isfinite(neutral).all():
-            raise ValueError("neutral has NaN or Inf vertex positions")
-        bad = (~torch.isfinite(shape_peaks(deltas))).nonzero().flatten().tolist()
-        if bad:
-            raise ValueError(f"deltas of shapes {bad} have NaN or Inf")
-        n = deltas.shape[0]
-        names = [f"shape{i}" for i in range(n)] if names is None else [str(x) for x in names]
-        if len(names) != n:
-            raise ValueError(f"{len(names)} names for {n} shapes")
-        seen: set[str] = set()
-        dup = sorted({x for x in names if x in seen or seen.add(x)})
-        if dup:
-            raise ValueError(f"duplicate shape names: {dup}")
-        # the rest (faces, landmarks, identity modes) on the first shape, then all of them
-        rig = BlendshapeRig(neutral, deltas[:1], faces, names[:1], lms, units, identity_modes)
+        return BlendshapeRig(neutral, deltas, faces, names, lms, units, identity_modes)
     except ValueError as exc:
         raise ValueError(f"{p}: {exc}") from None
-    rig.deltas = deltas
-    rig.names = names
-    return rig
