@@ -167,7 +167,7 @@ def accuracy(takes, frames, workdir, *, quiet=False) -> tuple[list, dict]:
     """``(rows, plans)``: per take the tracking face's scores and each path's (see the module
     docstring); the drivers' reports."""
     from torchface.video import read_landmarks
-    from torchface.video.tracker import track
+    from torchface.video.tracking.tracker import track
 
     tracking = load_rig("ict")
     names = list(tracking.names)

@@ -99,8 +99,8 @@ def main() -> None:
         dump_mediapipe(media, Path(args.dump_mediapipe))
         return
 
-    from torchface.video.detector import FaceTracker
-    from torchface.video.models import installed_source
+    from torchface.video.landmarks.detector import FaceTracker
+    from torchface.video.landmarks.models import installed_source
 
     if args.threads is not None:
         cv2.setNumThreads(args.threads)

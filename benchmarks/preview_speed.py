@@ -126,7 +126,7 @@ def main() -> None:
     torch.set_num_threads(1)
 
     from torchface.io.rigs import load_rig
-    from torchface.video.tracker import track
+    from torchface.video.tracking.tracker import track
 
     clip = _clip()
     rig = load_rig(args.rig)

@@ -318,7 +318,7 @@ def mediapipe_head(names, lm_file):
     active quarter of the frames (per shape median; no truth used), subtracted and clipped
     at 0, as the issue's reference figure did with the clip's neutral frames."""
     from torchface.video import read_landmarks
-    from torchface.video.mediapipe_blendshapes import MediaPipeBlendshapes, to_rig
+    from torchface.video.landmarks.mediapipe_blendshapes import MediaPipeBlendshapes, to_rig
 
     lt = read_landmarks(lm_file)
     raw = to_rig(MediaPipeBlendshapes()(lt.landmarks), names).astype(np.float64)
@@ -330,7 +330,7 @@ def mediapipe_head(names, lm_file):
 def run(takes, frames, track_kw, workdir, *, model="auto", quiet=False, held=None,
         reference=False):
     from torchface.video import FaceTracker, detect_landmarks, read_landmarks, write_landmarks
-    from torchface.video.tracker import track
+    from torchface.video.tracking.tracker import track
 
     head = head_model()
     face_rig = load_rig(DATA / "ict_face.npz")
@@ -476,7 +476,7 @@ def real_clip(path, still=None, model="auto", reference=False, **track_kw):
     import cv2
 
     from torchface.video import FaceTracker
-    from torchface.video.tracker import track
+    from torchface.video.tracking.tracker import track
 
     rig = load_rig(DATA / "ict_face.npz")
     res = track(str(path), rig, tracker=FaceTracker(model=model), **track_kw)
@@ -491,7 +491,7 @@ def real_clip(path, still=None, model="auto", reference=False, **track_kw):
            "neutral_activation": res.info.neutral_activation}
     if reference and res.scheme == "mediapipe478":
         # MediaPipe's own head on the same landmarks, the same frames
-        from torchface.video.mediapipe_blendshapes import MediaPipeBlendshapes, to_rig
+        from torchface.video.landmarks.mediapipe_blendshapes import MediaPipeBlendshapes, to_rig
 
         M = np.nan_to_num(to_rig(MediaPipeBlendshapes()(res.landmarks.numpy()), rig.names))
         out["mediapipe_head"] = {

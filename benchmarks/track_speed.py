@@ -1,6 +1,6 @@
 """Tracking speed: end to end on a real video, and the solve stage alone.
 
-End to end (decode, landmarks, lift, solve, CSV; no preview, no glb): ``torchface.video.tracker.
+End to end (decode, landmarks, lift, solve, CSV; no preview, no glb): ``torchface.video.tracking.tracker.
 track_iter`` on ``WolfgangLanger_Pexels.mp4`` (py-feat's media) with the CSV written per chunk,
 target >= 100 frames/s on 2 cores. Also reported there: the share of frames with a face, the
 fitted face's landmark reprojection error (mean, / inter-ocular distance) and the weights'
@@ -40,7 +40,7 @@ def _video_default() -> Path | None:
 def end_to_end(video: Path, rig, scheme: str | None) -> dict:
     from torchface.export.csv import WeightsCSVWriter
     from torchface.video import open_frames
-    from torchface.video.tracker import TrackResult, track_iter
+    from torchface.video.tracking.tracker import TrackResult, track_iter
 
     src = open_frames(video)
     t0 = time.perf_counter()
@@ -66,10 +66,10 @@ def end_to_end(video: Path, rig, scheme: str | None) -> dict:
 
 
 def live_solve(rig, landmarks, face_found, image_size, calibration: int = 30) -> dict:
-    """One frame at a time, as ``--live`` fits it: :class:`torchface.video.live_fit.FrameFit`
+    """One frame at a time, as ``--live`` fits it: :class:`torchface.video.fitting.frame_fit.FrameFit`
     warm from the previous frame, on the network's first 468 points of each face frame, one
     thread; milliseconds per call (median, 95th percentile)."""
-    from torchface.video.live import LiveTracker
+    from torchface.video.live.tracker import LiveTracker
 
     pts = landmarks[face_found][:, :468].float()
     live = LiveTracker(rig, image_size, tracker=object(), scheme="mediapipe468")
@@ -100,7 +100,7 @@ def solve_stage(rig, frames: int, batch: int, iterations: int = 3, fit: str = "j
 
     from torchface.core.fit import fit_weights
     from torchface.synthetic import synthesize_landmarks
-    from torchface.video.tracker import track
+    from torchface.video.tracking.tracker import track
 
     W, pose = truth_curves(rig, T=frames)
     lt = synthesize_landmarks(rig, W, pose, noise_px=1.5, seed=0)
@@ -128,7 +128,7 @@ def solve_stage_478(rig, frames: int, batch: int) -> dict:
     from test_sequence import truth_curves
 
     from torchface.synthetic import synthesize_landmarks
-    from torchface.video.tracker import track
+    from torchface.video.tracking.tracker import track
 
     W, pose = truth_curves(rig, T=frames)
     try:

@@ -1,4 +1,4 @@
-"""Train the learned read-out (:mod:`torchface.video.readout`) on domain-randomised renders.
+"""Train the learned read-out (:mod:`torchface.video.fitting.readout`) on domain-randomised renders.
 
 Each training take is a clip of the ICT FaceKit head rendered by torchface's renderer with a
 random look and a random person: skin tone, brow shape and darkness, lip and iris colour,
@@ -9,8 +9,8 @@ and head motion of the known-truth benchmark (``track_known_truth.py``: blinks, 
 jaw, smiles, pucker, funnel, cheek puff; yaw +-15, pitch +-8, roll +-5 degrees). The seeds
 (200-279) are not the benchmark's (1-9). Each clip goes through the real detector and
 ``torchface.track`` with the read-out and the smoother off; the read-out's features of every face frame
-(:func:`~torchface.video.readout.readout_features`, against the person's neutral from the
-frames the tracker chose, :func:`~torchface.video.readout.neutral_reference`) and the true
+(:func:`~torchface.video.fitting.readout.readout_features`, against the person's neutral from the
+frames the tracker chose, :func:`~torchface.video.fitting.readout.neutral_reference`) and the true
 weights are stacked, and a ridge regression fitted.
 
 The lids (:data:`COACTIVATION_FOR`) are fitted on 60 more takes too (seeds 500-559), whose
@@ -242,9 +242,9 @@ def take_features(lm_file, rig, ref3=None):
     """Track a training take with the read-out off; ``(features (T, F), usable (T,) bool,
     ref3)`` (``ref3``: the alignment's reference, from this take when not given)."""
     from torchface.video import read_landmarks
-    from torchface.video.readout import neutral_reference, readout_features
-    from torchface.video.schemes import FACE_POINTS
-    from torchface.video.tracker import track
+    from torchface.video.fitting.readout import neutral_reference, readout_features
+    from torchface.video.landmarks.schemes import FACE_POINTS
+    from torchface.video.tracking.tracker import track
 
     # per frame, before any smoothing: what the tracker gives the read-out
     # the fit's own pose, as the tracker gives the read-out (before the fused rotation)
@@ -268,7 +268,7 @@ def with_columns(model, other, shapes):
     """``model`` with the coefficients of ``shapes`` taken from ``other`` (a read-out of the
     same features fitted to other takes), re-expressed in ``model``'s standardisation (the
     same predictions as ``other``'s for those shapes)."""
-    from torchface.video.readout import Readout
+    from torchface.video.fitting.readout import Readout
 
     cols = [model.names.index(s) for s in shapes]
     mu_a, sc_a = model.mean.double(), model.scale.double()
@@ -340,7 +340,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     from torchface import load_rig
-    from torchface.video.readout import SHIPPED_FILE, VERSION, Readout, match_channels
+    from torchface.video.fitting.readout import SHIPPED_FILE, VERSION, Readout, match_channels
 
     workdir = Path(args.workdir)
     workdir.mkdir(parents=True, exist_ok=True)

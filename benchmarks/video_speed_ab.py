@@ -33,7 +33,7 @@ import json, sys, timeit, torch
 torch.set_num_threads(1)
 from torchface import load_rig
 from torchface.video import read_landmarks
-from torchface.video.tracker import track
+from torchface.video.tracking.tracker import track
 rig = load_rig(sys.argv[1])
 out = {}
 for path in sys.argv[2:]:

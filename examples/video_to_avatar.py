@@ -37,7 +37,7 @@ from torchface.video import (
     is_landmark_file,
     read_landmarks,
 )
-from torchface.video.tracker import track_iter
+from torchface.video.tracking.tracker import track_iter
 
 
 def first_frames(source, n):

@@ -130,7 +130,7 @@ def remeshed_case(ict_arrays, ict_rig):
 @pytest.fixture(scope="session")
 def models_dir():
     """The installed face models' folder (``torchface models install``); skips without them."""
-    from torchface.video import models as tfm
+    from torchface.video.landmarks import models as tfm
 
     if not tfm.models_installed():
         pytest.skip("face models not installed: run `python -m torchface models install`")

@@ -65,7 +65,7 @@ def test_sketch_to_expression_ict_folder(ict_mini_path, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_video_to_avatar_real_video(feat_media, tmp_path, capsys):
-    from torchface.video.models import models_installed
+    from torchface.video.landmarks.models import models_installed
 
     if not models_installed():
         pytest.skip("face models not installed: run `torchface models install`")

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from torchface.video.faces import box_iou, face_tracks, parse_faces
+from torchface.video.tracking.faces import box_iou, face_tracks, parse_faces
 
 
 def test_parse_faces_and_iou():

@@ -93,7 +93,7 @@ def _same(stream, ref):
 
 def test_stream_matches_read_landmarks(track, tmp_path):
     from torchface.video import read_landmarks, write_landmarks
-    from torchface.video.landmark_stream import open_landmark_stream
+    from torchface.video.landmarks.file_stream import open_landmark_stream
 
     npz = write_landmarks(tmp_path / "t.npz", track)
     s = open_landmark_stream(npz)
@@ -109,7 +109,7 @@ def test_stream_matches_read_landmarks(track, tmp_path):
 
 
 def test_stream_refuses_damaged_files(track, tmp_path):
-    from torchface.video.landmark_stream import open_landmark_stream
+    from torchface.video.landmarks.file_stream import open_landmark_stream
 
     lm = track.landmarks
     # a landmarks member whose declared shape is larger than what it holds

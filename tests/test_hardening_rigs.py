@@ -337,7 +337,7 @@ def _info_error(path, capsys) -> str:
 
 def test_a_10_point_ibug68_is_refused_as_track_refuses_it(tmp_path, capsys):
     from torchface.builtin import load_builtin_rig
-    from torchface.video.schemes import scheme_vertices
+    from torchface.video.landmarks.schemes import scheme_vertices
 
     p = _rig_with(tmp_path, ibug68=np.arange(10))
     with pytest.raises(ValueError, match=r"r.npz: the rig's 'ibug68' landmarks have 10 entries, "

@@ -12,8 +12,8 @@ import torch
 
 from torchface.core.rig import BlendshapeRig
 from torchface.synthetic import synthesize_landmarks
-from torchface.video.solver import SequenceSolver
-from torchface.video.tracker import track
+from torchface.video.fitting.solver import SequenceSolver
+from torchface.video.tracking.tracker import track
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_sequence import truth_curves  # noqa: E402

@@ -10,16 +10,16 @@ import numpy as np
 import pytest
 import torch
 
-from torchface.video import models as tfm
-from torchface.video.detector import ssd_anchors, weighted_nms
-from torchface.video.landmark_files import LandmarkTrack, read_landmarks, write_landmarks
-from torchface.video.schemes import (
+from torchface.video.landmarks import models as tfm
+from torchface.video.landmarks.detector import ssd_anchors, weighted_nms
+from torchface.video.landmarks.files import LandmarkTrack, read_landmarks, write_landmarks
+from torchface.video.landmarks.schemes import (
     IBUG68_GROUPS,
     MEDIAPIPE_TO_IBUG68,
     mediapipe_to_ibug68,
     scheme_vertices,
 )
-from torchface.video.sources import open_frames
+from torchface.video.landmarks.sources import open_frames
 
 # ---------------------------------------------------------------------------- frame sources
 
@@ -154,7 +154,7 @@ def test_landmark_files_roundtrip(tmp_path):
              image_size=(640, 480))
     got = read_landmarks(tmp_path / "novalid.npz")
     np.testing.assert_array_equal(got.valid, [1, 0, 1, 1, 1, 0, 1])
-    from torchface.video.landmark_stream import open_landmark_stream
+    from torchface.video.landmarks.file_stream import open_landmark_stream
 
     lazy = open_landmark_stream(tmp_path / "novalid.npz")
     np.testing.assert_array_equal(lazy.valid, got.valid)
@@ -352,7 +352,7 @@ def test_ibug68_placed_on_a_render(ict_rig, models_dir):
     nose tip land within 2 mm of the kit's own points (the jaw line follows the network's
     face oval instead, as MEDIAPIPE_TO_IBUG68 says)."""
     from torchface.core.rig import BlendshapeRig
-    from torchface.video.schemes import ibug68_from_render
+    from torchface.video.landmarks.schemes import ibug68_from_render
 
     bare = BlendshapeRig(ict_rig.neutral, ict_rig.deltas, ict_rig.faces, ict_rig.names, {},
                          units="cm")

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from torchface.video import models as tfm
-from torchface.video.detect import detect_landmarks
-from torchface.video.detector import BlazeFace, FaceMeshModel, FaceTracker, Roi
-from torchface.video.haar import HaarFaceDetector
-from torchface.video.schemes import MEDIAPIPE_TO_IBUG68, mediapipe_correspondence
-from torchface.video.sources import open_frames
+from torchface.video.landmarks import models as tfm
+from torchface.video.landmarks.detect import detect_landmarks
+from torchface.video.landmarks.detector import BlazeFace, FaceMeshModel, FaceTracker, Roi
+from torchface.video.landmarks.haar import HaarFaceDetector
+from torchface.video.landmarks.schemes import MEDIAPIPE_TO_IBUG68, mediapipe_correspondence
+from torchface.video.landmarks.sources import open_frames
 
 
 @pytest.fixture(scope="module")
@@ -172,7 +172,7 @@ def test_mediapipe468_correspondence(rig_name, models_dir, request, tmp_path, mo
     """The face mesh run on a render of the rig's neutral places its 468 points on the rig:
     the points of the 68 iBUG equivalents land near the rig's own iBUG vertices."""
     monkeypatch.setenv("TORCHFACE_HOME", str(tmp_path))  # a fresh disk cache
-    from torchface.video import schemes
+    from torchface.video.landmarks import schemes
 
     # and a fresh memory cache: tests run before this one may have tracked the same rig
     monkeypatch.setattr(schemes, "_MEMORY_CACHE", {})
@@ -211,7 +211,7 @@ def test_mediapipe468_correspondence(rig_name, models_dir, request, tmp_path, mo
 
 
 def test_detect_landmarks_folder_roundtrip(feat_media, models_dir, tmp_path):
-    from torchface.video.landmark_files import read_landmarks, write_landmarks
+    from torchface.video.landmarks.files import read_landmarks, write_landmarks
 
     folder = tmp_path / "frames"
     folder.mkdir()
@@ -236,7 +236,7 @@ def test_prefetched_order_errors_and_early_stop():
     import threading
     import time
 
-    from torchface.video.streams import prefetched
+    from torchface.video.landmarks.streams import prefetched
 
     assert list(prefetched(iter(range(500)), 8)) == list(range(500))
     assert list(prefetched(iter(range(5)), 0)) == list(range(5))
@@ -277,8 +277,8 @@ def test_prefetched_video_track_is_the_same(feat_media, models_dir):
     """Tracking a real clip with the landmark thread gives what tracking it in one thread
     gives."""
     from torchface import load_builtin_rig
-    from torchface.video.streams import LandmarkStream
-    from torchface.video.tracker import track
+    from torchface.video.landmarks.streams import LandmarkStream
+    from torchface.video.tracking.tracker import track
 
     clip = feat_media / "face_noface.mov"
     rig = load_builtin_rig()
@@ -298,7 +298,7 @@ def test_mediapipe_blendshape_head(feat_media, models_dir, ict_rig):
     """MediaPipe's own blendshape head (the reference the known-truth benchmark scores beside
     torchface): eyes shut in the crying of WolfgangLanger (frames 20-60) read as a blink,
     open eyes later on do not; its names map onto the ICT rig's."""
-    from torchface.video.mediapipe_blendshapes import (
+    from torchface.video.landmarks.mediapipe_blendshapes import (
         BLENDSHAPE_NAMES,
         MediaPipeBlendshapes,
         to_rig,
@@ -329,7 +329,7 @@ def test_mediapipe_blendshape_head(feat_media, models_dir, ict_rig):
 
 
 def test_blendshape_head_missing_says_what_to_install(tmp_path):
-    from torchface.video.mediapipe_blendshapes import MediaPipeBlendshapes
+    from torchface.video.landmarks.mediapipe_blendshapes import MediaPipeBlendshapes
 
     with pytest.raises(tfm.ModelNotInstalledError, match="torchface models install"):
         MediaPipeBlendshapes(tmp_path)

@@ -8,7 +8,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from torchface.video import models as tfm
+from torchface.video.landmarks import models as tfm
 
 
 def test_extract_member_caps_and_hashes(tmp_path):
@@ -47,13 +47,13 @@ def test_install_landmarker_refuses_other_bundles(tmp_path):
 def landmarker():
     if not (tfm.models_installed() and tfm.landmarker_installed()):
         pytest.skip("478-point network not installed: run `python -m torchface models install`")
-    from torchface.video.detector import FaceTracker
+    from torchface.video.landmarks.detector import FaceTracker
 
     return FaceTracker(model="478"), FaceTracker(model="468")
 
 
 def test_478_agrees_with_468_on_real_video(feat_media, landmarker):
-    from torchface.video.sources import open_frames
+    from torchface.video.landmarks.sources import open_frames
 
     t478, t468 = landmarker
     assert t478.scheme == "mediapipe478" and t468.scheme == "mediapipe468"

@@ -4,8 +4,14 @@ imports inside functions count too).
     geometry            mesh helpers, the camera: imports nothing else of torchface
     core                the paper, eq 1-15: geometry only
     retarget, video, render, io, export, builtin, synthetic: build on core and geometry
+    batch               many clips at once: everything but the command
     cli                 the command, on top of everything
     names, lazy         beside the folders: import nothing else of torchface
+
+Inside ``video`` the stages are layered the same way: ``landmarks`` (sources, networks,
+files), then ``fitting`` (one batch of frames -> pose and weights), then ``tracking`` (a whole
+sequence), then ``live``; each imports only the stages before it. Every module of the package
+is in some layer (a new folder or top-level module must be placed in this table first).
 
 Nothing in the package imports from ``tests``, and no module imports a private name (``_x``)
 from another top-level subpackage: what crosses a boundary is public.
@@ -20,12 +26,16 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "torchface"
 
-ABOVE_CORE = {"retarget", "video", "render", "io", "export", "cli", "builtin", "synthetic"}
+ABOVE_CORE = {"retarget", "video", "render", "io", "export", "cli", "builtin", "synthetic",
+              "batch"}
 FORBIDDEN = {
     "geometry": ABOVE_CORE | {"core"},
     "core": ABOVE_CORE,
-    **{layer: {"cli"} for layer in ("retarget", "video", "render", "io", "export", "builtin",
-                                     "synthetic")},
+    **{layer: {"cli", "batch"} for layer in ("retarget", "video", "render", "io", "export",
+                                              "builtin", "synthetic")},
+    "batch": set(),
+    "cli": set(),
+    "__main__": set(),  # python -m torchface: the command
     # the top-level modules beside the folders: names is a vocabulary, lazy a mechanism
     "names": ABOVE_CORE | {"core", "geometry", "batch", "lazy"},
     "lazy": ABOVE_CORE | {"core", "geometry", "batch", "names"},
@@ -57,9 +67,18 @@ def _imports(path: Path, module: str):
             yield node.lineno, target, [a.name for a in node.names]
 
 
+#: the video stages in order; each may import only those before it
+STAGES = ("landmarks", "fitting", "tracking", "live")
+
+
 def _layer(module: str) -> str | None:
     parts = module.split(".")
     return parts[1] if parts[0] == "torchface" and len(parts) > 1 else None
+
+
+def _stage(module: str) -> str | None:
+    parts = module.split(".")
+    return parts[2] if parts[:2] == ["torchface", "video"] and len(parts) > 2 else None
 
 
 MODULES = list(_modules())
@@ -68,6 +87,29 @@ MODULES = list(_modules())
 def test_the_package_has_the_layers_it_claims():
     layers = {_layer(m) for _, m in MODULES}
     assert {"core", "geometry", "retarget", "video", "render", "io", "export", "cli"} <= layers
+
+
+def test_every_module_is_in_a_layer():
+    """A folder or top-level module the table above does not place is an error, not a pass."""
+    known = set(FORBIDDEN) | {"video", "render", "io", "export", "builtin", "synthetic"}
+    stray = sorted(m for _, m in MODULES if m != "torchface" and _layer(m) not in known)
+    assert not stray, f"modules in no layer of tests/test_layering.py: {stray}"
+    loose = sorted(m for _, m in MODULES if _layer(m) == "video" and m != "torchface.video"
+                   and _stage(m) not in STAGES + ("data",))
+    assert not loose, f"video modules outside the stages {STAGES}: {loose}"
+
+
+@pytest.mark.parametrize("path,module", [(p, m) for p, m in MODULES if _stage(m) in STAGES],
+                         ids=[m for _, m in MODULES if _stage(m) in STAGES])
+def test_video_stages_import_only_earlier_stages(path, module):
+    here = STAGES.index(_stage(module))
+    problems = []
+    for line, target, _ in _imports(path, module):
+        there = _stage(target)
+        if there in STAGES and STAGES.index(there) > here:
+            problems.append(f"{path.relative_to(PACKAGE.parent)}:{line}: {_stage(module)} must "
+                            f"not import {there} ({target})")
+    assert not problems, "\n".join(problems)
 
 
 @pytest.mark.parametrize("path,module", MODULES, ids=[m for _, m in MODULES])

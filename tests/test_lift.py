@@ -1,4 +1,4 @@
-"""Head pose and lifting (torchface.video.lift) on the ICT rig's real landmark vertices."""
+"""Head pose and lifting (torchface.video.fitting.lift) on the ICT rig's real landmark vertices."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from torchface.geometry.camera import (
     project,
     transform_points,
 )
-from torchface.video.lift import (
+from torchface.video.fitting.lift import (
     Lifter,
     back_project,
     estimate_neutral,

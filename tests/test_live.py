@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from torchface.video.smoothing import OneEuroFilter, one_euro_filter
+from torchface.video.fitting.smoothing import OneEuroFilter, one_euro_filter
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +55,7 @@ def test_box_qp_is_exact_on_random_problems():
     import torch
 
     from torchface.core.solvers import kkt_residual, solve_box_qp
-    from torchface.video.live_fit import box_qp
+    from torchface.video.fitting.frame_fit import box_qp
 
     rng = np.random.default_rng(3)
     for trial in range(20):
@@ -80,9 +80,9 @@ def test_frame_fit_matches_the_sequence_solver(feat_media, models_dir, builtin_r
     landmarks of a real clip (float64 here, float32 there)."""
     import torch
 
-    from torchface.video.detector import FaceTracker
-    from torchface.video.live_fit import FrameFit
-    from torchface.video.solver import SequenceSolver
+    from torchface.video.fitting.frame_fit import FrameFit
+    from torchface.video.fitting.solver import SequenceSolver
+    from torchface.video.landmarks.detector import FaceTracker
 
     tracker = FaceTracker(model="478")
     pts = torch.from_numpy(np.stack([tracker(f).landmarks for f in _clip_frames(feat_media, 14)]))
@@ -114,7 +114,7 @@ def test_frame_fit_matches_the_sequence_solver(feat_media, models_dir, builtin_r
 @pytest.mark.slow
 def test_live_tracking_is_causal(feat_media, models_dir, builtin_rig):
     """Past results do not change when later frames do (also across the re-calibration)."""
-    from torchface.video.live import LiveTracker
+    from torchface.video.live.tracker import LiveTracker
 
     frames = _clip_frames(feat_media, 30)
     changed = frames[:20] + [np.ascontiguousarray(f[::-1]) for f in frames[20:]]
@@ -139,7 +139,7 @@ def test_live_tracking_is_causal(feat_media, models_dir, builtin_rig):
 
 @pytest.mark.slow
 def test_file_played_in_real_time(feat_media):
-    from torchface.video.live import LiveSource
+    from torchface.video.live.source import LiveSource
 
     with LiveSource(feat_media / "WolfgangLanger_Pexels.mp4") as src:
         assert src.kind == "file" and src.size == (640, 360)

@@ -1,4 +1,4 @@
-"""The fused head rotation (torchface.video.orientation): its parts on exact cases, and on a
+"""The fused head rotation (torchface.video.fitting.orientation): its parts on exact cases, and on a
 rendered ICT head nodding through the real network, a rotation closer to the truth than the
 fit's."""
 
@@ -12,7 +12,7 @@ import torch
 
 from tests._render import ict_head_clip, rotation
 from torchface.geometry.camera import axis_angle_to_matrix, matrix_to_axis_angle
-from torchface.video.orientation import (
+from torchface.video.fitting.orientation import (
     MIN_POINTS,
     fuse_pose,
     fuse_rotations,
@@ -37,7 +37,7 @@ def _as_network(X_cam):
 def test_network_rotation_recovers_a_similarity(ict_rig):
     """The rig's landmark vertices turned, scaled and moved, as the network reports them (y
     down, depth away), some points missing: the rotation comes back, no mirror."""
-    from torchface.video.solver import correspondence
+    from torchface.video.fitting.solver import correspondence
 
     _, verts = correspondence(ict_rig, "mediapipe478")
     X = ict_rig.neutral[verts].double()
@@ -95,7 +95,7 @@ def test_offset_and_fusion():
 def test_fuse_pose_keeps_the_face_in_place(ict_rig):
     """The fused pose turns the head about the given centre: its camera-frame position stays;
     frames whose points have no depth keep their pose."""
-    from torchface.video.solver import correspondence
+    from torchface.video.fitting.solver import correspondence
 
     _, verts = correspondence(ict_rig, "mediapipe478")
     X = ict_rig.neutral[verts].double()
@@ -121,7 +121,7 @@ def test_fuse_pose_keeps_the_face_in_place(ict_rig):
 def test_tracker_says_where_the_rotation_comes_from():
     from torchface import load_rig
     from torchface.video import LandmarkTrack
-    from torchface.video.tracker import SequenceTracker
+    from torchface.video.tracking.tracker import SequenceTracker
 
     builtin = load_rig("builtin")
     pts = np.random.default_rng(0).uniform(200, 300, (4, 68, 2))
@@ -139,7 +139,7 @@ def test_fused_rotation_follows_a_nod_better_than_the_fit(ict_rig, ict_head_path
     opening its jaw, blinking and lowering its brows. The fit's rotation takes up part of the
     expression; the fused one is closer to the truth, and the weights are the same."""
     from torchface.video import FaceTracker, detect_landmarks
-    from torchface.video.tracker import track
+    from torchface.video.tracking.tracker import track
 
     T = 48
     t = np.arange(T)
@@ -174,7 +174,7 @@ def test_exact_3d_landmarks_keep_the_true_rotation(ict_rig):
     they move: the fused one is for the networks' points, whose own errors are larger;
     ``rotation="fit"`` for exact landmarks.)"""
     from torchface.synthetic import synthesize_landmarks
-    from torchface.video.tracker import track
+    from torchface.video.tracking.tracker import track
 
     T = 24
     k = torch.arange(T, dtype=torch.float64)
@@ -198,8 +198,8 @@ def test_exact_3d_landmarks_keep_the_true_rotation(ict_rig):
 def test_frame_rotation_matches_the_batched_fusion(ict_rig):
     """Live tracking's NumPy fusion, one frame at a time: the same poses as ``fuse_pose``
     with the offset over the frames seen so far."""
-    from torchface.video.live_fit import FrameRotation
-    from torchface.video.solver import correspondence
+    from torchface.video.fitting.frame_fit import FrameRotation
+    from torchface.video.fitting.solver import correspondence
 
     _, verts = correspondence(ict_rig, "mediapipe478")
     X = ict_rig.neutral[verts].double()
@@ -233,7 +233,7 @@ def test_frame_rotation_matches_the_batched_fusion(ict_rig):
 
 def test_live_tracker_says_where_the_rotation_comes_from():
     from torchface import load_rig
-    from torchface.video.live import LiveTracker
+    from torchface.video.live.tracker import LiveTracker
 
     builtin = load_rig("builtin")
     assert LiveTracker(builtin, (640, 480)).rotation == "fused"  # its 468-point mesh
@@ -246,7 +246,7 @@ def test_live_tracker_says_where_the_rotation_comes_from():
 
 def test_no_face_keeps_the_fit_rotation_and_says_why(ict_rig):
     from torchface.video import LandmarkTrack
-    from torchface.video.tracker import track
+    from torchface.video.tracking.tracker import track
 
     none = LandmarkTrack(np.full((6, 478, 3), np.nan, np.float32), "mediapipe478", 30.0,
                          (640, 480), np.zeros(6, bool))

@@ -187,7 +187,7 @@ def test_preview_video_shows_the_blink(tmp_path, builtin_rig):
 
 
 def test_progress_lines_without_a_terminal():
-    from torchface.video.progress import Progress
+    from torchface.video.tracking.progress import Progress
 
     log = io.StringIO()
     with Progress(10, "tracking", stream=log, interval=0) as p:

@@ -1,4 +1,5 @@
-"""The learned read-out (torchface.video.readout): its parts, its file, and on a rendered ICT
+"""The learned read-out (torchface.video.fitting.readout): its parts, its file, and on a rendered
+ICT
 head through the real network, a lowered brow that the fit alone does not read."""
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import pytest
 import torch
 
 from tests._render import ict_head_clip, rotation
-from torchface.video.readout import (
+from torchface.video.fitting.readout import (
     SHIPPED_FILE,
     Readout,
     ReadoutReference,
@@ -121,7 +122,7 @@ def test_applies_to_says_why_not():
 
 
 def test_forward_features_missing_points_and_dtype():
-    from torchface.video.readout import ReadoutReference
+    from torchface.video.fitting.readout import ReadoutReference
 
     model, _, _ = _toy()
     g = torch.Generator().manual_seed(1)
@@ -231,7 +232,7 @@ def test_tracker_says_why_the_readout_is_off(ict_rig):
     is an error. A given neutral has no frames to read the person's look from."""
     from torchface import load_rig
     from torchface.video import LandmarkTrack
-    from torchface.video.tracker import SequenceTracker
+    from torchface.video.tracking.tracker import SequenceTracker
 
     builtin = load_rig("builtin")
     pts = np.random.default_rng(0).uniform(200, 300, (4, 68, 2))
@@ -252,7 +253,7 @@ def test_readout_reads_a_lowered_brow_the_fit_does_not(ict_rig, ict_head_path, m
     head. The fit alone reads nothing there; with the shipped read-out browDown rises well
     above its level on the neutral frames, which stay near 0."""
     from torchface.video import FaceTracker, detect_landmarks
-    from torchface.video.tracker import track
+    from torchface.video.tracking.tracker import track
 
     frames = 36
     bd = np.r_[np.zeros(16), np.full(20, 0.9)]
@@ -289,7 +290,7 @@ def test_readout_reads_a_wink_the_fit_reads_shallow(ict_rig, ict_head_path, mode
     the fit reads about half the wink; the read-out reads most of it, the other eye stays
     open, and the neutral frames read nothing."""
     from torchface.video import FaceTracker, detect_landmarks
-    from torchface.video.tracker import track
+    from torchface.video.tracking.tracker import track
 
     frames = 36
     wink = np.r_[np.zeros(16), np.full(20, 0.8)]
@@ -374,8 +375,8 @@ def test_tracker_fits_the_pose_correction_on_a_real_clip(feat_media, models_dir,
     range that hold the clip's head directions; it moves the read-out's shapes and no other,
     and ``readout_pose=False`` leaves it out (the same weights as before the correction)."""
     from torchface.video import FaceTracker, detect_landmarks
-    from torchface.video.readout import head_direction
-    from torchface.video.tracker import track
+    from torchface.video.fitting.readout import head_direction
+    from torchface.video.tracking.tracker import track
 
     lm = detect_landmarks(str(feat_media / "single_face.mp4"),
                           tracker=FaceTracker(models_dir=models_dir))

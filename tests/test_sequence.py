@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from torchface.synthetic import synthesize_landmarks
-from torchface.video.smoothing import jitter, smoothing_margin, whittaker_smooth
-from torchface.video.tracker import (
+from torchface.video.fitting.smoothing import jitter, smoothing_margin, whittaker_smooth
+from torchface.video.tracking.tracker import (
     track,
     track_iter,
 )
@@ -259,7 +259,7 @@ def test_missing_points_are_not_missing_frames(ict_rig, short):
 @pytest.mark.slow
 def test_focal_given_estimated_or_from_file(ict_rig, synthetic):
     from torchface.video import LandmarkTrack
-    from torchface.video.tracker import focal_from_fov
+    from torchface.video.tracking.tracker import focal_from_fov
 
     _, _, _, lt = synthetic
     est = track(lt, ict_rig)  # the truth is 1280 px (max(W, H) of the 1280 x 720 frames)
@@ -320,7 +320,7 @@ def test_joint_gauss_newton_beats_block_fit(ict_rig, short):
 def test_triangulated_neutral_recovers_depth(ict_rig, short, person):
     """A neutral whose depths are off (as the network's z is at the eyes) is put right by
     triangulating the landmarks over the head's motion."""
-    from torchface.video.solver import SequenceSolver
+    from torchface.video.fitting.solver import SequenceSolver
 
     _, _, lt = short
     sol = SequenceSolver(ict_rig, "ibug68", lt.image_size)
@@ -386,7 +386,7 @@ def test_2d_landmarks_of_a_3d_scheme(ict_rig, mediapipe_2d):
 def test_gram_hessian_reaches_the_exact_fit(ict_rig, mediapipe_2d):
     """The default Gauss-Newton matrix from the basis' precomputed Gram matrices
     (hessian="gram") converges to the same fit as the one summed over every point."""
-    from torchface.video.solver import SequenceSolver
+    from torchface.video.fitting.solver import SequenceSolver
 
     _, _, lt = mediapipe_2d
     pts = torch.as_tensor(lt.landmarks)

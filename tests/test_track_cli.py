@@ -199,7 +199,7 @@ def test_track_face_then_no_face(tmp_path, capsys, feat_media, ict_face_path):
 
 def test_fit_choices_are_the_solvers():
     from torchface.cli import build_parser
-    from torchface.video.solver import FITS
+    from torchface.video.fitting.solver import FITS
 
     for fit in FITS:
         assert build_parser().parse_args(["track", "x.npz", "--out", "o", "--fit", fit]).fit == fit

@@ -345,8 +345,8 @@ def synthesize_landmarks(
         ValueError: an unknown scheme, or a rig without its landmarks.
     """
     from torchface.geometry.camera import camera_matrix, project
-    from torchface.video.landmark_files import LandmarkTrack
-    from torchface.video.schemes import SCHEMES, scheme_vertices
+    from torchface.video.landmarks.files import LandmarkTrack
+    from torchface.video.landmarks.schemes import SCHEMES, scheme_vertices
 
     if scheme not in SCHEMES:
         raise ValueError(f"unknown landmark scheme {scheme!r}; expected one of {sorted(SCHEMES)}")

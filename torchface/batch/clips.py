@@ -152,7 +152,7 @@ def read_manifest(path) -> list[Clip]:
 
 
 def _folder_clips(folder: Path, exclude: Path | None) -> list[Clip]:
-    from torchface.video.sources import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
+    from torchface.video.landmarks.sources import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
 
     found, images = [], False
     for f in sorted(folder.rglob("*")):

@@ -188,8 +188,12 @@ def _rig(args):
 def _tracker(args):
     """The face tracker ``torchface track`` would make for this clip (``None`` for a landmark
     file), reset: no clip starts from another clip's face."""
-    from torchface.video.faces import SelectedFaceTracker, largest_face_tracker, parse_faces
-    from torchface.video.landmark_files import is_landmark_file
+    from torchface.video.landmarks.files import is_landmark_file
+    from torchface.video.tracking.faces import (
+        SelectedFaceTracker,
+        largest_face_tracker,
+        parse_faces,
+    )
 
     if is_landmark_file(args.source) and Path(args.source).is_file():
         return None

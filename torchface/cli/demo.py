@@ -234,8 +234,9 @@ def _write_report(out, rig, frames, err, neutral_png, expr_figs, rms_png, track_
 
 
 def _track(track, rig):
-    """Weights ``(T, N)`` tracked from a landmark track by :func:`torchface.video.tracker.track`."""
-    from torchface.video.tracker import track as track_fn
+    """Weights ``(T, N)`` tracked from a landmark track by
+    :func:`torchface.video.tracking.tracker.track`."""
+    from torchface.video.tracking.tracker import track as track_fn
 
     res = track_fn(track, rig, progress=False)
     return res.weights.float()

@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from torchface.cli import CommandError
-    from torchface.video import models
+    from torchface.video.landmarks import models
 
     if args.action is None:
         args.action = "path"

@@ -139,10 +139,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _open_source(args, source):
     """A landmark file as a stream (memory independent of its length), else the path."""
     from torchface.cli import CommandError
-    from torchface.video.landmark_files import is_landmark_file
+    from torchface.video.landmarks.files import is_landmark_file
 
     if source.is_file() and is_landmark_file(source):
-        from torchface.video.landmark_stream import open_landmark_stream
+        from torchface.video.landmarks.file_stream import open_landmark_stream
 
         stream = open_landmark_stream(source, image_size=args.image_size)
         if args.neutral_frame is not None:
@@ -164,8 +164,8 @@ def run(args) -> int:
         from torchface.cli.track_live import run_live
 
         return run_live(args)
-    from torchface.video.faces import parse_faces
-    from torchface.video.landmark_files import is_landmark_file
+    from torchface.video.landmarks.files import is_landmark_file
+    from torchface.video.tracking.faces import parse_faces
 
     faces = parse_faces(getattr(args, "faces", "largest"))
     if faces == "all":
@@ -179,7 +179,7 @@ def run(args) -> int:
         raise CommandError(f"{args.source}: --faces {faces} needs a video or images (a "
                            "landmark file holds one face)")
     if not is_landmark_file(args.source):
-        from torchface.video.faces import SelectedFaceTracker, largest_face_tracker
+        from torchface.video.tracking.faces import SelectedFaceTracker, largest_face_tracker
 
         face_tracker = largest_face_tracker(model=getattr(args, "model", "auto")) \
             if faces == "largest" else SelectedFaceTracker(faces)

@@ -169,7 +169,7 @@ def _with_eyes(avatar):
     them placed on a render (so the panel paints its eyes and inner mouth, not holes)."""
     if "ibug68" in avatar.landmarks:
         return avatar
-    from torchface.video.schemes import ibug68_from_render
+    from torchface.video.landmarks.schemes import ibug68_from_render
 
     ids = ibug68_from_render(avatar)
     if ids is None:

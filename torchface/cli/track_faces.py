@@ -1,7 +1,8 @@
 """``torchface track --faces all``: every face of the source, each in its own folder.
 
 Not a command of its own: :mod:`torchface.cli.track` hands ``--faces all`` here. The frames are
-read once to find and follow every face (:func:`torchface.video.faces.face_tracks`); each face's
+read once to find and follow every face (:func:`torchface.video.tracking.faces.face_tracks`); each
+face's
 landmarks are then tracked like a landmark file into ``OUT/face_<id>/`` (the same outputs as a
 single face, the preview drawn over the source's frames), and ``OUT/faces.csv`` lists
 ``frame,face,x0,y0,x1,y1,score`` for every face in every frame.
@@ -18,8 +19,8 @@ def run_all_faces(args, run_one) -> int:
     """Track every face; ``run_one(args)`` is the single-face ``track`` run."""
     from torchface.cli import CommandError
     from torchface.video import open_frames
-    from torchface.video.faces import face_tracks
-    from torchface.video.landmark_files import is_landmark_file, write_landmarks
+    from torchface.video.landmarks.files import is_landmark_file, write_landmarks
+    from torchface.video.tracking.faces import face_tracks
 
     if is_landmark_file(args.source):
         raise CommandError(f"{args.source}: --faces all needs a video or images (a landmark "

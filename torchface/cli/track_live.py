@@ -1,7 +1,8 @@
 """``torchface track --live``: a camera, a stream or a video file played in real time.
 
 Not a command of its own: :mod:`torchface.cli.track` hands ``--live`` here. Every frame is
-tracked causally as it arrives (:class:`torchface.video.live.LiveTracker`); a line per frame on
+tracked causally as it arrives (:class:`torchface.video.live.tracker.LiveTracker`); a line per
+frame on
 stdout gives its latency (arrival to result), and OUT gets ``weights.csv`` (one row per
 processed frame, written as it goes), ``live.csv`` (``frame,source_frame,time_s,latency_ms,
 face_found,score,residual_px``: which source frame each row is, its latency and confidence),
@@ -26,7 +27,7 @@ def run_live(args) -> int:
     from torchface.cli import CommandError
     from torchface.cli.track import load_rigs
     from torchface.export.csv import WeightsCSVWriter, write_live_link_csv
-    from torchface.video.live import LiveSource, LiveTracker
+    from torchface.video.live.tracker import LiveSource, LiveTracker
 
     if getattr(args, "resume", False):
         raise CommandError("--resume is not supported with --live")

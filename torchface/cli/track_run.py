@@ -74,7 +74,7 @@ def _calibration_of(state) -> dict:
     tracker options: ``readout_reference`` and ``rotation_offset`` (``None`` where absent)."""
     import torch
 
-    from torchface.video.readout import ReadoutReference
+    from torchface.video.fitting.readout import ReadoutReference
 
     offset = (torch.from_numpy(state["rotation_offset"])
               if "rotation_offset" in state.files else None)
@@ -227,7 +227,7 @@ def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra, driver=
     ``track_state.npz`` after the first chunk of a fresh run. Returns the tracker's ``info``
     and, unless ``--no-preview``, every frame's landmarks (``acc``) for the preview."""
     from torchface.cli._safety import remove_outputs
-    from torchface.video.tracker import track_iter
+    from torchface.video.tracking.tracker import track_iter
 
     writer, start, neutral = begun.writer, begun.start, begun.neutral
     keep_landmarks = not args.no_preview
@@ -266,7 +266,7 @@ def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra, driver=
                              driver.pose(chunk.pose), driver(chunk.weights))
             if conf is None:
                 from torchface.export.confidence import ConfidenceCSVWriter
-                from torchface.video.tracker import EYE_CORNERS
+                from torchface.video.tracking.tracker import EYE_CORNERS
 
                 conf = ConfidenceCSVWriter(out / "confidence.csv", EYE_CORNERS[info["scheme"]],
                                            resume=bool(args.resume and start > 0))
@@ -297,7 +297,7 @@ def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra, driver=
 def _readout_option(args):
     """``--readout`` (``auto``, ``off`` or a read-out file) with ``--readout-shapes``."""
     from torchface.cli import CommandError
-    from torchface.video.readout import SHIPPED_FILE, Readout
+    from torchface.video.fitting.readout import SHIPPED_FILE, Readout
 
     value = getattr(args, "readout", "auto")
     shapes = getattr(args, "readout_shapes", None)

@@ -68,7 +68,7 @@ class ConfidenceCSVWriter:
         self.eye_corners = tuple(eye_corners)
 
     def write(self, chunk, scores=None) -> None:
-        """Rows of a :class:`~torchface.video.tracker.TrackChunk`; ``scores``: ``frame ->
+        """Rows of a :class:`~torchface.video.tracking.tracker.TrackChunk`; ``scores``: ``frame ->
         score`` (a mapping or a callable), or ``None``."""
         a, b = self.eye_corners
         lm = chunk.landmarks.double()

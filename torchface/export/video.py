@@ -289,7 +289,7 @@ def write_preview(
 
     import cv2
 
-    from torchface.video.progress import Progress
+    from torchface.video.tracking.progress import Progress
 
     compose = _Composer(rig, weights, pose, camera, image_size, face_found, landmarks, fitted,
                         max_height, panel)

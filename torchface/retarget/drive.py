@@ -277,7 +277,7 @@ def plan_drive(tracking: BlendshapeRig, avatar: BlendshapeRig, mode: str = "auto
 
 def landmark_pairs(tracking: BlendshapeRig, avatar: BlendshapeRig) -> tuple[Tensor, Tensor]:
     """Matching vertices of two faces: where the landmark network puts the same point of its
-    scheme on a render of each (:func:`torchface.video.schemes.scheme_vertices`; the rigs'
+    scheme on a render of each (:func:`torchface.video.landmarks.schemes.scheme_vertices`; the rigs'
     own ``ibug68`` landmarks where both have them and the models are not installed).
 
     Returns:
@@ -287,8 +287,8 @@ def landmark_pairs(tracking: BlendshapeRig, avatar: BlendshapeRig) -> tuple[Tens
         ValueError: fewer than 20 pairs (the faces do not face the camera the same way: +z,
             y up), or the avatar has no triangles.
     """
-    from torchface.video.models import landmarker_installed
-    from torchface.video.schemes import scheme_vertices
+    from torchface.video.landmarks.models import landmarker_installed
+    from torchface.video.landmarks.schemes import scheme_vertices
 
     _need_triangles(avatar)
     if landmarker_installed() or "ibug68" not in avatar.landmarks:
@@ -323,7 +323,7 @@ def _need_triangles(avatar) -> None:
 
 
 def _plan_transfer(tracking, avatar, pairs, cache, progress, t0) -> AvatarDriver:
-    from torchface.video.schemes import default_cache_dir
+    from torchface.video.landmarks.schemes import default_cache_dir
 
     _need_triangles(avatar)
     if pairs is None:

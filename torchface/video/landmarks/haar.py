@@ -2,7 +2,7 @@
 
 The cascade ships inside ``opencv-python`` (``cv2.data.haarcascades``). It finds frontal faces
 only, gives no landmarks and no rotation, and has more false positives than BlazeFace; the
-:class:`~torchface.video.detector.FaceTracker` uses it (``haar_fallback=True``) to propose
+:class:`~torchface.video.landmarks.detector.FaceTracker` uses it (``haar_fallback=True``) to propose
 crops for the face mesh when BlazeFace finds nothing, and the face mesh's own score decides.
 """
 

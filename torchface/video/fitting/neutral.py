@@ -1,4 +1,4 @@
-r"""The person's neutral face for :class:`~torchface.video.solver.SequenceSolver`.
+r"""The person's neutral face for :class:`~torchface.video.fitting.solver.SequenceSolver`.
 
 Tracking measures expression from the person's own neutral landmarks, not the rig's. This
 mixin holds how that neutral is estimated from a clip's frames: the robust estimate over the
@@ -17,13 +17,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchface.video.lift import axis_angle_to_matrix, estimate_neutral, project
+from torchface.video.fitting.lift import axis_angle_to_matrix, estimate_neutral, project
 
 __all__ = ["NeutralEstimation"]
 
 
 class NeutralEstimation:
-    """The neutral-face methods of :class:`~torchface.video.solver.SequenceSolver` (a mixin:
+    """The neutral-face methods of :class:`~torchface.video.fitting.solver.SequenceSolver` (a mixin:
     it has no state of its own)."""
 
     def neutral_from(self, points: Tensor, rounds: int = 2, quantile: float = 0.25):

@@ -1,6 +1,7 @@
 r"""Frame-by-frame expression reproduction: a face video (or landmark track) -> weights per frame.
 
-Per frame: landmarks -> head pose and weights (:class:`~torchface.video.solver.SequenceSolver`,
+Per frame: landmarks -> head pose and weights
+(:class:`~torchface.video.fitting.solver.SequenceSolver`,
 by default a joint fit of both to the image). Then, over the sequence
 (:class:`SequenceTracker`):
 
@@ -11,15 +12,16 @@ by default a joint fit of both to the image). Then, over the sequence
   at focal lengths from 0.5 to 3.5 x ``max(W, H)`` and the one of least reprojection error is
   kept (:meth:`SequenceTracker.estimate_focal`). ``estimate_focal=False``: ``max(W, H)``.
 * **The person's neutral** is estimated once from the first ``calibration_frames`` frames
-  (:meth:`~torchface.video.solver.SequenceSolver.neutral_from`: the expression fitted is taken
+  (:meth:`~torchface.video.fitting.solver.SequenceSolver.neutral_from`: the expression fitted is
+  taken
   out of each frame's lifted landmarks, and the median over the least expressive frames kept),
   or from the frames ``neutral_frames=(a, b)``, or frame ``neutral_frame``, or given
   (``neutral``). A warning says when even the least expressive frames look expressive (a clip
   without a neutral face: give one).
 * **Head rotation.** For the MediaPipe schemes the fit's rotation is averaged with the one
   the network's own 3D points give, shifted onto the fit's over the calibration frames
-  (:mod:`torchface.video.orientation`; ``rotation="fit"``: the fit's alone).
-* **Smoothing without lag.** A Whittaker smoother (:func:`~torchface.video.smoothing.
+  (:mod:`torchface.video.fitting.orientation`; ``rotation="fit"``: the fit's alone).
+* **Smoothing without lag.** A Whittaker smoother (:func:`~torchface.video.fitting.smoothing.
   whittaker_smooth`, symmetric in time, ``smooth`` its time scale in frames; 0 switches it off)
   on the weights and the pose; weights clamped back into the box afterwards.
 * **Frames without a face** are flagged (``face_found = False``) and take no part in the
@@ -42,11 +44,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchface.video.results import TrackChunk, TrackInfo, TrackResult
-from torchface.video.schemes import EYE_CORNERS, SCHEMES
-from torchface.video.smoothing import _fill, smoothing_margin
-from torchface.video.solver import SequenceSolver, correspondence
-from torchface.video.streams import LANDMARK_SUFFIXES, LandmarkStream
+from torchface.video.fitting.smoothing import _fill, smoothing_margin
+from torchface.video.fitting.solver import SequenceSolver, correspondence
+from torchface.video.landmarks.schemes import EYE_CORNERS, SCHEMES
+from torchface.video.landmarks.streams import LANDMARK_SUFFIXES, LandmarkStream
+from torchface.video.tracking.results import TrackChunk, TrackInfo, TrackResult
 
 __all__ = [
     "track",
@@ -61,7 +63,7 @@ __all__ = [
     "LANDMARK_SUFFIXES",
 ]
 
-#: landmark count of each scheme (:data:`torchface.video.schemes.SCHEMES`)
+#: landmark count of each scheme (:data:`torchface.video.landmarks.schemes.SCHEMES`)
 SCHEME_POINTS = SCHEMES
 #: the least expressive calibration frames summing to more weight than this (fitted against
 #: the rig's neutral) trigger the no-neutral warning. A weak test: another ICT identity alone
@@ -69,7 +71,7 @@ SCHEME_POINTS = SCHEMES
 #: (py-feat's single_face.mp4 10.7, WolfgangLanger_Pexels.mp4, which never rests, 8.7), so it
 #: fires only far beyond those; TrackInfo.neutral_activation carries the value
 NO_NEUTRAL_ACTIVATION = 14.0
-#: what ``rotation=`` takes: the fused rotation (:mod:`torchface.video.orientation`) or the
+#: what ``rotation=`` takes: the fused rotation (:mod:`torchface.video.fitting.orientation`) or the
 #: fit's alone
 ROTATIONS = ("fused", "fit")
 #: calibration frames (evenly spaced) the read-out's head-pose correction is fitted on; a
@@ -100,17 +102,18 @@ class SequenceTracker:
             the smoother's look-behind (and the calibration when ``neutral`` is not given).
         neutral: ``(K, 3)`` a neutral estimated before (skips the calibration).
         readout_reference: with ``neutral``, the same run's
-            :class:`~torchface.video.readout.ReadoutReference` (``TrackInfo.
+            :class:`~torchface.video.fitting.readout.ReadoutReference` (``TrackInfo.
             readout_reference``), so the read-out stays on (``--resume``).
         rotation_offset: with ``neutral``, the same run's ``(3, 3)``
             ``TrackInfo.rotation_offset``, so the fused rotation stays on (``--resume``).
         readout_pose: take the read-out's dependence on the head's direction out, fitted on
-            the calibration frames (:func:`~torchface.video.readout.pose_correction`; default;
+            the calibration frames (:func:`~torchface.video.fitting.readout.pose_correction`;
+            default;
             a calibration with fewer than :data:`READOUT_POSE_FRAMES` face frames gets none).
 
     Attributes:
         info: the run's :class:`TrackInfo` (complete once the first chunk is out).
-        solver: the :class:`~torchface.video.solver.SequenceSolver`.
+        solver: the :class:`~torchface.video.fitting.solver.SequenceSolver`.
 
     Raises:
         ValueError: bad options, an unreadable source, a rig without the needed landmarks.
@@ -193,9 +196,9 @@ class SequenceTracker:
 
     # ------------------------------------------------------------------------ read-out
     def _resolve_readout(self, readout, scheme, reference=None):
-        """The :class:`~torchface.video.readout.Readout` to use, or ``None``;
+        """The :class:`~torchface.video.fitting.readout.Readout` to use, or ``None``;
         ``info.readout`` says which and, when none, why."""
-        from torchface.video.readout import Readout, shipped_readout
+        from torchface.video.fitting.readout import Readout, shipped_readout
 
         sol = self.solver
         if readout is None or readout is False or readout == "off":
@@ -228,7 +231,7 @@ class SequenceTracker:
 
     def _readout_reference(self, pending, P) -> None:
         """The person's neutral in the read-out's terms, from the neutral frames' fit."""
-        from torchface.video.readout import neutral_reference
+        from torchface.video.fitting.readout import neutral_reference
 
         sol = self.solver
         if sol.neutral_frames is not None:
@@ -249,10 +252,10 @@ class SequenceTracker:
 
     def _readout_pose_correction(self, P: np.ndarray, valid: np.ndarray,
                                  max_frames: int = READOUT_POSE_FRAMES) -> None:
-        """The read-out's head-pose correction (:func:`~torchface.video.readout.
+        """The read-out's head-pose correction (:func:`~torchface.video.fitting.readout.
         pose_correction`) from ``max_frames`` evenly spaced calibration frames with all
         points (none with fewer), kept in the read-out reference."""
-        from torchface.video.readout import head_direction, pose_correction
+        from torchface.video.fitting.readout import head_direction, pose_correction
 
         full = valid & np.isfinite(P).all(-1).all(-1)
         idx = np.nonzero(full)[0]
@@ -294,7 +297,7 @@ class SequenceTracker:
         """The fused rotation's offset from (up to ``max_frames`` evenly spaced) calibration
         frames ``points (n, P, 3)`` with a face."""
         from torchface.geometry.camera import axis_angle_to_matrix
-        from torchface.video.orientation import (
+        from torchface.video.fitting.orientation import (
             MIN_POINTS,
             network_rotation,
             ray_rotation,
@@ -320,7 +323,7 @@ class SequenceTracker:
     def _fuse_rotation(self, points: np.ndarray, pose: torch.Tensor,
                        weights: torch.Tensor) -> np.ndarray:
         """``(B, 6)`` float64 poses with the fused rotation (face frames only)."""
-        from torchface.video.orientation import fuse_pose
+        from torchface.video.fitting.orientation import fuse_pose
 
         L = self.solver.lifter
         with torch.no_grad():
@@ -366,7 +369,7 @@ class SequenceTracker:
         """The focal length (pixels) that best explains frames ``points (T, P, D)`` (faces).
 
         Tries :data:`FOCAL_GRID` x ``max(W, H)``; at each the frames are fitted by one rigid
-        face (:meth:`~torchface.video.solver.SequenceSolver.rigid_residual`) and the error
+        face (:meth:`~torchface.video.fitting.solver.SequenceSolver.rigid_residual`) and the error
         kept; a parabola through the best three
         (in log focal) refines the minimum. The solver's camera is left at the result.
         """
@@ -559,7 +562,7 @@ def track_iter(source, rig="ict", *, progress: bool | None = False, info: dict |
     Args:
         source, rig: as :func:`track`.
         progress: ``None``: a progress bar on a terminal, plain lines on a non-terminal
-            stderr (:class:`torchface.video.progress.Progress`); ``False``: silent.
+            stderr (:class:`torchface.video.tracking.progress.Progress`); ``False``: silent.
         info: a dict filled with the fields of :class:`TrackInfo` (``solver``, ``fps``,
             ``image_size``, ``scheme``, ``camera``, ...) before the first chunk; the same
             :class:`TrackInfo` is also the ``info`` attribute of a :class:`SequenceTracker`.
@@ -569,7 +572,7 @@ def track_iter(source, rig="ict", *, progress: bool | None = False, info: dict |
     Yields:
         :class:`TrackChunk` of consecutive frames, ``start`` first.
     """
-    from torchface.video.progress import Progress
+    from torchface.video.tracking.progress import Progress
 
     run = SequenceTracker(source, rig, **options)
     bar = Progress(run.stream.length, "tracking", initial=run.start, enabled=progress)
@@ -652,19 +655,19 @@ def track(
             ``"gain"`` (default: each shape scaled by how far the network reports it moving on
             a render of the rig), ``"detector"`` (the motion the network reports, point by
             point) or ``"rig"`` (the rig's own deltas); see
-            :mod:`torchface.video.detector_basis`.
+            :mod:`torchface.video.fitting.detector_basis`.
         neutral_model: ``"free"`` (default: each landmark of the person's neutral on its own)
             or ``"identity"`` (the neutral within the span of the rig's identity modes,
             ridge-regularised; rigs with ``identity_modes`` only, e.g. ICT's 20):
-            :meth:`~torchface.video.solver.SequenceSolver.identity_neutral`.
+            :meth:`~torchface.video.fitting.solver.SequenceSolver.identity_neutral`.
         neutral: ``(K, 3)`` the person's neutral landmarks from an earlier run (e.g.
             ``TrackResult.neutral`` of a clip of the same person at rest).
         readout: the learned read-out of what the fit cannot see (brows lowered, cheek puff,
-            pucker; :mod:`torchface.video.readout`): ``"auto"`` (default: the one shipped,
+            pucker; :mod:`torchface.video.fitting.readout`): ``"auto"`` (default: the one shipped,
             where it was trained for the rig and scheme, i.e. the ICT face rig with the
             478-point network; otherwise off, ``TrackInfo.readout`` says why), ``"off"`` /
             ``None`` (the fit's weights), a read-out file or a
-            :class:`~torchface.video.readout.Readout` (an error where it does not apply).
+            :class:`~torchface.video.fitting.readout.Readout` (an error where it does not apply).
         rotation: ``"fused"`` (default: for the MediaPipe schemes, the fit's head rotation
             averaged with the one the network's 3D points give, :mod:`torchface.video.
             orientation`; other schemes, or a 2D track of them, keep the fit's, and
@@ -673,10 +676,10 @@ def track(
         readout_pose: with the read-out, take out its dependence on the head's direction
             (default): on frames without a shape, its reading of it follows the head's pitch
             and yaw with a person-dependent slope, fitted per clip on the calibration frames
-            where the shape reads lowest (:func:`~torchface.video.readout.pose_correction`;
+            where the shape reads lowest (:func:`~torchface.video.fitting.readout.pose_correction`;
             clips with fewer than 64 calibration face frames get none).
         progress: ``None``: a progress bar on a terminal, plain lines on a non-terminal
-            stderr (:class:`torchface.video.progress.Progress`); ``False``: silent.
+            stderr (:class:`torchface.video.tracking.progress.Progress`); ``False``: silent.
 
     Returns:
         :class:`TrackResult`.

@@ -1,6 +1,6 @@
 r"""One frame's joint fit of head pose and weights, in NumPy, for live tracking.
 
-:class:`~torchface.video.solver.SequenceSolver` fits batches of frames with torch; for one
+:class:`~torchface.video.fitting.solver.SequenceSolver` fits batches of frames with torch; for one
 frame its tensors are tiny (``K`` landmarks, ``N`` shapes) and the time goes to the per-call
 overhead of torch's small operations (about 25 ms a frame on one core, against a frame budget
 of 33 ms). :class:`FrameFit` runs the *same* fit (``fit="joint"`` or ``"blocks"``, with the
@@ -16,7 +16,7 @@ gamma and the bounds), in float64 NumPy with OpenCV's Rodrigues formula:
   pivoting started from the previous weights' active set (:func:`box_qp`, the method of
   :func:`~torchface.core.solvers.solve_box_qp` for one problem), and the pose step follows;
 * ``fit="blocks"``: the weights' box-QP at the current pose, then 2 Levenberg-Marquardt steps
-  of the pose (:func:`~torchface.video.lift.solve_pose` for one frame);
+  of the pose (:func:`~torchface.video.fitting.lift.solve_pose` for one frame);
 * rounds until no weight moves by more than the solver's ``tol`` (at most ``max_iter``); with
   ``refit`` the penalty (3 x lambda) only picks the support, whose weights are then fitted
   again without it (2 more rounds), as the solver does.
@@ -112,7 +112,7 @@ class FrameFit:
     """The joint pose-and-weights fit of one frame on a solver's data (module docstring).
 
     Args:
-        solver: a :class:`~torchface.video.solver.SequenceSolver` (``fit="joint"`` or
+        solver: a :class:`~torchface.video.fitting.solver.SequenceSolver` (``fit="joint"`` or
             ``"blocks"``, its ``refit`` as set); its
             current neutral is read at construction and by :meth:`sync`.
 
@@ -301,7 +301,8 @@ def _nearest_rotation(M: np.ndarray) -> np.ndarray:
 
 
 class FrameRotation:
-    r"""The fused head rotation of :mod:`torchface.video.orientation` for one frame at a time,
+    r"""The fused head rotation of :mod:`torchface.video.fitting.orientation` for one frame at a
+    time,
     causally, in NumPy (live tracking: torch's per-call cost on 3x3 matrices is about 2 ms a
     frame, this about 0.1 ms).
 
@@ -310,20 +311,20 @@ class FrameRotation:
     offset between the two is the running chordal mean over every frame so far (offline it is
     taken over the calibration frames, which a live run does not have ahead of time), and the
     fused rotation the chordal mean of the fit's and the offset network's, with share
-    ``weight`` for the latter. The same numbers as :func:`~torchface.video.orientation.
+    ``weight`` for the latter. The same numbers as :func:`~torchface.video.fitting.orientation.
     fuse_pose` with that offset (tests/test_orientation.py).
 
     Args:
         rig_points: ``(K, 3)`` the rig's neutral at the landmark vertices (rig frame).
         weight: the network rotation's share (default
-            :data:`~torchface.video.orientation.FUSION_WEIGHT`).
+            :data:`~torchface.video.fitting.orientation.FUSION_WEIGHT`).
 
     Attributes:
         frames: frames that have entered the offset so far.
     """
 
     def __init__(self, rig_points, weight: float | None = None) -> None:
-        from torchface.video.orientation import _IMAGE_TO_CAMERA, FUSION_WEIGHT, MIN_POINTS
+        from torchface.video.fitting.orientation import _IMAGE_TO_CAMERA, FUSION_WEIGHT, MIN_POINTS
 
         self.X = np.asarray(rig_points, np.float64)
         self._to_camera = np.asarray(_IMAGE_TO_CAMERA)

@@ -1,6 +1,6 @@
 """MediaPipe's face-mesh networks on a rotated face crop, run by OpenCV's DNN module alone.
 
-Two TFLite models (see :mod:`torchface.video.models`), read with
+Two TFLite models (see :mod:`torchface.video.landmarks.models`), read with
 ``cv2.dnn.readNetFromTFLite`` (OpenCV 4.8+ and 5.x):
 
 * **Face mesh** (:class:`FaceMeshModel`): a 192 x 192 RGB crop in ``[0, 1]`` -> 468 x
@@ -16,7 +16,7 @@ outputs are picked by size (or by name), because their order differs between Ope
 Landmarks come back in image pixels: ``x`` right, ``y`` down, ``z`` the model's relative depth
 (smaller is nearer the camera) scaled by the same factor as ``x`` and ``y`` -- MediaPipe's
 normalised ``z`` times the image width. The detector that finds the first crop and the tracker
-that chains them are in :mod:`torchface.video.detector`.
+that chains them are in :mod:`torchface.video.landmarks.detector`.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from torchface.video.models import model_path
+from torchface.video.landmarks.models import model_path
 
 __all__ = ["FaceLandmarkerModel", "FaceMeshModel", "Roi", "landmark_model"]
 
@@ -199,7 +199,7 @@ def landmark_model(models_dir=None, model: str = "auto") -> FaceMeshModel:
         ValueError: an unknown ``model``.
         ModelNotInstalledError: the model asked for is not installed.
     """
-    from torchface.video.models import landmarker_installed
+    from torchface.video.landmarks.models import landmarker_installed
 
     model = str(model)
     if model not in ("auto", "478", "468"):

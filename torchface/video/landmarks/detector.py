@@ -1,6 +1,6 @@
 """MediaPipe's face detector, and the tracker that chains it with the face-mesh networks.
 
-TFLite models (see :mod:`torchface.video.models`), read with ``cv2.dnn.readNetFromTFLite``
+TFLite models (see :mod:`torchface.video.landmarks.models`), read with ``cv2.dnn.readNetFromTFLite``
 (OpenCV 4.8+ and 5.x):
 
 * **BlazeFace short range** (:class:`BlazeFace`): a 128 x 128 RGB image in ``[-1, 1]``
@@ -10,14 +10,14 @@ TFLite models (see :mod:`torchface.video.models`), read with ``cv2.dnn.readNetFr
   suppression merges the overlapping boxes.
 * the landmark networks on a rotated face crop (:class:`FaceMeshModel`: 468 points,
   :class:`FaceLandmarkerModel`: 478 points; :class:`Roi`, :func:`landmark_model`), in
-  :mod:`torchface.video.face_mesh` and importable from here.
+  :mod:`torchface.video.landmarks.face_mesh` and importable from here.
 
 :class:`FaceTracker` chains them the way MediaPipe's face-mesh graph does: detect, crop a square
 1.5 x the face box, rotated so the eye line is level; on the next frame crop around the previous
 landmarks (eye corners 33 and 263 give the rotation) and run the detector again only when the
 face score drops below ``min_tracking_score``. Blobs go in as NCHW; outputs are picked by size,
 because their order differs between OpenCV versions (the helpers are shared with
-:mod:`~torchface.video.face_mesh`).
+:mod:`~torchface.video.landmarks.face_mesh`).
 
 Landmarks are returned in image pixels: ``x`` right, ``y`` down, ``z`` the model's relative depth
 (smaller is nearer the camera) scaled by the same factor as ``x`` and ``y`` -- MediaPipe's
@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from torchface.video.face_mesh import (
+from torchface.video.landmarks.face_mesh import (
     FaceLandmarkerModel,
     FaceMeshModel,
     Roi,
@@ -41,7 +41,7 @@ from torchface.video.face_mesh import (
     _load_net,
     landmark_model,
 )
-from torchface.video.models import model_path
+from torchface.video.landmarks.models import model_path
 
 __all__ = [
     "BlazeFace",
@@ -295,7 +295,7 @@ class FaceTracker:
         self.static = bool(static)
         self._haar = None
         if haar_fallback:
-            from torchface.video.haar import HaarFaceDetector
+            from torchface.video.landmarks.haar import HaarFaceDetector
 
             self._haar = HaarFaceDetector()
         self._previous: np.ndarray | None = None

@@ -5,7 +5,8 @@
   small faces fall below its threshold on the whole frame (py-feat's ``multi_face.jpg``: 3 of
   5 at score 0.5); on quarters each face is twice as large. Duplicates are merged by IoU.
 * :class:`MultiFaceTracker`: the face mesh per face, each face's crop following its own
-  previous landmarks (as :class:`~torchface.video.detector.FaceTracker` does for one face);
+  previous landmarks (as :class:`~torchface.video.landmarks.detector.FaceTracker` does for one
+  face);
   the detector runs again every ``detect_every`` frames and whenever a face is lost, and a
   detection that overlaps a tracked face (IoU of the boxes above ``iou_match``) is that face.
   A new face gets the next id; ids of the first frame go left to right. Faces that drift onto
@@ -15,8 +16,8 @@
   detected) or an id ``N`` of :class:`MultiFaceTracker`. It counts the faces it saw
   (``max_faces``), so a caller can say that others were left out.
 * :func:`face_tracks`: the whole source once, every face's 468 landmarks per frame as
-  :class:`~torchface.video.landmark_files.LandmarkTrack` objects (what
-  :func:`torchface.video.tracker.track` takes), and the boxes.
+  :class:`~torchface.video.landmarks.files.LandmarkTrack` objects (what
+  :func:`torchface.video.tracking.tracker.track` takes), and the boxes.
 
 Example:
     >>> tracks, boxes = face_tracks("multi_face.jpg")      # doctest: +SKIP
@@ -30,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from torchface.video.detector import EYE_CORNERS, FaceDetection, FaceMesh, Roi
+from torchface.video.landmarks.detector import EYE_CORNERS, FaceDetection, FaceMesh, Roi
 
 __all__ = ["detect_faces", "box_iou", "MultiFaceTracker", "SelectedFaceTracker",
            "largest_face_tracker", "TrackedFace", "face_tracks", "parse_faces"]
@@ -69,13 +70,13 @@ def detect_faces(detector, image: np.ndarray, *, tiles: bool = True,
     """Every face in a BGR image.
 
     Args:
-        detector: a :class:`~torchface.video.detector.BlazeFace`.
+        detector: a :class:`~torchface.video.landmarks.detector.BlazeFace`.
         image: ``(H, W, 3)`` uint8 BGR.
         tiles: also look at four overlapping quarters (60 % of each side) for small faces.
         iou_merge: boxes overlapping more than this are one face (the best score is kept).
 
     Returns:
-        list of :class:`~torchface.video.detector.FaceDetection`, best score first.
+        list of :class:`~torchface.video.landmarks.detector.FaceDetection`, best score first.
     """
     found = list(detector.detect(image))
     h, w = image.shape[:2]
@@ -125,7 +126,7 @@ class MultiFaceTracker:
             appear at most this late).
         iou_match: box IoU above which a detection is a tracked face.
         min_detection_score, min_tracking_score: as for
-            :class:`~torchface.video.detector.FaceTracker`.
+            :class:`~torchface.video.landmarks.detector.FaceTracker`.
         static: every call is a new image (detect always; ids still follow by IoU).
         forget_after: frames a lost face's id waits for the face to come back at the same
             place (it then keeps its id; elsewhere it would be a new face).
@@ -137,7 +138,7 @@ class MultiFaceTracker:
     def __init__(self, models_dir=None, *, detect_every: int = 10, iou_match: float = 0.3,
                  min_detection_score: float = 0.5, min_tracking_score: float = 0.5,
                  static: bool = False, forget_after: int = 90) -> None:
-        from torchface.video.detector import BlazeFace, FaceMeshModel
+        from torchface.video.landmarks.detector import BlazeFace, FaceMeshModel
 
         self.forget_after = int(forget_after)
         self.detector = BlazeFace(models_dir, min_score=min_detection_score)
@@ -170,7 +171,7 @@ class MultiFaceTracker:
         Returns:
             list of :class:`TrackedFace`, sorted by id.
         """
-        from torchface.video.detector import _check_image
+        from torchface.video.landmarks.detector import _check_image
 
         image = _check_image(image)
         out: dict[int, TrackedFace] = {}
@@ -232,7 +233,7 @@ class MultiFaceTracker:
 
 class SelectedFaceTracker:
     """One chosen face, with the ``process(image) -> FaceMesh | None`` interface of
-    :class:`~torchface.video.detector.FaceTracker` (what the sequence tracker takes).
+    :class:`~torchface.video.landmarks.detector.FaceTracker` (what the sequence tracker takes).
 
     Args:
         which: ``"largest"``: the largest face (chosen when a face is detected, then
@@ -272,17 +273,17 @@ def face_tracks(source, *, fps: float | None = None, models_dir=None, progress=N
             :func:`torchface.video.open_frames`).
         fps: frame rate for image folders.
         models_dir: model cache folder.
-        progress: as :class:`torchface.video.progress.Progress`.
+        progress: as :class:`torchface.video.tracking.progress.Progress`.
 
     Returns:
         ``(tracks, boxes)``: ``tracks`` maps a face id to its
-        :class:`~torchface.video.landmark_files.LandmarkTrack` (``mediapipe468``, all ``T``
+        :class:`~torchface.video.landmarks.files.LandmarkTrack` (``mediapipe468``, all ``T``
         frames, ``valid`` where the face was found, ``scores``); ``boxes`` is a list of rows
         ``(frame, face, x0, y0, x1, y1, score)``.
     """
     from torchface.video import open_frames
-    from torchface.video.landmark_files import LandmarkTrack
-    from torchface.video.progress import Progress
+    from torchface.video.landmarks.files import LandmarkTrack
+    from torchface.video.tracking.progress import Progress
 
     frames = open_frames(source, fps=fps) if fps else open_frames(source)
     multi = MultiFaceTracker(models_dir, static=frames.kind in ("image", "folder"))
@@ -317,13 +318,14 @@ def _area(box) -> float:
 
 
 def largest_face_tracker(models_dir=None, **kwargs):
-    """A :class:`~torchface.video.detector.FaceTracker` that takes the *largest* detected face
+    """A :class:`~torchface.video.landmarks.detector.FaceTracker` that takes the *largest* detected
+    face
     (not the best scored) and counts the faces it saw in ``max_faces`` (``--faces largest``).
 
     Args:
         models_dir, kwargs: as for ``FaceTracker``.
     """
-    from torchface.video.detector import FaceTracker
+    from torchface.video.landmarks.detector import FaceTracker
 
     class LargestFaceTracker(FaceTracker):
         max_faces = 0

@@ -27,7 +27,7 @@ landmarks without the networks' errors (exact projections of a rig, markers) the
 rotation alone is the better one: ``track(..., rotation="fit")``.
 
 Live tracking, one frame at a time and causally, uses the NumPy twin
-:class:`~torchface.video.live_fit.FrameRotation` (its offset the running mean so far).
+:class:`~torchface.video.fitting.frame_fit.FrameRotation` (its offset the running mean so far).
 
 All functions are batched, differentiable where SVD is, and follow their inputs' dtype and
 device.

@@ -45,14 +45,14 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from torchface.video.schemes import EYE_CORNERS, FACE_POINTS
+from torchface.video.landmarks.schemes import EYE_CORNERS, FACE_POINTS
 
 __all__ = ["Readout", "ReadoutReference", "align_3d", "head_direction", "match_channels",
            "neutral_reference", "pose_correction", "readout_features", "shipped_readout",
            "SHIPPED_FILE"]
 
 #: the read-out shipped with the package (ICT face rig, ``mediapipe478``)
-SHIPPED_FILE = Path(__file__).parent / "data" / "readout_ict_mediapipe478.npz"
+SHIPPED_FILE = Path(__file__).parents[1] / "data" / "readout_ict_mediapipe478.npz"
 SCHEME = "mediapipe478"
 VERSION = 1
 
@@ -61,7 +61,7 @@ def align_3d(points: Tensor, ref: Tensor) -> Tensor:
     """``(T, P, 3)`` each frame's points similarity-aligned (rotation, uniform scale,
     translation; no reflection) to ``ref (P, 3)``, both centred (orthogonal Procrustes): in
     ``ref``'s units, dtype and device of ``points``."""
-    from torchface.video.orientation import project_to_rotation
+    from torchface.video.fitting.orientation import project_to_rotation
 
     x = points - points.mean(-2, keepdim=True)
     rc = ref - ref.mean(-2, keepdim=True)
@@ -184,7 +184,8 @@ def pose_correction(read: Tensor, direction: Tensor, quantile: float = POSE_QUAN
 def neutral_reference(solver, points: Tensor, ref3: Tensor) -> ReadoutReference:
     """The person's neutral in the read-out's terms: the neutral frames ``points
     (T, 478, 3)`` fitted by ``solver`` (a calibrated
-    :class:`~torchface.video.solver.SequenceSolver`), and the means over them of the residual
+    :class:`~torchface.video.fitting.solver.SequenceSolver`), and the means over them of the
+    residual
     and of the aligned points (frames with a missing point left out).
 
     Raises:

@@ -61,7 +61,7 @@ SCHEMES = {"ibug68": 68, "mediapipe468": 468, "mediapipe478": 478}
 #: outer eye corners of each scheme (subject's right, subject's left): the inter-ocular
 #: distance and the crop rotation
 EYE_CORNERS = {"ibug68": (36, 45), "mediapipe468": (33, 263), "mediapipe478": (33, 263)}
-#: the landmark network that gives each MediaPipe scheme (:func:`torchface.video.detector.
+#: the landmark network that gives each MediaPipe scheme (:func:`torchface.video.landmarks.detector.
 #: landmark_model`)
 SCHEME_MODEL = {"mediapipe468": "468", "mediapipe478": "478"}
 #: how many leading points of a MediaPipe scheme sit on the face (the rest are irises)
@@ -286,8 +286,8 @@ def mediapipe_correspondence(rig, models_dir=None, *, cache: bool = True,
         ModelNotInstalledError: the models are missing.
         RuntimeError: the model does not see a face in the render.
     """
-    from torchface.video.detector import Roi, landmark_model
-    from torchface.video.models import model_sha256
+    from torchface.video.landmarks.detector import Roi, landmark_model
+    from torchface.video.landmarks.models import model_sha256
 
     if scheme not in SCHEME_MODEL:
         raise ValueError(f"no face-mesh model for scheme {scheme!r}; expected one of "
@@ -419,7 +419,7 @@ def scheme_vertices(rig, scheme: str, *, method: str = "auto", models_dir=None) 
                              f"expected {FACE_POINTS}")
         return torch.arange(FACE_POINTS, device=device), own.to(device).long()
     if method == "auto":
-        from torchface.video.models import landmarker_installed, models_installed
+        from torchface.video.landmarks.models import landmarker_installed, models_installed
 
         have = models_installed(models_dir) and (
             scheme == "mediapipe468" or landmarker_installed(models_dir))

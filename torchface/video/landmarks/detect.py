@@ -6,8 +6,8 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from torchface.video.landmark_files import LandmarkTrack
-from torchface.video.sources import open_frames
+from torchface.video.landmarks.files import LandmarkTrack
+from torchface.video.landmarks.sources import open_frames
 
 __all__ = ["detect_landmarks", "iter_landmarks"]
 
@@ -15,7 +15,7 @@ __all__ = ["detect_landmarks", "iter_landmarks"]
 def iter_landmarks(source, *, tracker=None, models_dir=None, start: int = 0,
                    stop: int | None = None) -> Iterator[tuple]:
     """Stream the face of every frame: ``(index, time_s, face)`` with ``face`` a
-    :class:`~torchface.video.detector.FaceMesh` or ``None`` (no face). Memory stays
+    :class:`~torchface.video.landmarks.detector.FaceMesh` or ``None`` (no face). Memory stays
     bounded whatever the length of the source.
 
     Args:
@@ -28,7 +28,7 @@ def iter_landmarks(source, *, tracker=None, models_dir=None, start: int = 0,
         ValueError: a bad source (see :func:`~torchface.video.open_frames`).
         ModelNotInstalledError: the models are missing (run ``torchface models install``).
     """
-    from torchface.video.detector import FaceTracker
+    from torchface.video.landmarks.detector import FaceTracker
 
     frames = open_frames(source)
     tracker = tracker if tracker is not None else FaceTracker(models_dir)
@@ -60,7 +60,7 @@ def detect_landmarks(source, *, tracker=None, models_dir=None, progress: bool | 
     """
     from tqdm.auto import tqdm
 
-    from torchface.video.detector import FaceTracker
+    from torchface.video.landmarks.detector import FaceTracker
 
     frames = open_frames(source)
     tracker = tracker if tracker is not None else FaceTracker(models_dir)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from torchface.video.schemes import SCHEMES, convert_scheme
+from torchface.video.landmarks.schemes import SCHEMES, convert_scheme
 
 __all__ = ["LandmarkTrack", "is_landmark_file", "read_landmarks", "write_landmarks"]
 

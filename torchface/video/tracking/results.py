@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from torchface.video.schemes import EYE_CORNERS
-from torchface.video.smoothing import jitter
+from torchface.video.fitting.smoothing import jitter
+from torchface.video.landmarks.schemes import EYE_CORNERS
 
 __all__ = ["TrackChunk", "TrackInfo", "TrackResult"]
 
@@ -30,16 +30,17 @@ class TrackInfo:
         neutral_frames: the frames the neutral was estimated from (``None``: given).
         neutral_activation: how expressive those frames still look against the rig's
             neutral (sum of fitted weights; large: the clip may hold no neutral face).
-        solver: the :class:`~torchface.video.solver.SequenceSolver` (camera, correspondence).
-        readout: whether the learned read-out (:mod:`torchface.video.readout`) gave the
+        solver: the :class:`~torchface.video.fitting.solver.SequenceSolver` (camera,
+        correspondence).
+        readout: whether the learned read-out (:mod:`torchface.video.fitting.readout`) gave the
             weights: ``"on"``, or ``"off"`` / ``"off: <why>"``.
         readout_reference: the person's neutral in the read-out's terms
-            (:class:`~torchface.video.readout.ReadoutReference`; ``None`` when off).
+            (:class:`~torchface.video.fitting.readout.ReadoutReference`; ``None`` when off).
         rotation: where the head rotation came from: ``"fused"`` (the fit's and the
-            network's 3D points', :mod:`torchface.video.orientation`), or ``"fit"`` /
+            network's 3D points', :mod:`torchface.video.fitting.orientation`), or ``"fit"`` /
             ``"fit: <why>"``.
         rotation_offset: ``(3, 3)`` float64, the fused rotation's offset (``None`` when off).
-        frame_source: the :class:`~torchface.video.sources.FrameSource` for image sources.
+        frame_source: the :class:`~torchface.video.landmarks.sources.FrameSource` for image sources.
     """
 
     fps: float
@@ -71,7 +72,7 @@ class TrackChunk:
     Attributes:
         frames: ``(B,)`` int64 frame indices; times: ``(B,)`` seconds.
         weights: ``(B, N)``; pose: ``(B, 6)`` (``rx, ry, rz`` axis-angle rad, ``tx, ty, tz``
-            rig units, :mod:`torchface.video.lift` convention); face_found: ``(B,)`` bool.
+            rig units, :mod:`torchface.video.fitting.lift` convention); face_found: ``(B,)`` bool.
         landmarks: ``(B, P, D)`` observed landmarks of the scheme (pixels, ``D`` 2 or 3;
             NaN without a face).
         fitted: ``(B, K, 2)`` the fitted face's landmark vertices projected (pixels), for the
@@ -159,7 +160,7 @@ class TrackResult(TrackChunk):
 
         driver = avatar
         if not isinstance(avatar, AvatarDriver):
-            from torchface.video.tracker import as_rig
+            from torchface.video.tracking.tracker import as_rig
 
             driver = plan_drive(self.info.solver.rig, as_rig(avatar), mode)
         if driver.source_names != list(self.names):

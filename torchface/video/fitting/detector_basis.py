@@ -3,7 +3,8 @@ r"""A detector-aware basis: the rig's shapes as the landmark network reports the
 A face-mesh network does not report every motion at its true size: on rendered faces with
 known weights its eyelids, brows and lip corners move about half as far as the mesh does. Fitting
 the rig's own deltas to such landmarks reads a full blink as a half one. Here each shape is
-rendered at full weight (frontal, as :func:`~torchface.video.schemes.render_neutral` renders the
+rendered at full weight (frontal, as :func:`~torchface.video.landmarks.schemes.render_neutral`
+renders the
 neutral), the network run on the render with the crop it found on the neutral, and the image
 motion of each landmark against the neutral's, mapped back to rig units at the point's depth,
 becomes that shape's delta at the landmark (its depth component stays the rig's). The result is
@@ -32,7 +33,7 @@ def detector_deltas(rig, scheme: str, point_ids, vertex_ids, *, models_dir=None,
         rig: a :class:`~torchface.core.rig.BlendshapeRig` with triangles.
         scheme: ``"mediapipe468"`` or ``"mediapipe478"``.
         point_ids, vertex_ids: ``(K,)`` the correspondence
-            (:func:`~torchface.video.schemes.scheme_vertices`).
+            (:func:`~torchface.video.landmarks.schemes.scheme_vertices`).
         models_dir: model cache folder; cache: use and fill the memory / disk caches.
 
     Returns:
@@ -55,7 +56,7 @@ def detector_deltas(rig, scheme: str, point_ids, vertex_ids, *, models_dir=None,
     neutral, rot = view.neutral, view.rot
     out = rig_d.detach().cpu().double().clone().numpy()
     canon_rig = out @ rot.T  # (N, K, 3) in the render's frame: right, up, towards the viewer
-    from torchface.video.schemes import render_neutral
+    from torchface.video.landmarks.schemes import render_neutral
 
     for i in range(rig.num_shapes):
         shown = neutral + rig.deltas[i].detach().cpu().double().numpy()
@@ -77,7 +78,8 @@ def detector_neutral_offset(rig, scheme: str, point_ids, vertex_ids, *, models_d
     """``(K, 3)`` where the network reports the rig's own neutral landmarks, minus the rig's
     landmark vertices, in rig units: the network's static offset on this rig's face (in the
     image plane of a frontal render; depth 0). What a fit of the rig's identity modes to a
-    person's neutral starts from (:meth:`~torchface.video.solver.SequenceSolver.identity_neutral`),
+    person's neutral starts from
+    (:meth:`~torchface.video.fitting.solver.SequenceSolver.identity_neutral`),
     so the network's offset is not asked of the modes.
 
     Raises: as :func:`detector_deltas`.
@@ -99,8 +101,8 @@ def detector_neutral_offset(rig, scheme: str, point_ids, vertex_ids, *, models_d
 
 def _inputs(rig, scheme: str, point_ids, vertex_ids, models_dir):
     """Check a rig and scheme for the network; ``(point ids, vertex ids, model sha256)``."""
-    from torchface.video.models import model_sha256
-    from torchface.video.schemes import SCHEME_MODEL
+    from torchface.video.landmarks.models import model_sha256
+    from torchface.video.landmarks.schemes import SCHEME_MODEL
 
     if scheme not in SCHEME_MODEL:
         raise ValueError(f"no landmark network for scheme {scheme!r}")
@@ -113,7 +115,7 @@ def _inputs(rig, scheme: str, point_ids, vertex_ids, models_dir):
 
 
 def _cache_dir():
-    from torchface.video.schemes import default_cache_dir
+    from torchface.video.landmarks.schemes import default_cache_dir
 
     return default_cache_dir()
 
@@ -124,8 +126,8 @@ class _NeutralView:
     pixels-per-rig-unit scale at each landmark vertex (``to_rig_plane``)."""
 
     def __init__(self, rig, scheme: str, verts: np.ndarray, models_dir) -> None:
-        from torchface.video.detector import Roi, landmark_model
-        from torchface.video.schemes import (
+        from torchface.video.landmarks.detector import Roi, landmark_model
+        from torchface.video.landmarks.schemes import (
             EYE_CORNERS,
             SCHEME_MODEL,
             _face_frame,
@@ -155,7 +157,7 @@ class _NeutralView:
 
     def detect(self, image, roi, passes: int):
         """Run the network ``passes`` times, each on the crop the last one found."""
-        from torchface.video.schemes import FACE_POINTS
+        from torchface.video.landmarks.schemes import FACE_POINTS
 
         a, b = self.corners
         for _ in range(passes):

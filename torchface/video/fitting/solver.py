@@ -16,7 +16,8 @@ neutral at the landmark vertices, ``D`` the rig's deltas there) seen through a p
   the pose held (the previous default; slower, and its rigidity weights give the pose its
   own objective, so brows and pitch settle elsewhere).
 * ``fit="alternate"``: the earlier fixed alternation: pose on the current face, lift the
-  landmarks to 3D at the face's depth (:class:`~torchface.video.lift.Lifter`), eq (9) on that
+  landmarks to 3D at the face's depth (:class:`~torchface.video.fitting.lift.Lifter`), eq (9) on
+  that
   3D sketch, ``iterations`` times.
 
 Against the L1 penalty's shrinkage, ``refit=True`` (default) chooses each frame's support
@@ -38,7 +39,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchface.video.lift import (
+from torchface.video.fitting.lift import (
     Lifter,
     axis_angle_to_matrix,
     camera_matrix,
@@ -46,8 +47,8 @@ from torchface.video.lift import (
     project,
     solve_pose,
 )
-from torchface.video.neutral import NeutralEstimation
-from torchface.video.schemes import SCHEMES
+from torchface.video.fitting.neutral import NeutralEstimation
+from torchface.video.landmarks.schemes import SCHEMES
 
 __all__ = ["SequenceSolver", "correspondence"]
 
@@ -60,7 +61,7 @@ HESSIANS = ("gram", "exact")
 def correspondence(rig, scheme: str):
     """``(point_ids, vertex_ids)`` LongTensors of a scheme on a rig
     (:func:`torchface.video.scheme_vertices`)."""
-    from torchface.video.schemes import scheme_vertices
+    from torchface.video.landmarks.schemes import scheme_vertices
 
     if scheme not in SCHEMES:
         raise ValueError(f"unknown landmark scheme {scheme!r}; expected one of {sorted(SCHEMES)}")
@@ -88,9 +89,9 @@ class SequenceSolver(NeutralEstimation):
         max_iter, tol: the joint fit's iteration cap and weight-change tolerance.
         basis: ``"rig"`` (the rig's deltas at the landmarks) or ``"detector"`` (the same
             shapes as the landmark network reports them,
-            :func:`~torchface.video.detector_basis.detector_deltas`; MediaPipe schemes only)
+            :func:`~torchface.video.fitting.detector_basis.detector_deltas`; MediaPipe schemes only)
             or ``"gain"`` (the rig's deltas, each shape scaled by how far the network reports
-            it moving, :func:`~torchface.video.detector_basis.shape_gains`).
+            it moving, :func:`~torchface.video.fitting.detector_basis.shape_gains`).
         neutral_model: how the person's neutral may differ from the rig's: ``"free"`` (every
             landmark on its own) or ``"identity"`` (only within the span of the rig's
             identity modes, ``rig.identity_modes``, ridge-regularised: see
@@ -99,7 +100,7 @@ class SequenceSolver(NeutralEstimation):
             mean squared size at the landmarks.
         identity_offset: with ``neutral_model="identity"`` on a MediaPipe scheme, start the
             modes from where the network reports the rig's own neutral
-            (:func:`~torchface.video.detector_basis.detector_neutral_offset`) rather than
+            (:func:`~torchface.video.fitting.detector_basis.detector_neutral_offset`) rather than
             from the rig's neutral.
         hessian: the weights' Gauss-Newton block, ``"gram"`` (from the basis' precomputed
             Gram matrices; default) or ``"exact"`` (summed over the points): see
@@ -156,7 +157,7 @@ class SequenceSolver(NeutralEstimation):
             # the modes start from where the network reports the rig's own neutral
             self._id_base = self.lifter.rig_neutral.clone()
             if scheme.startswith("mediapipe") and identity_offset:
-                from torchface.video.detector_basis import detector_neutral_offset
+                from torchface.video.fitting.detector_basis import detector_neutral_offset
 
                 try:
                     self._id_base = self._id_base + detector_neutral_offset(
@@ -196,7 +197,7 @@ class SequenceSolver(NeutralEstimation):
         self._s2 = float(D.double().pow(2).sum() / (K * D.shape[0]))
         self.basis = basis if scheme.startswith("mediapipe") else "rig"
         if self.basis != "rig":
-            from torchface.video.detector_basis import detector_deltas, shape_gains
+            from torchface.video.fitting.detector_basis import detector_deltas, shape_gains
 
             try:
                 Dd = detector_deltas(rig, scheme, self.point_ids, self.vertex_ids,

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from torchface.video.schemes import SCHEMES, convert_scheme
+from torchface.video.landmarks.schemes import SCHEMES, convert_scheme
 
 __all__ = ["LandmarkStream", "LANDMARK_SUFFIXES"]
 
@@ -44,7 +44,7 @@ class LandmarkStream:
         self.lazy = None
         track = None
         if hasattr(source, "iter_points"):
-            # a landmark file read frame by frame (torchface.video.landmark_stream): memory
+            # a landmark file read frame by frame (torchface.video.landmarks.file_stream): memory
             # independent of its length
             self.lazy = source.as_scheme(scheme)
             self.fps = float(fps or source.fps)

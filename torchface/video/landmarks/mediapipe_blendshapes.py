@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from torchface.video.models import model_path
+from torchface.video.landmarks.models import model_path
 
 __all__ = ["BLENDSHAPE_LANDMARKS", "BLENDSHAPE_NAMES", "MediaPipeBlendshapes", "to_rig"]
 

@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from torchface.video.landmark_files import csv_layout, fps_from_times, missing_keys
-from torchface.video.schemes import SCHEMES
+from torchface.video.landmarks.files import csv_layout, fps_from_times, missing_keys
+from torchface.video.landmarks.schemes import SCHEMES
 
 __all__ = ["LandmarkStream", "open_landmark_stream"]
 
@@ -94,7 +94,7 @@ class LandmarkStream:
         fps = float(fps or self.fps)
         convert = None
         if self.scheme != self.native:
-            from torchface.video.schemes import mediapipe_to_ibug68
+            from torchface.video.landmarks.schemes import mediapipe_to_ibug68
 
             convert = mediapipe_to_ibug68
         for first, block in self._raw_blocks(start):

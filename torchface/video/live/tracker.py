@@ -1,26 +1,19 @@
-"""Live input: a camera, a stream or a video file played in real time, tracked causally.
+"""Live tracking: one frame in, one result out, using only what came before.
 
-* :class:`LiveSource`: frames from ``cv2.VideoCapture`` (a camera index such as ``0``, a stream
-  URL such as ``rtsp://...``, or a video file). A file can be *played in real time*: each frame
-  is due at its own timestamp after the start, and frames that are already late when the
-  tracker asks for the next one are skipped (grabbed, not decoded), as a camera would have
-  dropped them. Each frame carries the wall-clock time it arrived, so the latency is measured
-  from arrival to result.
-* :class:`LiveTracker`: one frame in, one result out, using only what came before: landmarks
-  (:class:`~torchface.video.detector.FaceTracker`), pose and eq (9) for that frame
-  (:class:`~torchface.video.tracker.SequenceSolver`; from a face's second frame on, its joint
-  fit for one frame in NumPy, warm from the previous frame: :mod:`torchface.video.live_fit`),
-  then the causal :class:`~torchface.video.smoothing.OneEuroFilter` (the offline smoother
-  looks ahead and cannot serve live input). The person's neutral is estimated from the first
-  face frame at once and again, robustly, once ``calibration_frames`` face frames have been
-  seen; from then on it is fixed. Changing a later frame therefore never changes an earlier result.
-  For the MediaPipe scheme the head rotation is the fit's until then, and from then on the
-  fused one of :mod:`torchface.video.orientation`, its offset the running mean over the frames
-  so far (:class:`~torchface.video.live_fit.FrameRotation`).
+:class:`LiveTracker` takes landmarks (:class:`~torchface.video.landmarks.detector.FaceTracker`),
+pose and eq (9) for that frame (the solver's fit for one frame in NumPy, warm from the
+previous frame: :mod:`torchface.video.fitting.frame_fit`), then the causal
+:class:`~torchface.video.fitting.smoothing.OneEuroFilter` (the offline smoother looks ahead and
+cannot serve live input). The person's neutral is estimated from the first face frame at once
+and again, robustly, once ``calibration_frames`` face frames have been seen; from then on it is
+fixed, so changing a later frame never changes an earlier result. For the MediaPipe scheme the
+head rotation is the fit's until then, and from then on the fused one of
+:mod:`torchface.video.fitting.orientation`, its offset the running mean over the frames so far
+(:class:`~torchface.video.fitting.frame_fit.FrameRotation`).
 
 Example:
-    >>> tracker = LiveTracker(load_rig("ict_face.npz"), image_size=(640, 360))  # doctest: +SKIP
-    >>> for frame in tracker.run(LiveSource(0)):                               # doctest: +SKIP
+    >>> tracker = LiveTracker(load_rig("ict"), image_size=(640, 360))    # doctest: +SKIP
+    >>> for frame in tracker.run(LiveSource(0)):                        # doctest: +SKIP
     ...     print(frame.index, f"{1e3 * frame.latency_s:.1f} ms", frame.weights.max())
 """
 
@@ -28,119 +21,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
+from torchface.video.live.source import (  # re-exported: one import for a live loop
+    LiveSource,
+    open_live,
+)
+
 __all__ = ["LiveSource", "LiveTracker", "LiveFrame", "open_live"]
-
-
-class LiveSource:
-    """Frames of a camera, a stream or a video file, as they arrive.
-
-    Args:
-        source: a camera index (int or digits, e.g. ``"0"``), a stream URL (``scheme://``) or
-            a video file.
-        realtime: play a file at its own frame rate, skipping frames that are late (default
-            ``True``; ``False`` delivers every frame as fast as it is asked for). Cameras and
-            streams are real time anyway.
-        fps: frame rate to assume where the source does not report one (default 30).
-        stall_s: a stream that sends no frame for this long has ended (its :attr:`stalled`
-            is set); a camera or file is read without a limit.
-
-    Attributes:
-        kind: ``"camera"``, ``"stream"`` or ``"file"``; fps; size ``(W, H)``; dropped: frames
-            skipped so far because they were late; stalled: a stream stopped sending (it
-            stalled for ``stall_s`` or closed) after its first frame.
-
-    Raises:
-        ValueError: the source cannot be opened or gives no frame.
-    """
-
-    def __init__(self, source, *, realtime: bool = True, fps: float | None = None,
-                 stall_s: float = 5.0) -> None:
-        import cv2
-
-        s = str(source).strip()
-        if isinstance(source, int) or s.isdigit():
-            self.kind, target = "camera", int(s)
-        elif "://" in s:
-            self.kind, target = "stream", s
-        else:
-            if not Path(s).is_file():
-                raise ValueError(f"{s}: no such video file (or camera index / stream URL)")
-            self.kind, target = "file", s
-        self.source = target
-        self.stalled, self.stall_s = False, float(stall_s)
-        if self.kind == "stream":  # FFmpeg's own wait for a silent stream is half a minute
-            ms = int(1000 * stall_s)
-            self.cap = cv2.VideoCapture(target, cv2.CAP_FFMPEG,
-                                        [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, max(ms, 10_000),
-                                         cv2.CAP_PROP_READ_TIMEOUT_MSEC, ms])
-        else:
-            self.cap = cv2.VideoCapture(target)
-        if not self.cap.isOpened():
-            raise ValueError(f"{s}: cannot open this {self.kind} with OpenCV")
-        own = float(self.cap.get(cv2.CAP_PROP_FPS) or 0.0)
-        self.fps = float(fps or (own if 1.0 <= own <= 1000.0 else 30.0))
-        w = int(self.cap.get(cv2.CAP_PROP_FRAME_WIDTH))
-        h = int(self.cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
-        self.size = (w, h)
-        self.realtime = bool(realtime)
-        self.dropped = 0
-
-    def close(self) -> None:
-        self.cap.release()
-
-    def __enter__(self) -> LiveSource:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def frames(self):
-        """Iterate over ``(index, time_s, image_bgr, arrived)``: the source's frame index, its
-        time (file: ``index / fps``; camera and stream: seconds since the first frame), the
-        ``(H, W, 3)`` uint8 image and the ``time.perf_counter()`` at which it arrived."""
-        start = None
-        index = -1
-        while True:
-            if self.kind == "file" and self.realtime:
-                index += 1
-                due = index / self.fps
-                if start is None:
-                    start = time.perf_counter()
-                now = time.perf_counter() - start
-                if now > due + 1.0 / self.fps:
-                    # late by more than a frame: a camera would have dropped it
-                    if not self.cap.grab():
-                        return
-                    self.dropped += 1
-                    continue
-                if now < due:
-                    time.sleep(due - now)
-                ok, image = self.cap.read()
-                if not ok:
-                    return
-                yield index, due, image, start + max(due, now)
-                continue
-            ok, image = self.cap.read()
-            arrived = time.perf_counter()
-            if not ok:
-                self.stalled = self.kind == "stream" and index >= 0
-                return
-            index += 1
-            if start is None:
-                start = arrived
-            t = index / self.fps if self.kind == "file" else arrived - start
-            yield index, t, image, arrived
-
-    __iter__ = frames
-
-
-def open_live(source, **kwargs) -> LiveSource:
-    """:class:`LiveSource` (``kwargs`` as there)."""
-    return LiveSource(source, **kwargs)
 
 
 @dataclass
@@ -149,7 +38,7 @@ class LiveFrame:
 
     Attributes:
         index: source frame index; time_s: its time in seconds.
-        weights: ``(N,)``; pose: ``(6,)`` (:mod:`torchface.video.lift` convention).
+        weights: ``(N,)``; pose: ``(6,)`` (:mod:`torchface.video.fitting.lift` convention).
         face_found: a face was found (else the last result is held).
         latency_s: seconds from the frame's arrival to this result.
         score: the face mesh's confidence (0 without a face).
@@ -176,11 +65,12 @@ class LiveTracker:
         latency: the One-Euro filter's lag budget at rest, seconds (0: no filter).
         beta: the filter's speed coefficient.
         calibration_frames: face frames after which the neutral is estimated again and fixed.
-        tracker: landmark tracker (default :class:`~torchface.video.detector.FaceTracker`).
-        focal, lam, gamma, iterations, scheme: as for :func:`torchface.video.tracker.track`
+        tracker: landmark tracker (default
+        :class:`~torchface.video.landmarks.detector.FaceTracker`).
+        focal, lam, gamma, iterations, scheme: as for :func:`torchface.video.tracking.tracker.track`
             (``iterations`` alternations on a face's first frame).
         warm_start: after a face's first frame, the joint fit started from the previous
-            frame's result, in NumPy (:class:`~torchface.video.live_fit.FrameFit`: the
+            frame's result, in NumPy (:class:`~torchface.video.fitting.frame_fit.FrameFit`: the
             solver's fit for one frame, about 4 times faster than torch's on one frame;
             ``False``: the solver's fit from scratch every frame).
         threads: torch threads while a frame is solved (one frame's matrices are small: more
@@ -200,9 +90,9 @@ class LiveTracker:
                  gamma: float = 0.0, iterations: int = 3, scheme: str | None = None,
                  warm_start: bool = True, threads: int | None = 1,
                  rotation: str = "fused") -> None:
-        from torchface.video.live_fit import FrameFit, FrameRotation
-        from torchface.video.smoothing import OneEuroFilter
-        from torchface.video.tracker import ROTATIONS, SequenceSolver, _correspondence
+        from torchface.video.fitting.frame_fit import FrameFit, FrameRotation
+        from torchface.video.fitting.smoothing import OneEuroFilter
+        from torchface.video.tracking.tracker import ROTATIONS, SequenceSolver, _correspondence
 
         if scheme is None:
             try:
@@ -235,7 +125,7 @@ class LiveTracker:
     @property
     def tracker(self):
         if self._tracker is None:
-            from torchface.video.detector import FaceTracker
+            from torchface.video.landmarks.detector import FaceTracker
 
             self._tracker = FaceTracker()
         return self._tracker
@@ -243,7 +133,7 @@ class LiveTracker:
     def warm_up(self) -> None:
         """Load the models and run each once on a blank frame, so that the first real frame
         is not slowed by set-up (call before the source starts playing)."""
-        from torchface.video.detector import FaceTracker, Roi
+        from torchface.video.landmarks.detector import FaceTracker, Roi
 
         tr = self.tracker
         if isinstance(tr, FaceTracker):
@@ -255,7 +145,7 @@ class LiveTracker:
         # the rig's own neutral as the camera would see it, and start afresh
         import torch
 
-        from torchface.video.tracker import SCHEME_POINTS
+        from torchface.video.tracking.tracker import SCHEME_POINTS
 
         sol = self.solver
         before = torch.get_num_threads()
