@@ -131,3 +131,13 @@ def test_no_upward_import_no_tests_no_private_names_across_layers(path, module):
             if private:
                 problems.append(f"{where}: private {private} of {target} used from {here}")
     assert not problems, "\n".join(problems)
+
+
+def test_every_module_is_in_docs_layout():
+    """docs/layout.md names every module of the package (its path under ``torchface/``, in
+    backticks); a folder's ``__init__.py`` is described by the folder."""
+    layout = (PACKAGE.parent / "docs" / "layout.md").read_text()
+    paths = sorted(p.relative_to(PACKAGE).as_posix() for p in PACKAGE.rglob("*.py")
+                   if p.name != "__init__.py")
+    missing = [f"`{p}`" for p in paths if f"`{p}`" not in layout]
+    assert not missing, f"modules not in docs/layout.md: {', '.join(missing)}"
