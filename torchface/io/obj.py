@@ -58,9 +58,19 @@ def read_obj(path, *, return_polygons: bool = False, max_vertices: int | None = 
             (:class:`ObjLimitError`); no vertices, malformed lines, face indices out of range,
             NaN/Inf. The message names the file (and the line).
     """
-    from array import array
-
     path = Path(path)
+    _check_size(path, max_bytes)
+    coords, faces, polys, nverts = _parse(path, max_vertices, max_triangles)
+    if not nverts:
+        raise ValueError(f"{path}: no vertices ('v' lines) in the OBJ file")
+    v, f = _checked_arrays(path, coords, faces)
+    if return_polygons:
+        return v, f, np.frombuffer(polys, dtype=np.int64)
+    return v, f
+
+
+def _check_size(path: Path, max_bytes: int | None) -> None:
+    """Refuse a missing file, or one larger than ``max_bytes``, before it is read."""
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such OBJ file")
     size = path.stat().st_size
@@ -71,6 +81,12 @@ def read_obj(path, *, return_polygons: bool = False, max_vertices: int | None = 
             "an OBJ face mesh is read up to (raise torchface.io.obj.MAX_OBJ_BYTES for a bigger "
             "mesh; for a rig folder, TORCHFACE_MAX_RIG_MB or --max-rig-mb)"
         )
+
+
+def _parse(path: Path, max_vertices: int | None, max_triangles: int | None):
+    """The ``v`` and ``f`` lines as flat typed arrays: coordinates, triangles, polygon ids."""
+    from array import array
+
     # flat typed arrays: 8 bytes a number, where lists of Python floats take 4 times that
     coords = array("d")
     faces = array("q")
@@ -78,56 +94,76 @@ def read_obj(path, *, return_polygons: bool = False, max_vertices: int | None = 
     npoly = 0
     nverts = 0
     with open(path, "rb") as fh:
-        lineno = 0
-        while True:
-            raw = fh.readline(MAX_LINE_BYTES + 1)
-            if not raw:
-                break
-            lineno += 1
-            if len(raw) > MAX_LINE_BYTES:
-                raise ValueError(
-                    f"{path}:{lineno}: a line longer than {MAX_LINE_BYTES} bytes (not an OBJ "
-                    "file?)"
-                )
-            head = raw[:2]
-            if head not in (b"v ", b"v\t", b"f ", b"f\t"):
-                continue
+        for lineno, raw in _vf_lines(fh, path):
             toks = raw.split()
             if toks[0] == b"v":
-                if len(toks) < 4:
-                    raise ValueError(f"{path}:{lineno}: a 'v' line needs x y z")
-                try:
-                    coords.extend((float(toks[1]), float(toks[2]), float(toks[3])))
-                except ValueError:
-                    raise ValueError(
-                        f"{path}:{lineno}: malformed vertex line {_show(raw)}"
-                    ) from None
+                _add_vertex(coords, toks, raw, path, lineno)
                 nverts += 1
                 if max_vertices is not None and nverts > max_vertices:
                     raise ObjLimitError(f"{path}:{lineno}: more than {max_vertices} vertices",
                                         "vertices")
             elif toks[0] == b"f":
-                try:
-                    idx = [int(tok.split(b"/", 1)[0]) for tok in toks[1:]]
-                except ValueError:
-                    raise ValueError(
-                        f"{path}:{lineno}: malformed face line {_show(raw)}"
-                    ) from None
-                if len(idx) < 3:
-                    raise ValueError(f"{path}:{lineno}: a face needs 3 or more vertices")
-                # OBJ allows negative (relative) indices; 0 is never valid
-                if 0 in idx:
-                    raise ValueError(f"{path}:{lineno}: face index 0 (OBJ indices start at 1)")
-                idx = [i - 1 if i > 0 else nverts + i for i in idx]
-                for k in range(1, len(idx) - 1):
-                    faces.extend((idx[0], idx[k], idx[k + 1]))
-                    polys.append(npoly)
+                _add_face(faces, polys, npoly, nverts, toks, raw, path, lineno)
                 npoly += 1
                 if max_triangles is not None and len(polys) > max_triangles:
                     raise ObjLimitError(f"{path}:{lineno}: more than {max_triangles} triangles",
                                         "triangles")
-    if not nverts:
-        raise ValueError(f"{path}: no vertices ('v' lines) in the OBJ file")
+    return coords, faces, polys, nverts
+
+
+def _vf_lines(fh, path: Path):
+    """``(line number, raw line)`` of each ``v`` and ``f`` line of ``fh``, lengths checked."""
+    lineno = 0
+    while True:
+        raw = fh.readline(MAX_LINE_BYTES + 1)
+        if not raw:
+            break
+        lineno += 1
+        if len(raw) > MAX_LINE_BYTES:
+            raise ValueError(
+                f"{path}:{lineno}: a line longer than {MAX_LINE_BYTES} bytes (not an OBJ "
+                "file?)"
+            )
+        head = raw[:2]
+        if head not in (b"v ", b"v\t", b"f ", b"f\t"):
+            continue
+        yield lineno, raw
+
+
+def _add_vertex(coords, toks, raw: bytes, path: Path, lineno: int) -> None:
+    """Append a ``v`` line's x y z to ``coords``."""
+    if len(toks) < 4:
+        raise ValueError(f"{path}:{lineno}: a 'v' line needs x y z")
+    try:
+        coords.extend((float(toks[1]), float(toks[2]), float(toks[3])))
+    except ValueError:
+        raise ValueError(
+            f"{path}:{lineno}: malformed vertex line {_show(raw)}"
+        ) from None
+
+
+def _add_face(faces, polys, npoly: int, nverts: int, toks, raw: bytes, path: Path,
+              lineno: int) -> None:
+    """Append an ``f`` line's fan triangles (0-based) to ``faces``, ``npoly`` to ``polys``."""
+    try:
+        idx = [int(tok.split(b"/", 1)[0]) for tok in toks[1:]]
+    except ValueError:
+        raise ValueError(
+            f"{path}:{lineno}: malformed face line {_show(raw)}"
+        ) from None
+    if len(idx) < 3:
+        raise ValueError(f"{path}:{lineno}: a face needs 3 or more vertices")
+    # OBJ allows negative (relative) indices; 0 is never valid
+    if 0 in idx:
+        raise ValueError(f"{path}:{lineno}: face index 0 (OBJ indices start at 1)")
+    idx = [i - 1 if i > 0 else nverts + i for i in idx]
+    for k in range(1, len(idx) - 1):
+        faces.extend((idx[0], idx[k], idx[k + 1]))
+        polys.append(npoly)
+
+
+def _checked_arrays(path: Path, coords, faces):
+    """``(V, 3)`` vertices and ``(F, 3)`` faces viewing the typed arrays, checked."""
     # views of the typed arrays (writable, they own the memory): no second copy of the mesh
     v = np.frombuffer(coords, dtype=np.float64).reshape(-1, 3)
     if not np.isfinite(v).all():
@@ -135,8 +171,6 @@ def read_obj(path, *, return_polygons: bool = False, max_vertices: int | None = 
     f = np.frombuffer(faces, dtype=np.int64).reshape(-1, 3)
     if f.size and (f.min() < 0 or f.max() >= len(v)):
         raise ValueError(f"{path}: face indices outside 1..{len(v)}")
-    if return_polygons:
-        return v, f, np.frombuffer(polys, dtype=np.int64)
     return v, f
 
 
