@@ -122,3 +122,82 @@ def test_a_shape_that_moves_nothing_seen_rests_at_zero():
     zero = solve_box_qp(torch.zeros(2, 4, 4, dtype=torch.float64),
                         torch.full((2, 4), lam, dtype=torch.float64), 0.0, 1.0)
     assert torch.equal(zero, torch.zeros(2, 4, dtype=torch.float64))
+
+
+def _bound_problem(seed, B=24, N=30, cond=1e4, degenerate=0.3, shared=False):
+    """SPD problems (per row, or one ``Q`` shared) with a known solution: about a third of the
+    weights at each bound of ``[0, 1]``, the rest free; a share ``degenerate`` of the bound ones
+    with a zero gradient (degenerate: at the bound and at the unconstrained minimum along that
+    axis at once)."""
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(B, 2 * N, N, generator=g, dtype=torch.float64)
+    A = A * torch.logspace(0, -0.5 * np.log10(cond), N, dtype=torch.float64)
+    Q = A.transpose(-1, -2) @ A
+    if shared:
+        Q = Q[0]
+    state = torch.randint(0, 3, (B, N), generator=g)  # 0 at lower, 1 free, 2 at upper
+    w = torch.where(state == 0, 0.0, torch.where(state == 2, 1.0,
+                    0.05 + 0.9 * torch.rand(B, N, generator=g, dtype=torch.float64)))
+    mag = 0.01 + torch.rand(B, N, generator=g, dtype=torch.float64)
+    mag = torch.where(torch.rand(B, N, generator=g, dtype=torch.float64) < degenerate, 0.0, mag)
+    grad = torch.where(state == 0, mag, torch.where(state == 2, -mag, 0.0))
+    q = grad - (w @ Q if shared else (Q @ w.unsqueeze(-1)).squeeze(-1))
+    return Q, q, w
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("shared", [False, True])
+def test_warm_start_equals_cold_at_degenerate_bounds(seed, shared):
+    # many weights at the bounds, some with a zero gradient there (the still face: weights
+    # hovering at zero); every start reaches the same, known, exact minimiser
+    # shared: one Q for every row (the core fit's path, where ADMM guesses the active set);
+    # else one per row (the video fit's)
+    Q, q, truth = _bound_problem(seed, shared=shared)
+    cold = solve_box_qp(Q, q, 0.0, 1.0)
+    assert kkt_residual(Q, q, cold, 0.0, 1.0).max() < 1e-9
+    torch.testing.assert_close(cold, truth, atol=1e-8, rtol=0)
+    g = torch.Generator().manual_seed(100 + seed)
+    starts = {
+        "solution": truth,
+        "neighbour": truth.roll(1, 0),  # the previous frame's solution
+        "perturbed": (truth + 0.05 * torch.randn(truth.shape, generator=g,
+                                                 dtype=truth.dtype)).clamp(0, 1),
+        "upper": torch.ones_like(truth),
+        "random": torch.rand(truth.shape, generator=g, dtype=truth.dtype),
+    }
+    for name, init in starts.items():
+        warm = solve_box_qp(Q, q, 0.0, 1.0, init=init)
+        torch.testing.assert_close(warm, cold, atol=1e-9, rtol=0, msg=name)
+        assert kkt_residual(Q, q, warm, 0.0, 1.0).max() < 1e-9, name
+
+
+def _count_free_solves(monkeypatch):
+    import torchface.core.solvers as S
+
+    calls = []
+    real = S._free_solve
+
+    def counted(Q, rhs, free, shift=None):
+        calls.append(rhs.shape[0])
+        return real(Q, rhs, free, shift)
+
+    monkeypatch.setattr(S, "_free_solve", counted)
+    return calls
+
+
+def test_pinned_weights_stay_put(monkeypatch):
+    # a weight whose bounds meet (the refit's shapes outside the support, upper = 0) is fixed
+    # whatever its gradient: the solve equals the one on the other weights alone, and pinning
+    # costs no pivoting (it used to flip such weights between free and bound for 13-15 rounds)
+    Q, q, _ = _bound_problem(3, B=16, N=20, degenerate=0.0)
+    upper = torch.ones_like(q)
+    upper[:, 12:] = 0.0
+    calls = _count_free_solves(monkeypatch)
+    w = solve_box_qp(Q, q, 0.0, upper, init=torch.zeros_like(q))
+    assert (w[:, 12:] == 0).all()
+    assert kkt_residual(Q, q, w, 0.0, upper).max() < 1e-9
+    ref = solve_box_qp(Q[:, :12, :12].contiguous(), q[:, :12], 0.0, 1.0)
+    torch.testing.assert_close(w[:, :12], ref, atol=1e-9, rtol=0)
+    calls.clear()
+    zero = solve_box_qp(Q, q, 0.0, torch.zeros_like(q), init=torch.zeros_like(q))
+    assert torch.equal(zero, torch.zeros_like(q)) and len(calls) == 1

@@ -178,6 +178,8 @@ def _solve(Q, q, lo, hi, init, max_iter, tol, shift=None, warm_iters=20):
     at once. When the number of such variables stops falling, a backup rule switches only the
     one of largest index, which makes the method finite for a positive definite ``Q``. The
     first partition comes from ``init`` or, without one, from a few ADMM steps (shared ``Q``).
+    A variable whose bounds meet (``lower == upper``) is fixed there from the start and never
+    switches: any gradient satisfies its KKT condition.
     """
     B, N = q.shape
     dev = q.device
@@ -197,6 +199,12 @@ def _solve(Q, q, lo, hi, init, max_iter, tol, shift=None, warm_iters=20):
         g = _matvec(Q, w, shift) + q
         at_lo &= g >= 0
         at_hi &= g <= 0
+    # a variable whose bounds meet (the refit's shapes outside the support) is fixed: any
+    # gradient satisfies its KKT condition, so it never goes free and never counts as bad
+    # (freed, it would flip between free and bound, and between the two bounds, on noise)
+    pinned = torch.isfinite(lo) & (lo >= hi)
+    at_lo |= pinned
+    at_hi &= ~pinned
     best = torch.full((B,), N + 1, dtype=torch.long, device=dev)
     budget = torch.full((B,), 3, dtype=torch.long, device=dev)
     rows = torch.arange(B, device=dev)
@@ -222,6 +230,7 @@ def _solve(Q, q, lo, hi, init, max_iter, tol, shift=None, warm_iters=20):
         below = free & (wr < lor - tol_w)
         above = free & (wr > hir + tol_w)
         bad = below | above | (L & (gr < -tol_g)) | (U & (gr > tol_g))
+        bad &= ~(pinned if whole else pinned[rows])
         nbad = bad.sum(1)
         w[rows] = wr
         done = nbad == 0
