@@ -110,7 +110,7 @@ def make_landmark_files(work: Path, T: int) -> dict:
 def ensure_mediapipe(venv: Path) -> tuple[Path, Path, Path] | str:
     """The venv's python, the ``.task`` bundle and the timing script; a reason string when
     MediaPipe cannot be had."""
-    from torchface.cli._safety import file_sha256
+    from torchface.jobs.outputs import file_sha256
     from torchface.video.landmarks.models import LANDMARKER_SOURCE as src
 
     py = venv / "bin" / "python"
@@ -187,8 +187,8 @@ def run_mediapipe(mp: tuple, video: Path, threads: str) -> dict:
 
 
 #: what ``torchface track VIDEO`` imports inside ``run`` (``torchface.cli`` itself is lazy)
-TRACK_IMPORTS = ("torchface.cli, torch, cv2, matplotlib.pyplot, torchface.cli.track_run, "
-                 "torchface.cli.track_exports, torchface.video.tracking.tracker, torchface.video.tracking.faces, "
+TRACK_IMPORTS = ("torchface.cli, torch, cv2, matplotlib.pyplot, torchface.jobs.run, "
+                 "torchface.jobs.exports, torchface.video.tracking.tracker, torchface.video.tracking.faces, "
                  "torchface.video.fitting.readout, torchface.retarget.drive, torchface.export.csv, "
                  "torchface.export.gltf_stream, torchface.export.video, "
                  "torchface.export.confidence")

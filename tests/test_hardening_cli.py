@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 
 from torchface.cli import build_parser, main
-from torchface.cli._safety import LOCK_NAME, number
+from torchface.cli._safety import number
+from torchface.jobs.outputs import LOCK_NAME
 
 ROOT = Path(__file__).resolve().parents[1]
 

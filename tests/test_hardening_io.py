@@ -139,7 +139,7 @@ def test_stream_refuses_damaged_files(track, tmp_path):
 
 
 def test_envelope_keeps_peaks():
-    from torchface.cli.track_exports import envelope
+    from torchface.jobs.exports import envelope
 
     T, N = 10_001, 3
     rng = np.random.default_rng(2)

@@ -4,6 +4,7 @@ imports inside functions count too).
     geometry            mesh helpers, the camera: imports nothing else of torchface
     core                the paper, eq 1-15: geometry only
     retarget, video, render, io, export, builtin, synthetic: build on core and geometry
+    jobs                one clip tracked into an output folder: the library, not the command
     batch               many clips at once: everything but the command
     cli                 the command, on top of everything
     names, lazy         beside the folders: import nothing else of torchface
@@ -27,13 +28,14 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "torchface"
 
 ABOVE_CORE = {"retarget", "video", "render", "io", "export", "cli", "builtin", "synthetic",
-              "batch"}
+              "batch", "jobs"}
 FORBIDDEN = {
     "geometry": ABOVE_CORE | {"core"},
     "core": ABOVE_CORE,
-    **{layer: {"cli", "batch"} for layer in ("retarget", "video", "render", "io", "export",
+    **{layer: {"cli", "batch", "jobs"} for layer in ("retarget", "video", "render", "io", "export",
                                               "builtin", "synthetic")},
-    "batch": set(),
+    "jobs": {"cli", "batch"},
+    "batch": {"cli"},
     "cli": set(),
     "__main__": set(),  # python -m torchface: the command
     # the top-level modules beside the folders: names is a vocabulary, lazy a mechanism

@@ -167,25 +167,24 @@ def _one_thread() -> None:
     cv2.setNumThreads(1)
 
 
-def _rig(args):
+def _rig(job):
     """The clip's ``(tracking rig, driver)``, loaded as ``torchface track`` loads them
     (:func:`torchface.retarget.drive.tracking_rigs`), kept while the rig's file and the
     loading options stay the same."""
-    units, mesh = getattr(args, "units", None), getattr(args, "mesh", None)
-    drive, cap = getattr(args, "drive", "auto"), getattr(args, "max_rig_mb", None)
-    key = (tuple(file_key(args.rig)), units, tuple(file_key(mesh)) if mesh else None, drive,
+    units, mesh, drive, cap = job.units, job.mesh, job.drive, job.max_rig_mb
+    key = (tuple(file_key(job.rig)), units, tuple(file_key(mesh)) if mesh else None, drive,
            cap)
     rigs = _RIGS.get(key)
     if rigs is None:
         from torchface.retarget.drive import tracking_rigs
 
         _RIGS.clear()  # a new version of the rig file replaces the old one
-        rigs = _RIGS[key] = tracking_rigs(args.rig, drive=drive, units=units, mesh=mesh,
+        rigs = _RIGS[key] = tracking_rigs(job.rig, drive=drive, units=units, mesh=mesh,
                                           max_mb=cap)
     return rigs
 
 
-def _tracker(args):
+def _tracker(job):
     """The face tracker ``torchface track`` would make for this clip (``None`` for a landmark
     file), reset: no clip starts from another clip's face."""
     from torchface.video.landmarks.files import is_landmark_file
@@ -195,9 +194,9 @@ def _tracker(args):
         parse_faces,
     )
 
-    if is_landmark_file(args.source) and Path(args.source).is_file():
+    if is_landmark_file(job.source) and Path(job.source).is_file():
         return None
-    faces = parse_faces(getattr(args, "faces", "largest"))
+    faces = parse_faces(job.faces)
     if faces != "largest":
         return SelectedFaceTracker(faces)  # a face id: rare, a fresh tracker each clip
     if not _TRACKER:
@@ -211,8 +210,9 @@ def _tracker(args):
 def _one_line(exc: BaseException) -> str:
     msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
     text = " ".join(str(msg).split()) or type(exc).__name__
-    if not isinstance(exc, (ValueError, FileNotFoundError, KeyError)) and \
-            type(exc).__name__ != "CommandError":
+    from torchface.jobs import JobError
+
+    if not isinstance(exc, (ValueError, FileNotFoundError, KeyError, JobError)):
         text = f"{type(exc).__name__}: {text}"
     return text[:500]
 
@@ -234,28 +234,26 @@ def run_clip(task: dict) -> dict:
         the result dict (``SUMMARY_COLUMNS``); status ``"done"``, or ``"failed"`` with a
         one-line reason (an error, or no face in any frame). Never raises for a bad clip.
     """
-    import argparse
-
-    from torchface.cli.track import track_clip
+    from torchface.jobs.job import TrackJob, run_track_job
 
     t0 = time.perf_counter()
     _one_thread()
-    args = argparse.Namespace(**task["args"])
-    out = Path(args.out)
+    job = TrackJob.from_mapping(task["args"])
+    out = Path(job.out)
     (out / RECORD).unlink(missing_ok=True)
     log = io.StringIO()
     try:
         with redirect_stdout(log), redirect_stderr(log):
-            rig, driver = _rig(args)
+            rig, driver = _rig(job)
             try:
-                r = track_clip(args, rig=rig, driver=driver, tracker=_tracker(args))
+                r = run_track_job(job, rig=rig, driver=driver, tracker=_tracker(job))
             except Exception:
-                if not args.resume:
+                if not job.resume:
                     raise
                 # a partial folder that cannot be resumed (other settings, a torn state file)
                 # is tracked afresh
-                args.resume = False
-                r = track_clip(args, rig=rig, driver=driver, tracker=_tracker(args))
+                job.resume = False
+                r = run_track_job(job, rig=rig, driver=driver, tracker=_tracker(job))
         if r["faces"] == 0:
             result = _result(task, "failed", f"no face found in any of the {r['frames']} frames",
                              r["frames"], 0, time.perf_counter() - t0)

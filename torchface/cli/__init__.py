@@ -18,12 +18,14 @@ import importlib
 import sys
 
 from torchface import __version__
+from torchface.jobs import JobError
 
 COMMANDS = ["fit", "track", "demo", "models", "info", "batch"]
 
 
-class CommandError(Exception):
-    """A user-facing error: printed as one line, exit status 2, no traceback."""
+class CommandError(JobError):
+    """A user-facing error: printed as one line, exit status 2, no traceback (a
+    :class:`~torchface.jobs.JobError` raised by a job is one too)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -119,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     warnings.showwarning = show
     try:
         return int(args._run(args) or 0)
-    except (CommandError, ValueError, KeyError, OSError) as exc:
+    except (JobError, ValueError, KeyError, OSError) as exc:
         print(f"{prog}: error: {_one_line(_message(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

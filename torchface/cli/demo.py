@@ -107,7 +107,7 @@ def synthetic_track(rig, frames: int, *, fps: float = 30.0, image_size=(640, 480
 def run(args) -> int:
     import time
 
-    from torchface.cli._safety import OutputLock, prepare_out
+    from torchface.jobs.outputs import OutputLock, prepare_out
 
     t0 = time.perf_counter()
     out = prepare_out(args.out)

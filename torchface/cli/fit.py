@@ -265,7 +265,7 @@ def run(args) -> int:
     from pathlib import Path
 
     from torchface.cli import CommandError
-    from torchface.cli._safety import (
+    from torchface.jobs.outputs import (
         OutputLock,
         atomic_path,
         check_output_files,

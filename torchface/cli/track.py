@@ -47,65 +47,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "to the landmarks, without the tracking face's read-out); auto "
                              "(default) picks names, facs or transfer from its shape names")
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--smooth", type=number(float, min=0, max=1000,
-                                                why="frames; the smoothing window grows with it"),
-                        default=1.0,
-                        help="temporal smoothing time scale in frames, 0 = off (default 1)")
-    parser.add_argument("--neutral-frame", type=number(int, min=0), default=None, metavar="K",
-                        help="frame K shows the neutral face (default: estimated)")
-    parser.add_argument("--lam", type=number(float, min=0, max=1e6,
-                                             why="far past the point where every weight is 0"),
-                        default=None, help="lambda of eq (9)")
-    parser.add_argument("--gamma", type=number(float, min=0, max=1e6,
-                                               why="far past the point where every weight is 0"),
-                        default=0.0, help="gamma of eq (9) (default 0)")
-    parser.add_argument("--solver", choices=("exact", "lbfgs"), default="exact")
-    parser.add_argument("--iterations", type=number(int, min=1, max=100), default=3,
-                        help="pose/expression alternations per frame (default 3; 2 is about "
-                             "20%% faster, a little less accurate)")
-    parser.add_argument("--focal", type=number(float, min=0, min_open=True, max=1e7,
-                                               why="pixels"),
-                        default=None, help="focal length in pixels (default: the landmark "
-                                           "file's intrinsics, else estimated)")
-    parser.add_argument("--fov", type=number(float, min=1, max=179, why="degrees"),
-                        default=None, metavar="DEG",
-                        help="horizontal field of view in degrees (instead of --focal; "
-                             "default: the landmark file's intrinsics, else estimated)")
-    parser.add_argument("--no-focal-estimate", action="store_true",
-                        help="with no --focal/--fov, assume max(W, H) instead of estimating")
-    parser.add_argument("--neutral-frames", default=None, metavar="A:B",
-                        help="frames A..B-1 show the neutral face")
     parser.add_argument("--neutral", default=None, metavar="FILE",
                         help="the person's neutral from an earlier run (its track_state.npz)")
-    parser.add_argument("--neutral-model", choices=("free", "identity"), default="free",
-                        help="the person's neutral: each landmark free (default), or within "
-                             "the rig's identity modes (rigs that have them, e.g. ICT's)")
-    parser.add_argument("--readout", default="auto", metavar="auto|off|FILE",
-                        help="the learned read-out of the brows, lids, pucker and funnel (default "
-                             "auto: the shipped one, for the ICT face rig with the 478-point "
-                             "network; off: the fit's weights; or a read-out file)")
-    parser.add_argument("--readout-shapes", default=None, metavar="PREFIXES",
-                        help="the shapes the read-out gives, comma-separated names or "
-                             "prefixes (default: the file's, the brows, lids, pucker and "
-                             "funnel; e.g. brow,eyeBlink,cheekPuff,mouthPucker,mouthFunnel)")
-    parser.add_argument("--readout-pose", choices=("on", "off"), default="on",
-                        help="take the read-out's dependence on the head's pitch and yaw out, "
-                             "fitted per clip on its calibration frames (default on)")
-    parser.add_argument("--rotation", choices=("fused", "fit"), default="fused",
-                        help="head rotation: the fit's averaged with the one the network's 3D "
-                             "points give (default, MediaPipe networks), or the fit's alone")
     parser.add_argument("--model", choices=("auto", "478", "468"), default="auto",
                         help="landmark network for videos/images (default: 478 points where "
                              "installed, else 468)")
-    parser.add_argument("--fit", choices=("joint", "blocks", "alternate"), default="joint",
-                        help="joint: pose and weights in one Gauss-Newton step (default); "
-                             "blocks: the weights' box-QP and the pose in turn; alternate: the "
-                             "older fixed alternation of PnP and a 3-D fit")
-    parser.add_argument("--no-refit", action="store_true",
-                        help="plain eq (9): keep the L1 penalty's shrinkage")
-    parser.add_argument("--scheme", choices=("ibug68", "mediapipe468", "mediapipe478"),
-                        default=None,
-                        help="landmark scheme to fit (default: the source's / automatic)")
+    add_track_options(parser)
     parser.add_argument("--units", choices=("m", "cm", "mm"), default=None,
                         help="the rig's length units, where its files do not say")
     parser.add_argument("--mesh", default=None,
@@ -120,9 +67,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-preview", action="store_true", help="skip preview.mp4")
     parser.add_argument("--resume", action="store_true",
                         help="continue an interrupted run in OUT from its last written frame")
-    parser.add_argument("--chunk", type=number(int, min=1, max=65536,
-                                               why="frames held in memory per batch"),
-                        default=256, help="frames per batch (default 256)")
     parser.add_argument("--live", action="store_true",
                         help="SOURCE is a camera index, a stream URL or a video file played in "
                              "real time: track causally, print each frame's latency")
@@ -136,27 +80,59 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "ids kept across frames, faces.csv), or the face with id N")
 
 
-def _open_source(args, source):
-    """A landmark file as a stream (memory independent of its length), else the path."""
-    from torchface.cli import CommandError
-    from torchface.video.landmarks.files import is_landmark_file
+def add_track_options(parser: argparse.ArgumentParser) -> None:
+    """One flag per :class:`~torchface.video.tracking.options.TrackOptions` field, made from
+    the field (its help, default, range or choices); the parsed value lands under the field's
+    name, so ``TrackOptions(**{f: getattr(args, f)})`` is the run's options."""
+    import dataclasses
 
-    if source.is_file() and is_landmark_file(source):
-        from torchface.video.landmarks.file_stream import open_landmark_stream
+    from torchface.video.tracking.options import TrackOptions, parse_span
 
-        stream = open_landmark_stream(source, image_size=args.image_size)
-        if args.neutral_frame is not None:
-            k = args.neutral_frame
-            if k >= len(stream):
-                raise CommandError(f"--neutral-frame {k}: {source} has {len(stream)} frames "
-                                   f"(0..{len(stream) - 1})")
-            if not stream.valid[k]:
-                raise CommandError(f"--neutral-frame {k}: {source} has no face in frame {k}")
-        return stream
-    if args.image_size is not None:
-        raise CommandError("--image-size is for landmark files (a video's or image's frames "
-                           "have their own size)")
-    return str(source)
+    for f in dataclasses.fields(TrackOptions):
+        m, default = f.metadata, f.default
+        shown = "" if default is None or m["store_false"] else f" (default {default!r})"
+        kw = {"dest": f.name, "help": m["help"] + shown}
+        if m["store_false"]:
+            kw.update(action="store_false", default=default)
+        elif m["on_off"]:
+            kw.update(type=_on_off, choices=(True, False), default=default, metavar="on|off")
+            kw["help"] = m["help"] + f" (default {'on' if default else 'off'})"
+        else:
+            kw["default"] = default
+            if m["metavar"]:
+                kw["metavar"] = m["metavar"]
+            if m["choices"]:
+                kw["choices"] = m["choices"]
+            elif m["range"]:
+                lo, hi, why = m["range"]
+                kw["type"] = number(int if str(f.type).startswith("int") else float, min=lo,
+                                    max=hi, min_open=m["min_open"], why=why)
+            elif f.name == "neutral_frames":
+                kw["type"] = _span(parse_span)
+        parser.add_argument(m["flag"], **kw)
+
+
+def _on_off(text: str) -> bool:
+    if text not in ("on", "off"):
+        raise argparse.ArgumentTypeError(f"expected on or off, got {text!r}")
+    return text == "on"
+
+
+def _span(parse):
+    def span(text):
+        try:
+            return parse(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc).replace("neutral_frames", "")) from None
+    span.__name__ = "A:B"
+    return span
+
+
+def track_job(args):
+    """The :class:`~torchface.jobs.job.TrackJob` of parsed arguments."""
+    from torchface.jobs.job import TrackJob
+
+    return TrackJob.from_mapping(vars(args))
 
 
 def run(args) -> int:
@@ -164,6 +140,7 @@ def run(args) -> int:
         from torchface.cli.track_live import run_live
 
         return run_live(args)
+    from torchface.jobs.job import run_track_job
     from torchface.video.landmarks.files import is_landmark_file
     from torchface.video.tracking.faces import parse_faces
 
@@ -183,7 +160,7 @@ def run(args) -> int:
 
         face_tracker = largest_face_tracker(model=getattr(args, "model", "auto")) \
             if faces == "largest" else SelectedFaceTracker(faces)
-    track_clip(args, tracker=face_tracker)
+    run_track_job(track_job(args), tracker=face_tracker)
     seen = getattr(face_tracker, "max_faces", 0)
     if seen > 1:
         import sys
@@ -191,77 +168,3 @@ def run(args) -> int:
         print(f"torchface track: note: up to {seen} faces in a frame; tracked {which} "
               "(--faces all tracks each)", file=sys.stderr)
     return 0
-
-
-def load_rigs(args):
-    """``(tracking rig, driver or None)`` of ``--rig`` / ``--drive`` / ``--units`` /
-    ``--mesh`` (:func:`torchface.retarget.drive.tracking_rigs`), with the driver's one-line
-    summary on stderr."""
-    import sys
-
-    from torchface.retarget.drive import tracking_rigs
-
-    rig, driver = tracking_rigs(args.rig, drive=getattr(args, "drive", "auto"),
-                                units=args.units, mesh=args.mesh,
-                                max_mb=getattr(args, "max_rig_mb", None))
-    if driver is not None:
-        print(f"torchface track: driving {args.rig} by {driver.report.summary()}",
-              file=sys.stderr)
-    return rig, driver
-
-
-def track_clip(args, *, rig=None, driver=None, tracker=None) -> dict:
-    """Everything ``torchface track`` does for one clip, from its parsed arguments.
-
-    ``torchface batch`` calls this for each clip so that a batch gives the same weights as
-    single runs. ``rig`` (a loaded :class:`~torchface.core.rig.BlendshapeRig`, the rig
-    tracked), ``driver`` (its :class:`~torchface.retarget.drive.AvatarDriver`, or ``None``) and
-    ``tracker`` (a :class:`~torchface.video.FaceTracker`, reset by the caller) let a worker
-    reuse what it loaded for earlier clips; by default they are made from ``args``
-    (:func:`load_rigs`).
-
-    Returns:
-        dict with ``frames`` (rows in ``weights.csv``), ``faces`` (rows with a face) and
-        ``out`` (the output folder).
-
-    Raises:
-        CommandError, ValueError, FileNotFoundError: a user error (one line).
-    """
-    from pathlib import Path
-
-    from torchface.cli import CommandError
-    from torchface.cli._safety import OutputLock, check_output_files, prepare_out
-    from torchface.cli.track_run import OUTPUTS, run_locked
-
-    source = Path(args.source)
-    if not source.exists():
-        raise CommandError(f"{source}: no such file or folder")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise CommandError(f"--out {out} is a file, not a folder")
-    if rig is None:
-        rig, driver = load_rigs(args)
-    src = _open_source(args, source)
-    created = not out.exists()
-    prepare_out(out)
-    lock = OutputLock(out, getattr(args, "_command_line", "torchface track"))
-    try:
-        lock.acquire()
-    except BaseException:
-        if created:
-            _rmdir_quietly(out)
-        raise
-    try:
-        check_output_files(out, OUTPUTS)
-        return run_locked(args, rig, source, src, out, tracker, lock.took_over, driver=driver)
-    finally:
-        lock.release()
-        if created:
-            _rmdir_quietly(out)  # only when the run left nothing in it (rmdir of an empty one)
-
-
-def _rmdir_quietly(path) -> None:
-    import contextlib
-
-    with contextlib.suppress(OSError):
-        path.rmdir()

@@ -25,8 +25,9 @@ def run_live(args) -> int:
     import torch
 
     from torchface.cli import CommandError
-    from torchface.cli.track import load_rigs
+    from torchface.cli.track import track_job
     from torchface.export.csv import WeightsCSVWriter, write_live_link_csv
+    from torchface.jobs.job import load_rigs
     from torchface.video.live.tracker import LiveSource, LiveTracker
 
     if getattr(args, "resume", False):
@@ -37,7 +38,7 @@ def run_live(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CommandError(f"--out {out} is a file, not a folder")
-    rig, driver = load_rigs(args)
+    rig, driver = load_rigs(track_job(args))
     source = LiveSource(args.source, realtime=True)
     tracker = LiveTracker(rig, source.size, latency=latency_ms / 1e3, focal=args.focal,
                           lam=args.lam, gamma=args.gamma, scheme=args.scheme,

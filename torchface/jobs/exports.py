@@ -61,8 +61,8 @@ def _plot_memory():
 
 def export_names(out, rig, csv_path, kind: str) -> None:
     """``weights_<kind>.csv``: the weights in ARKit or FACS AU names, block by block."""
-    from torchface.cli._safety import atomic_path
     from torchface.export.csv import WeightsCSVWriter, iter_weights_csv
+    from torchface.jobs.outputs import atomic_path
     from torchface.names import convert_weights
 
     with atomic_path(out / f"weights_{kind}.csv") as tmp:
@@ -80,10 +80,10 @@ def export_streamed(out, rig, csv_path, T, fps, yfov, face=None):
     """glb, curves.png and live_link.csv from weights.csv block by block: memory independent
     of the track's length. ``face``: ``(tracking rig, its weights CSV)`` for Live Link where
     an avatar is driven (default ``(rig, csv_path)``)."""
-    from torchface.cli._safety import atomic_path
     from torchface.export.csv import has_live_link, iter_weights_csv, write_live_link_csv
     from torchface.export.gltf_stream import write_animation_glb_stream
     from torchface.export.video import write_curves_png
+    from torchface.jobs.outputs import atomic_path
 
     rows = iter_weights_csv
     n_found = [0]
@@ -118,10 +118,10 @@ def export_whole(out, rig, csv_path, T, fps, yfov, sol, info, acc, preview_frame
     import numpy as np
     import torch
 
-    from torchface.cli._safety import atomic_path
     from torchface.export.csv import read_weights_csv, write_live_link_csv
     from torchface.export.gltf import write_animation_glb
     from torchface.export.video import write_curves_png, write_preview
+    from torchface.jobs.outputs import atomic_path
 
     data = read_weights_csv(csv_path)
     found = data["face_found"]

@@ -2,12 +2,14 @@
 
 The run's manifest (``run.json``) and ``--resume``, the tracking loop that writes
 ``weights.csv``, ``confidence.csv`` and ``track_state.npz`` as frames finish, and the summary;
-what is built from ``weights.csv`` afterwards is :mod:`torchface.cli.track_exports`.
+what is built from ``weights.csv`` afterwards is :mod:`torchface.jobs.exports`.
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
+
+from torchface.jobs import JobError
 
 __all__ = ["DERIVED", "OUTPUTS", "run_locked"]
 
@@ -22,123 +24,71 @@ DERIVED = ("live_link.csv", "animation.glb", "preview.mp4", "curves.png", "weigh
            "weights_facs.csv")
 
 
-def _settings(args) -> dict:
+def _settings(job) -> dict:
     """The options that decide the numbers (``run.json``, ``track_state.npz``)."""
-    return {"smooth": float(args.smooth), "lam": -1.0 if args.lam is None else float(args.lam),
-            "gamma": float(args.gamma), "solver": args.solver,
-            "focal": -1.0 if args.focal is None else float(args.focal),
-            "iterations": int(args.iterations),
-            "fov": -1.0 if getattr(args, "fov", None) is None else float(args.fov),
-            "fit": getattr(args, "fit", "joint"), "refit": not getattr(args, "no_refit", False),
-            "neutral_model": getattr(args, "neutral_model", "free"),
-            "readout": str(getattr(args, "readout", "auto")),
-            "readout_shapes": str(getattr(args, "readout_shapes", None) or ""),
-            "readout_pose": str(getattr(args, "readout_pose", "on")),
-            "rotation": str(getattr(args, "rotation", "fused")),
-            "drive": str(getattr(args, "drive", "auto"))}
+    return {**job.options.to_json(), "drive": str(job.drive)}
 
 
-def _neutral_options(args, rig) -> dict:
-    """``neutral_frames`` / ``neutral`` of track_iter from the options."""
-    from pathlib import Path
+def _given_neutral(job):
+    """``--neutral FILE``: the neutral (with its read-out reference and rotation offset) of an
+    earlier run's ``track_state.npz``, without its camera (another clip's), or ``None``."""
+    from torchface.video.tracking.calibration import Calibration
 
-    import numpy as np
-    import torch
-
-    from torchface.cli import CommandError
-
-    out = {}
-    if args.neutral_frames:
-        try:
-            a, b = (int(v) for v in args.neutral_frames.split(":"))
-        except ValueError:
-            raise CommandError(f"--neutral-frames must be A:B (two frame numbers), got "
-                               f"{args.neutral_frames!r}") from None
-        if not 0 <= a < b:
-            raise CommandError(f"--neutral-frames A:B needs 0 <= A < B, got {a}:{b}")
-        out["neutral_frames"] = (a, b)
-    if args.neutral:
-        path = Path(args.neutral)
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                out["neutral"] = torch.from_numpy(z["neutral"]).to(rig.dtype)
-                out.update(_calibration_of(z))
-        except (OSError, KeyError, ValueError) as exc:
-            raise CommandError(f"--neutral {path}: not a track_state.npz with a 'neutral' "
-                               f"array ({exc})") from None
-    return out
-
-
-def _calibration_of(state) -> dict:
-    """What besides the neutral a ``track_state.npz`` keeps of its run's calibration, as
-    tracker options: ``readout_reference`` and ``rotation_offset`` (``None`` where absent)."""
-    import torch
-
-    from torchface.video.fitting.readout import ReadoutReference
-
-    offset = (torch.from_numpy(state["rotation_offset"])
-              if "rotation_offset" in state.files else None)
-    return {"readout_reference": ReadoutReference.from_arrays(state), "rotation_offset": offset}
+    if not job.neutral:
+        return None
+    try:
+        return Calibration.load(job.neutral, camera=False)
+    except (OSError, KeyError, ValueError) as exc:
+        raise JobError(f"--neutral {job.neutral}: not a track_state.npz with a 'neutral' "
+                       f"array ({exc})") from None
 
 
 class _Begun(NamedTuple):
-    """Where a run starts: its ``weights.csv`` writer, the first frame to track, the neutral
-    of the run it resumes (``None`` for a fresh run), whether it resumes, the rest of the
-    resumed run's calibration (:func:`_calibration_of`), and the ``face_weights.csv`` writer
-    of a driven avatar (else ``None``)."""
+    """Where a run starts: its ``weights.csv`` writer, the first frame to track, the
+    :class:`~torchface.video.tracking.calibration.Calibration` of the run it resumes (``None``
+    for a fresh run), whether it resumes, and the ``face_weights.csv`` writer of a driven
+    avatar (else ``None``)."""
 
     writer: object
     start: int
-    neutral: object
+    calibration: object
     resuming: bool
-    calibration: dict = {}
     face_writer: object = None
 
 
-def run_locked(args, rig, source, src, out, tracker=None, took_over=None, driver=None) -> dict:
+def run_locked(job, rig, source, src, out, tracker=None, took_over=None, driver=None) -> dict:
     """Track ``src`` (a path or a landmark stream of ``source``) with ``rig`` into ``out``,
     which the caller has locked (``took_over``: the holder of a stale lock it took over);
-    ``driver`` (:class:`~torchface.retarget.drive.AvatarDriver`): the avatar driven from
-    ``rig``'s weights, whose weights go to ``weights.csv`` (``rig``'s to ``face_weights.csv``).
+    ``job`` is the :class:`~torchface.jobs.job.TrackJob`; ``driver``
+    (:class:`~torchface.retarget.drive.AvatarDriver`): the avatar driven from ``rig``'s
+    weights, whose weights go to ``weights.csv`` (``rig``'s to ``face_weights.csv``).
 
     Returns:
-        dict with ``frames``, ``faces`` and ``out`` (see :func:`~torchface.cli.track.track_clip`).
+        dict with ``frames``, ``faces`` and ``out`` (see :func:`~torchface.jobs.job.run_track_job`).
     """
     import sys
 
-    from torchface.cli import CommandError
-    from torchface.cli._safety import describe_holder
+    from torchface.jobs.outputs import describe_holder
 
-    settings = _settings(args)
-    begun = _begin(args, rig, source, src, out, settings, driver)
+    settings = _settings(job)
+    begun = _begin(job, rig, source, src, out, settings, driver)
     if took_over:
         print(f"torchface track: note: took over the lock of a run that is gone "
               f"({describe_holder(took_over)})", file=sys.stderr)
-    if args.focal is not None and args.fov is not None:
-        raise CommandError("give --focal or --fov, not both")
-    try:
-        extra = _neutral_options(args, rig)
-    except ValueError as exc:
-        raise CommandError(str(exc)) from None
-    if begun.neutral is not None:
-        extra.pop("neutral", None)
-        extra.update(begun.calibration)
-    info, acc = _track(args, rig, src, out, tracker, begun, settings, extra, driver)
-    return _finish(args, rig, src, out, begun.writer, info, acc, driver)
+    calibration = begun.calibration or _given_neutral(job)
+    info, acc = _track(job, rig, src, out, tracker, begun, settings, calibration, driver)
+    return _finish(job, rig, src, out, begun.writer, info, acc, driver)
 
 
-def _begin(args, rig, source, src, out, settings, driver=None) -> _Begun:
+def _begin(job, rig, source, src, out, settings, driver=None) -> _Begun:
     """A fresh run: its outputs cleared, ``run.json`` written, a new ``weights.csv``; with
     ``--resume``: the same run checked against ``run.json``, the rebuilt outputs cleared and
     ``weights.csv`` continued, with the neutral and camera of ``track_state.npz``."""
     import json
     import sys
 
-    import numpy as np
-    import torch
-
-    from torchface.cli import CommandError
-    from torchface.cli._safety import (
+    from torchface.export.csv import WeightsCSVWriter
+    from torchface.jobs.outputs import (
         MANIFEST_NAME,
         manifest_mismatch,
         read_manifest,
@@ -147,32 +97,30 @@ def _begin(args, rig, source, src, out, settings, driver=None) -> _Begun:
         source_fingerprint,
         write_text_atomic,
     )
-    from torchface.export.csv import WeightsCSVWriter
 
     csv_path, state_path = out / "weights.csv", out / "track_state.npz"
-    options = {**settings, "neutral_frame": args.neutral_frame, "scheme": args.scheme,
-               "image_size": None if getattr(src, "image_size", None) is None
+    options = {**settings, "image_size": None if getattr(src, "image_size", None) is None
                else list(src.image_size)}
     manifest = {
         "version": 1, "command": "track",
         "source": source_fingerprint(source),
-        "rig": {"spec": str(args.rig),
+        "rig": {"spec": str(job.rig),
                 "sha256": rig_fingerprint(rig if driver is None else driver.avatar)},
         "options": options,
-        "drive": _drive_record(args, rig, driver),
+        "drive": _drive_record(job, rig, driver),
     }
     names = rig.names if driver is None else driver.names
 
-    neutral, start, calibration = None, 0, {}
-    resuming = bool(args.resume and csv_path.exists())
+    start, calibration = 0, None
+    resuming = bool(job.resume and csv_path.exists())
     if resuming:
         old = read_manifest(out)
         if old is None:
-            raise CommandError(f"cannot resume {out}: it has no {MANIFEST_NAME} (what "
+            raise JobError(f"cannot resume {out}: it has no {MANIFEST_NAME} (what "
                                "identifies the run it holds); run again without --resume")
         why = manifest_mismatch(old, manifest)
         if why:
-            raise CommandError(f"cannot resume {out}: {why}; run again without --resume or "
+            raise JobError(f"cannot resume {out}: {why}; run again without --resume or "
                                "with the same source, rig and options")
         remove_outputs(out, DERIVED)
         writer = WeightsCSVWriter(csv_path, names, resume=True)
@@ -188,49 +136,51 @@ def _begin(args, rig, source, src, out, settings, driver=None) -> _Begun:
                                                stop_at=stop)
         start = writer.next_frame
         if state_path.exists():
-            try:
-                with np.load(state_path, allow_pickle=False) as st:
-                    neutral = torch.from_numpy(np.array(st["neutral"])).to(rig.dtype)
-                    calibration = _calibration_of(st)
-                    camera = np.array(st["camera"]) if "camera" in st.files else None
-            except Exception as exc:  # noqa: BLE001 - any damage is the same one line
-                writer.close()
-                if face_writer is not None:
-                    face_writer.close()
-                raise CommandError(
-                    f"cannot resume {out}: {state_path.name} is damaged ({type(exc).__name__}: "
-                    f"{exc}); run again without --resume") from None
-            if args.focal is None and args.fov is None and camera is not None:
-                args.focal = float(camera[0, 0])  # the run's (maybe estimated) camera
+            calibration = _resumed_calibration(state_path, rig, out, writer, face_writer)
     else:
-        if args.resume:
+        if job.resume:
             print(f"torchface track: nothing to resume in {out}; starting afresh", file=sys.stderr)
         remove_outputs(out, OUTPUTS)
         write_text_atomic(out / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
         writer = WeightsCSVWriter(csv_path, names)
         face_writer = None if driver is None else WeightsCSVWriter(out / FACE_CSV, rig.names)
-    return _Begun(writer, start, neutral, resuming, calibration, face_writer)
+    return _Begun(writer, start, calibration, resuming, face_writer)
 
 
-def _drive_record(args, rig, driver) -> dict:
+def _resumed_calibration(state_path, rig, out, *writers):
+    """The resumed run's :class:`~torchface.video.tracking.calibration.Calibration` (camera
+    included); a damaged file closes the writers and is one line."""
+    from torchface.video.tracking.calibration import Calibration
+
+    try:
+        return Calibration.load(state_path, rig.dtype)
+    except Exception as exc:  # noqa: BLE001 - any damage is the same one line
+        for w in writers:
+            if w is not None:
+                w.close()
+        raise JobError(f"cannot resume {out}: {state_path.name} is damaged "
+                       f"({type(exc).__name__}: {exc}); run again without --resume") from None
+
+
+def _drive_record(job, rig, driver) -> dict:
     """How the avatar is driven, for ``run.json``: the mode and what matched."""
-    from torchface.cli._safety import rig_fingerprint
+    from torchface.jobs.outputs import rig_fingerprint
 
     if driver is None:
-        mode = "direct" if getattr(args, "drive", "auto") == "direct" else "none"
+        mode = "direct" if job.drive == "direct" else "none"
         return {"mode": mode, "tracking_face": rig_fingerprint(rig)}
     return {**driver.report.to_dict(), "tracking_face": rig_fingerprint(rig)}
 
 
-def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra, driver=None):
+def _track(job, rig, src, out, tracker, begun: _Begun, settings, calibration, driver=None):
     """The tracking loop: rows of ``weights.csv`` and ``confidence.csv`` as chunks finish,
     ``track_state.npz`` after the first chunk of a fresh run. Returns the tracker's ``info``
     and, unless ``--no-preview``, every frame's landmarks (``acc``) for the preview."""
-    from torchface.cli._safety import remove_outputs
+    from torchface.jobs.outputs import remove_outputs
     from torchface.video.tracking.tracker import track_iter
 
-    writer, start, neutral = begun.writer, begun.start, begun.neutral
-    keep_landmarks = not args.no_preview
+    writer, start, resumed = begun.writer, begun.start, begun.calibration is not None
+    keep_landmarks = job.preview
     acc = {"frames": [], "landmarks": [], "fitted": []}
     info: dict = {}
     n_rows = 0
@@ -241,21 +191,12 @@ def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra, driver=
 
         tracker = ScoreRecorder(tracker)
     try:
-        for chunk in track_iter(src, rig, smooth=args.smooth,
-                                neutral_frame=args.neutral_frame, solver=args.solver,
-                                lam=args.lam, gamma=args.gamma, focal=args.focal,
-                                scheme=args.scheme, chunk_size=args.chunk, start=start,
-                                iterations=args.iterations, fov=args.fov, fit=args.fit,
-                                refit=not args.no_refit,
-                                neutral_model=getattr(args, "neutral_model", "free"),
-                                readout=_readout_option(args),
-                                rotation=getattr(args, "rotation", "fused"),
-                                readout_pose=getattr(args, "readout_pose", "on") == "on",
-                                estimate_focal=not args.no_focal_estimate,
-                                tracker=tracker,
-                                **{"neutral": neutral, **extra}, progress=None, info=info):
-            if n_rows == 0 and neutral is None:
-                _save_state(out / "track_state.npz", info, settings)
+        for chunk in track_iter(src, rig, job.options, start=start, calibration=calibration,
+                                tracker=tracker, progress=None, info=info):
+            if n_rows == 0 and not resumed:
+                info["calibration"].save(out / "track_state.npz", scheme=info["scheme"],
+                                         fps=info["fps"], image_size=info["image_size"],
+                                         options=settings)
             if driver is None:
                 writer.write(chunk.frames, chunk.times, chunk.face_found, chunk.pose,
                              chunk.weights)
@@ -269,9 +210,9 @@ def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra, driver=
                 from torchface.video.tracking.tracker import EYE_CORNERS
 
                 conf = ConfidenceCSVWriter(out / "confidence.csv", EYE_CORNERS[info["scheme"]],
-                                           resume=bool(args.resume and start > 0))
+                                           resume=bool(job.resume and start > 0))
                 # the tracker saw every frame in order from the first one the stream read
-                first_read = 0 if neutral is None else max(0, start - info["margin"])
+                first_read = 0 if not resumed else max(0, start - info["margin"])
             rec = getattr(tracker, "scores", None)
             conf.write(chunk, None if rec is None else
                        (lambda f, rec=rec, o=first_read: rec[f - o] if 0 <= f - o < len(rec)
@@ -294,58 +235,22 @@ def _track(args, rig, src, out, tracker, begun: _Begun, settings, extra, driver=
     return info, acc
 
 
-def _readout_option(args):
-    """``--readout`` (``auto``, ``off`` or a read-out file) with ``--readout-shapes``."""
-    from torchface.cli import CommandError
-    from torchface.video.fitting.readout import SHIPPED_FILE, Readout
-
-    value = getattr(args, "readout", "auto")
-    shapes = getattr(args, "readout_shapes", None)
-    if not shapes or value == "off":
-        return value if value in ("auto", "off") else str(value)
-    try:
-        model = Readout.load(SHIPPED_FILE if value == "auto" else value)
-        return model.with_channels(shapes)
-    except (OSError, ValueError) as exc:
-        raise CommandError(f"--readout-shapes: {exc}") from None
-
-
-def _save_state(state_path, info, settings) -> None:
-    """``track_state.npz``: the calibration (neutral, camera) and settings, for --resume."""
-    import numpy as np
-
-    from torchface.cli._safety import atomic_path
-
-    sol = info["solver"]
-    with atomic_path(state_path) as tmp:
-        ref = info.get("readout_reference")
-        extra = {} if ref is None else ref.arrays()
-        if info.get("rotation_offset") is not None:
-            extra["rotation_offset"] = info["rotation_offset"].cpu().numpy()
-        np.savez(tmp, neutral=sol.lifter.neutral.cpu().numpy(), **extra,
-                 camera=sol.camera.cpu().numpy(), scheme=np.str_(info["scheme"]),
-                 fps=np.float64(info["fps"]),
-                 image_size=np.asarray(info["image_size"], np.int64),
-                 **{k: np.asarray(v) for k, v in settings.items()})
-
-
-def _finish(args, rig, src, out, writer, info, acc, driver=None) -> dict:
+def _finish(job, rig, src, out, writer, info, acc, driver=None) -> dict:
     """The checks and warnings after the loop, the exports, the summary line."""
     import sys
 
     import numpy as np
 
-    from torchface.cli import CommandError
-    from torchface.cli._safety import remove_outputs
-    from torchface.cli.track_exports import export_names, export_streamed, export_whole
+    from torchface.jobs.exports import export_names, export_streamed, export_whole
+    from torchface.jobs.outputs import remove_outputs
 
     csv_path = out / "weights.csv"
     if not info:
-        raise CommandError("nothing was tracked")
+        raise JobError("nothing was tracked")
     T = writer.next_frame
     if T == 0:
         remove_outputs(out, OUTPUTS)
-        raise CommandError(f"{args.source}: no frames were tracked")
+        raise JobError(f"{job.source}: no frames were tracked")
     degenerate = getattr(src, "degenerate", 0)
     if degenerate:
         print(f"torchface track: warning: {degenerate} frames have all their landmarks at one "
@@ -357,17 +262,17 @@ def _finish(args, rig, src, out, writer, info, acc, driver=None) -> dict:
     # the avatar's weights.csv drives the glb and curves; the tracking face's gives Live Link
     avatar = rig if driver is None else driver.avatar
     face = (rig, csv_path if driver is None else out / FACE_CSV)
-    if args.no_preview:
+    if not job.preview:
         n_found, wrote_ll = export_streamed(out, avatar, csv_path, T, fps, yfov, face=face)
     else:
         n_found, wrote_ll = export_whole(out, avatar, csv_path, T, fps, yfov, sol, info, acc,
-                                         getattr(args, "_preview_frames", None), face=face)
+                                         job.preview_frames, face=face)
     if n_found == 0:
         print(f"torchface track: warning: no face found in any of the {T} frames",
               file=sys.stderr)
-    if args.names is not None:
-        export_names(out, *face, args.names)
+    if job.names is not None:
+        export_names(out, *face, job.names)
     extra = ", live_link.csv" if wrote_ll else ""
     print(f"tracked {T} frames ({n_found} with a face) -> {out}/weights.csv{extra}, "
-          f"animation.glb, curves.png" + ("" if args.no_preview else ", preview.mp4"))
+          f"animation.glb, curves.png" + (", preview.mp4" if job.preview else ""))
     return {"frames": T, "faces": n_found, "out": out}

@@ -40,6 +40,8 @@ class TrackInfo:
             network's 3D points', :mod:`torchface.video.fitting.orientation`), or ``"fit"`` /
             ``"fit: <why>"``.
         rotation_offset: ``(3, 3)`` float64, the fused rotation's offset (``None`` when off).
+        calibration: the run's :class:`~torchface.video.tracking.calibration.Calibration`
+            (what ``track_state.npz`` holds; pass it to another run as ``calibration=``).
         frame_source: the :class:`~torchface.video.landmarks.sources.FrameSource` for image sources.
     """
 
@@ -59,6 +61,7 @@ class TrackInfo:
     readout_reference: object = None
     rotation: str = "fit"
     rotation_offset: Tensor | None = None
+    calibration: object = None
 
     def as_dict(self) -> dict:
         """The fields as a dict (the keys the ``info=`` dict of :func:`track_iter` gets)."""
