@@ -51,6 +51,8 @@ _EXPORTS = {
     "track": "torchface.video.tracking.tracker",
     "track_iter": "torchface.video.tracking.tracker",
     "TrackResult": "torchface.video.tracking.tracker",
+    "TrackOptions": "torchface.video.tracking.options",
+    "Calibration": "torchface.video.tracking.calibration",
     "synthesize_landmarks": "torchface.synthetic",
     "open_frames": "torchface.video.landmarks.sources",
     "FaceTracker": "torchface.video.landmarks.detector",

@@ -11,14 +11,15 @@ read-out and the rotation; ``track_state.npz`` is its file (:meth:`Calibration.s
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["Calibration", "calibrate", "estimate_focal", "FOCAL_GRID", "READOUT_POSE_FRAMES",
-           "NO_NEUTRAL_ACTIVATION"]
+__all__ = ["Calibration", "calibrate", "calibration_window", "estimate_focal", "focal_from_fov",
+           "FOCAL_GRID", "READOUT_POSE_FRAMES", "NO_NEUTRAL_ACTIVATION"]
 
 #: focal lengths tried, in units of max(W, H)
 FOCAL_GRID = (0.5, 0.65, 0.8, 1.0, 1.25, 1.6, 2.0, 2.6, 3.5)
@@ -100,6 +101,42 @@ class Calibration:
                 readout_reference=ReadoutReference.from_arrays(st),
                 rotation_offset=torch.from_numpy(np.array(st["rotation_offset"]))
                 if "rotation_offset" in st.files else None)
+
+
+def focal_from_fov(fov_deg: float, image_size) -> float:
+    """Focal length in pixels of a horizontal field of view ``fov_deg`` over ``W`` pixels."""
+    fov = float(fov_deg)
+    if not 1.0 <= fov <= 179.0:
+        raise ValueError(f"field of view must be within 1..179 degrees, got {fov_deg}")
+    return 0.5 * float(image_size[0]) / math.tan(math.radians(fov) / 2)
+
+
+def calibration_window(items, options) -> list:
+    """The calibration frames: the first ``options.calibration_frames`` (or up to the neutral
+    frames) counted from the first face on (a face may appear late), read from ``items``
+    (``(frame, time_s, points or None)``); the iterator goes on after them.
+
+    Raises:
+        ValueError: the source has no frames.
+    """
+    o = options
+    need = o.calibration_frames
+    if o.neutral_frame is not None:
+        need = max(need, int(o.neutral_frame) + 1)
+    if o.neutral_frames is not None:
+        need = max(need, o.neutral_frames[1])
+    explicit = o.neutral_frame is not None or o.neutral_frames is not None
+    pending, first_face = [], None
+    for item in items:
+        pending.append(item)
+        if first_face is None and item[2] is not None:
+            first_face = len(pending) - 1
+        if len(pending) >= need + (0 if explicit else (first_face or 0)) and (
+                first_face is not None or explicit):
+            break
+    if not pending:
+        raise ValueError("the source has no frames")
+    return pending
 
 
 def estimate_focal(solver, points: Tensor, image_size, max_frames: int = 48) -> float:

@@ -16,7 +16,6 @@ docs/tracking.md.
 
 from __future__ import annotations
 
-import math
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -34,6 +33,8 @@ from torchface.video.tracking.calibration import (
     READOUT_POSE_FRAMES,
     Calibration,
     calibrate,
+    calibration_window,
+    focal_from_fov,
 )
 from torchface.video.tracking.options import TrackOptions
 from torchface.video.tracking.results import TrackChunk, TrackInfo, TrackResult
@@ -63,14 +64,6 @@ SCHEME_POINTS = SCHEMES
 ROTATIONS = ("fused", "fit")
 
 _correspondence = correspondence  # the name synthetic.py and older code import
-
-
-def focal_from_fov(fov_deg: float, image_size) -> float:
-    """Focal length in pixels of a horizontal field of view ``fov_deg`` over ``W`` pixels."""
-    fov = float(fov_deg)
-    if not 1.0 <= fov <= 179.0:
-        raise ValueError(f"field of view must be within 1..179 degrees, got {fov_deg}")
-    return 0.5 * float(image_size[0]) / math.tan(math.radians(fov) / 2)
 
 
 class SequenceTracker:
@@ -245,27 +238,6 @@ class SequenceTracker:
                 valid[j] = True
         return P, valid
 
-    def _read_calibration(self, items) -> list:
-        """The first frames from the first face on (a face may appear late)."""
-        o = self.options
-        need = o.calibration_frames
-        if o.neutral_frame is not None:
-            need = max(need, int(o.neutral_frame) + 1)
-        if o.neutral_frames is not None:
-            need = max(need, o.neutral_frames[1])
-        explicit = o.neutral_frame is not None or o.neutral_frames is not None
-        pending, first_face = [], None
-        for item in items:
-            pending.append(item)
-            if first_face is None and item[2] is not None:
-                first_face = len(pending) - 1
-            if len(pending) >= need + (0 if explicit else (first_face or 0)) and (
-                    first_face is not None or explicit):
-                break
-        if not pending:
-            raise ValueError("the source has no frames")
-        return pending
-
     def estimate_focal(self, points: torch.Tensor, max_frames: int = 48) -> float:
         """The focal length (pixels) that best explains face frames ``points (T, P, D)``
         (:func:`~torchface.video.tracking.calibration.estimate_focal`); the solver's camera
@@ -411,7 +383,7 @@ class SequenceTracker:
             items = self.stream.points(first)
         else:
             items = self.stream.points(0)
-            pending = self._read_calibration(items)
+            pending = calibration_window(items, self.options)
             self._calibrate(pending)
         self.info.neutral = sol.lifter.neutral
         if self.calibration is None:  # no face to calibrate on: the rig's own neutral
