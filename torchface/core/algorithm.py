@@ -11,9 +11,8 @@ The suggestion is made on the weights' own face ``rig(W)`` (``suggest="weights"`
 not on the Laplacian rebuild (``suggest="rebuilt"``, the paper's rule): the rebuild's own error
 grows with the size of the expression (the neutral's differential coordinates cannot follow a
 dropped jaw or raised brows: the forehead rides up with the brow anchors), so on 68 landmarks
-the paper's rule suggests a nearly neutral face for clearly expressive sketches (on the ICT
-known-AU sketches it keeps 56 % of the true weight sum, weight MAE 0.035; the weights' face
-keeps 72 %, MAE 0.020). Without a rebuild both rules are the same.
+the paper's rule suggests a nearly neutral face for clearly expressive sketches (measured in
+``docs/method.md``, "Choosing gamma"). Without a rebuild both rules are the same.
 
 All gammas are solved as one batch (:func:`torchface.core.fit.sweep_gamma`), and the Laplacian
 rebuild of the whole sweep is one call of a :class:`~torchface.core.laplacian.LaplacianDeformer`

@@ -50,11 +50,10 @@ def default_lambda(num_vertices: int) -> float:
     """The default ``lambda`` of eq (9) for a fit on ``num_vertices`` vertices.
 
     ``0.02 * sqrt(68 / n)``: 0.02 on the 68 iBUG landmarks, about 0.0017 on the 9,409-vertex ICT
-    face. The known-AU benchmark (``benchmarks/known_au.py``) shows why one constant cannot
-    serve both: on the full mesh the best support F1 comes at lambda ~ 1e-3 (0.99, falling to
-    0.93 at 0.02), on 68 landmarks at ~0.02 (0.81, falling to 0.44 at 1e-3). The data term of
-    eq (9) is a mean over ``n`` vertices, so the noise it carries falls like ``1/sqrt(n)``, and
-    so does the penalty needed to keep noise out of the support.
+    face. The data term of eq (9) is a mean over ``n`` vertices, so the noise it carries falls
+    like ``1/sqrt(n)``, and so does the penalty needed to keep noise out of the support; one
+    constant cannot serve both (``benchmarks/known_au.py``; docs/tracking.md, "Measurements and
+    history").
 
     Example:
         >>> default_lambda(68)
@@ -401,19 +400,15 @@ def sweep_gamma(
 ) -> SweepResult:
     """Algorithm 1's loop: solve eq (9) for every gamma and measure e_rms (eq 10).
 
-    With ``solver="exact"`` all gammas are solved as one batch (their QPs differ only by
-    ``2 lam gamma I``, a shift of ``Q``'s diagonal; one batched solve beats a Python loop).
-    With ``"lbfgs"`` gamma is walked in order, each solve warm-started from the previous
-    gamma's weights.
-
-    Note that e_rms on the fitted vertices can only grow with gamma (a larger penalty): to
-    *choose* gamma meaningfully on a simplified mesh, measure against the full sketch with
-    :func:`torchface.core.algorithm.optimize_expression`.
+    e_rms on the fitted vertices can only grow with gamma: to *choose* gamma on a simplified
+    mesh, measure against the full sketch (:func:`torchface.core.algorithm.optimize_expression`).
 
     Args:
         rig, sketch, lam, vertex_ids, lower, upper: as :func:`fit_weights`; ``sketch`` is
             ``(..., V, 3)`` or ``(..., K, 3)``.
         gammas: the gamma values (default 0, 1, ..., 100 as the paper).
+        solver: ``"exact"`` (all gammas in one batch: their QPs differ by ``2 lam gamma`` on
+            ``Q``'s diagonal) or ``"lbfgs"`` (gamma in order, each warm-started from the last).
 
     Returns:
         :class:`SweepResult`.

@@ -85,44 +85,17 @@ def laplacian_matrix(
 ) -> Tensor:
     r"""The mesh Laplacian ``L`` (eq 11) as a sparse ``(V, V)`` torch tensor.
 
-    ``kind="uniform"`` (umbrella operator, the paper's eq 11), with ``N(i)`` the one-ring
-    neighbours of ``i`` (vertices sharing an edge) and ``deg(i) = |N(i)|``:
-
-    .. math::
-
-        L_{ij} = 1 \ (i = j), \quad -1/\deg(i) \ (j \in N(i)), \quad 0 \ \text{otherwise}
-
-    ``kind="cotangent"``, with ``w_ij = (cot a_ij + cot b_ij) / 2`` (``a_ij``, ``b_ij`` the angles
-    opposite edge ``ij`` in its one or two triangles):
-
-    .. math::
-
-        L_{ij} = -w_{ij} / \textstyle\sum_k w_{ik} \ (j \in N(i)), \quad L_{ii} = 1
-
-    ``normalize=False`` skips the division by the row's total weight: the combinatorial
-    Laplacian ``deg(i)`` / ``-1`` (uniform) or the classic symmetric cotangent matrix
-    ``sum_k w_ik`` / ``-w_ij`` (equal to ``-igl.cotmatrix``). The default normalised rows
-    give every vertex the same weight in eq (12), so ``alpha`` means the same for both kinds.
-
-    Every row sums to zero (``L 1 = 0``: translations have zero differential coordinates).
-
-    Rules: **boundary vertices** get no special treatment: their row is the same formula over
-    the neighbours they have (a boundary edge has one opposite angle, so one cotangent).
-    **Isolated vertices** (in no triangle) have an all-zero row. For non-degenerate triangles
-    the total cotangent weight of a vertex is positive (``cot b + cot c > 0`` in every
-    triangle), so the normalisation is well defined; zero-area triangles are guarded (their
-    cotangents are large but finite).
-
-    Sign: +1 on the diagonal, as in the paper. PyTorch3D's ``laplacian`` is the negative of the
-    uniform one here (-1 on the diagonal), and it fixes float32; here the dtype and device
-    follow ``vertices``.
+    Uniform (the paper's umbrella operator: ``L_ij = -1/deg(i)`` on the one-ring) or cotangent
+    (``L_ij = -w_ij / sum_k w_ik``, ``w_ij = (cot a_ij + cot b_ij) / 2``) weights; ``L_ii = 1``
+    (the paper's sign), every row sums to zero. Boundary and isolated vertices, degenerate
+    triangles and the signs of other libraries: ``docs/laplacian.md``, "The Laplacian (eq 11)".
 
     Args:
-        vertices: ``(V, 3)`` vertex positions (only ``kind="cotangent"`` reads them; the
-            uniform operator uses them for dtype, device and ``V``).
+        vertices: ``(V, 3)`` positions (read by ``kind="cotangent"``; else dtype, device, ``V``).
         faces: ``(F, 3)`` integer triangles, 0-based.
         kind: ``"uniform"`` or ``"cotangent"``.
-        normalize: divide each row by its diagonal (see above); default ``True``.
+        normalize: divide each row by its total weight (default ``True``: every vertex weighs
+            the same in eq 12); ``False``: ``deg(i)`` / ``-1`` or ``sum_k w_ik`` / ``-w_ij``.
 
     Returns:
         Coalesced sparse COO tensor ``(V, V)``, dtype and device of ``vertices``.
@@ -132,11 +105,8 @@ def laplacian_matrix(
 
     Example:
         >>> v = torch.tensor([[0., 0, 0], [1, 0, 0], [0, 1, 0]])
-        >>> f = torch.tensor([[0, 1, 2]])
-        >>> laplacian_matrix(v, f).to_dense()
-        tensor([[ 1.0000, -0.5000, -0.5000],
-                [-0.5000,  1.0000, -0.5000],
-                [-0.5000, -0.5000,  1.0000]])
+        >>> laplacian_matrix(v, torch.tensor([[0, 1, 2]])).to_dense()[0]  # vertex 0's row
+        tensor([ 1.0000, -0.5000, -0.5000])
     """
     if kind not in _KINDS:
         raise ValueError(f"kind must be one of {_KINDS}, got {kind!r}")
@@ -208,32 +178,13 @@ def _connected_components(num_v: int, rows: np.ndarray, cols: np.ndarray) -> np.
 class LaplacianDeformer(nn.Module):
     r"""Anchored Laplacian deformation (eq 12-15) with a factorisation kept for every call.
 
-    Minimises eq (12) for each set of anchor targets ``C``:
-    ``||L V' - L V0||^2 + alpha^2 sum_k ||v'_{a_k} - c_k||^2``. Written for the displacement
-    ``X = V' - V0`` it is ``(L^T L + alpha^2 H^T H) X = alpha^2 H^T (C - V0[anchors])``: the
-    normal matrix ``N`` is factored once (sparse Cholesky, ``cholespy.CholeskySolverD``), always
-    in **float64** whatever the input dtype (``N`` has a condition number of about 7e5 on the
-    ICT face; a float32 factor brings the rest mesh back 1 mm off), and solving for the
-    displacement keeps the rest mesh exact.
-
-    Each call solves all three coordinates and every batch item together. Since the result is
-    linear in the anchors, ``V' = V0 + R (C - C0)`` with the ``(V, K)`` response matrix
-    ``R = alpha^2 N^-1 H^T``; ``method="auto"`` computes ``R`` with one ``K``-column solve the
-    first time a call has at least ``K`` right-hand sides (e.g. a batch of ``K/3`` frames) and
-    then uses a dense matmul, which is much faster for batches (only while ``R`` stays under
-    :attr:`max_response_bytes`, 256 MiB: many anchors on a big mesh keep to the factor).
-    ``method="solve"`` always solves with the factor, ``method="response"`` builds ``R`` at
-    the first call.
-
-    Rules: vertices in a connected component of the mesh that holds no anchor (isolated
-    vertices included) are not determined by eq (12); they keep their rest position
-    (:attr:`pinned` marks them). With ``alpha = 0.5`` the anchors are met only softly: see
-    :meth:`anchor_residual`.
-
-    Differentiable with respect to ``anchor_positions`` (the solve's adjoint is another solve
-    with the same factor). Works on CUDA when the anchors are CUDA tensors: the factor is
-    rebuilt once for that device (cholespy takes CUDA arrays, at most 128 right-hand sides
-    per solve, which is chunked here).
+    Minimises eq (12), ``||L V' - L V0||^2 + alpha^2 sum_k ||v'_{a_k} - c_k||^2``, for each set
+    of anchor targets, solving for the displacement ``V' - V0`` (the rest mesh stays exact) with
+    one sparse Cholesky factor (``cholespy``), in float64 whatever the input dtype (a float32
+    factor is too coarse on a face). Vertices of a mesh component without an anchor keep their
+    rest position (:attr:`pinned`); alpha = 0.5 meets the anchors softly (:meth:`anchor_residual`).
+    Differentiable in ``anchor_positions``; CUDA anchors get a factor rebuilt for their device.
+    Why and how, measured: ``docs/laplacian.md``, "The deformation (eq 12-15)".
 
     Args:
         rest_vertices: ``(V, 3)`` rest mesh ``V0`` (e.g. the rig's neutral).
@@ -241,7 +192,10 @@ class LaplacianDeformer(nn.Module):
         anchors: ``(K,)`` vertex indices of the anchors (a repeated index counts twice).
         alpha: anchor weight of eq (12) (the paper: 0.5).
         kind: Laplacian of :func:`laplacian_matrix`: ``"uniform"`` (paper) or ``"cotangent"``.
-        method: ``"auto"``, ``"solve"`` or ``"response"`` (see above; all give the same result).
+        method: ``"solve"`` (the factor at every call), ``"response"`` (the dense ``(V, K)``
+            response ``R = alpha^2 N^-1 H^T``, ``V' = V0 + R (C - C0)``, built at the first
+            call) or ``"auto"`` (the response once a call brings ``K`` right-hand sides, while
+            it stays under :attr:`max_response_bytes`); all give the same result.
 
     Shape:
         ``forward(anchor_positions (..., K, 3)) -> (..., V, 3)``, dtype and device of

@@ -66,24 +66,18 @@ def _as_tensor(x, dtype=None) -> Tensor:
 class BlendshapeRig(nn.Module):
     r"""A linear blendshape rig (eq 1) as a torch module.
 
-    Buffers (they follow ``.to(device, dtype)``; index buffers stay ``int64``):
-
-    * ``neutral`` ``(V, 3)``: the neutral face ``S0`` (units: whatever the source used, see
-      :attr:`units`; the ICT FaceKit is in centimetres).
-    * ``deltas`` ``(N, V, 3)``: ``d_i = S_i - S0``.
-    * ``faces`` ``(F, 3)``: triangles, 0-based (``(0, 3)`` for a point set such as a subset).
-    * ``landmarks``: a ``dict`` name -> ``(K,)`` vertex indices, e.g. ``"ibug68"``.
-    * ``identity_modes`` ``(C, V, 3)`` or ``None``: the rig's identity (PCA) modes where it has
-      them (ICT: 20), a new person being ``neutral + sum_c coef_c * identity_modes[c]``.
+    ``neutral``, ``deltas``, ``faces``, the ``landmarks`` sets and ``identity_modes`` are kept as
+    buffers of those names: they follow ``.to(device, dtype)``, index buffers stay ``int64``.
 
     Args:
-        neutral: ``(V, 3)`` array or tensor.
-        deltas: ``(N, V, 3)``.
-        faces: ``(F, 3)`` integer triangles or ``None``.
+        neutral: ``(V, 3)`` array or tensor, the neutral face ``S0`` (in :attr:`units`).
+        deltas: ``(N, V, 3)``, ``d_i = S_i - S0``.
+        faces: ``(F, 3)`` integer triangles, 0-based, or ``None`` (``(0, 3)``: a point set).
         names: ``N`` unique shape names (default ``shape0..``).
-        landmarks: mapping name -> vertex indices.
+        landmarks: mapping name -> ``(K,)`` vertex indices, e.g. ``"ibug68"``.
         units: length unit of the vertex positions (documentation; ``"cm"`` for ICT).
-        identity_modes: ``(C, V, 3)`` identity modes (offsets from the neutral) or ``None``.
+        identity_modes: ``(C, V, 3)`` identity (PCA) modes, offsets from the neutral (ICT: 20;
+            a new person is ``neutral + sum_c coef_c * identity_modes[c]``), or ``None``.
 
     Raises:
         ValueError: wrong shapes, no shapes, NaN/Inf, duplicate names, indices out of range.

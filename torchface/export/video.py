@@ -252,23 +252,15 @@ def write_preview(
     progress_stream=None,
     panel=None,
 ) -> Path:
-    """Write the preview video.
-
-    Left: the frame with the fitted face drawn over it through the tracking camera (head pose
-    and expression, 55 % opaque), the observed landmarks (green) and the fitted face's
-    landmarks (red). Right: the rig from the front, animated by the weights and the head
-    rotation. Both are drawn by :class:`torchface.render.preview.PreviewRenderer` (eyes with
-    an iris that follows the eye-look shapes, lids that close, a dark open mouth) on
-    ``workers`` threads while this thread decodes and encodes.
+    """Write the preview video (module docstring; the face drawn 55 % opaque over the frame).
 
     Args:
-        path: output ``.mp4``.
-        rig: the rig tracked.
+        path: output ``.mp4``; rig: the rig tracked.
         weights: ``(T, N)``; pose: ``(T, 6)`` (:mod:`torchface.geometry.camera` convention).
         camera: ``(3, 3)`` tracking intrinsics; image_size: ``(W, H)`` of the frames.
         fps: frame rate of the video written.
-        frames: iterable of ``(index, time_s, image_bgr)`` (e.g. a
-            :class:`~torchface.video.FrameSource`); ``None`` draws on grey.
+        frames: ``(index, time_s, image_bgr)`` items (a :class:`~torchface.video.FrameSource`);
+            ``None`` draws on grey.
         face_found: ``(T,)`` bool; landmarks: ``(T, P, D)`` observed (pixels);
             fitted: ``(T, K, 2)`` fitted landmarks (pixels).
         max_height: frames taller than this are scaled down (the preview is for looking).

@@ -1,29 +1,19 @@
 """A fast CPU renderer for previews: a compiled z-buffer, eyes and an inner mouth.
 
-:func:`torchface.render.raster.render_mesh` shades every pixel in torch (smooth normals,
-Phong) and takes about 60 ms for a 9k-vertex face at 360 x 360 on one core: two of them per
-preview frame (the overlay and the rig panel) leave a video preview at a few frames/s. This
+:func:`torchface.render.raster.render_mesh` shades every pixel in torch, too slow for the
+two renders of every preview frame (docs/tracking.md, "Measurements and history"). This
 module trades exactness of shading for speed, where a preview does not need it:
 
-* **Rasterisation** is the same z-buffer (pixel centres at ``+0.5``, edge functions, the
-  nearest triangle wins, two-sided), compiled (:func:`torchface.render.zbuffer.zbuffer`,
-  about a millisecond for a face), inside the face's bounding box only.
-* **Shading** is per vertex (Lambert + Blinn-Phong on area-weighted normals, in view space)
-  and one colour per triangle, the mean of its corners
-  (:func:`torchface.render.zbuffer.shade_faces`): at preview size a triangle is a few
-  pixels, so it reads as smooth shading at a fraction of the cost.
-* **Eyes and mouth.** Face rigs either leave holes where the eyeballs and the mouth cavity
-  are (the ICT FaceKit face region: white holes) or cover them with skin (the built-in rig:
-  bumps), and neither shows a blink or an open mouth clearly. With the rig's 68 iBUG
-  landmarks the renderer paints, inside each projected lid contour (points 36-41, 42-47), a
-  sclera, an iris and a pupil, and inside the inner-lip contour (60-67) a dark mouth cavity.
-  The contours move with the lids and lips, so a blink closes the eye and an open mouth
-  shows dark, not background. A contour is painted only where nothing of the mesh lies in
-  front of it (the depth buffer, with a tolerance of a quarter of the eye's width), so a nose
-  seen from the side still hides the far eye. ``gaze`` moves the irises.
+* **Rasterisation**: the same z-buffer (pixel centres at ``+0.5``, edge functions, nearest
+  triangle wins, two-sided), compiled (:func:`~torchface.render.zbuffer.zbuffer`), in the face box.
+* **Shading** per vertex (Lambert + Blinn-Phong, view space), one colour per triangle
+  (:func:`~torchface.render.zbuffer.shade_faces`): a triangle is a few pixels at preview size.
+* **Eyes and mouth.** With the rig's 68 iBUG landmarks: a sclera, iris and pupil inside each
+  projected lid contour (36-41, 42-47), a dark cavity inside the inner lips (60-67), where face
+  rigs leave holes or skin; painted only where no mesh lies in front (within a quarter of the
+  eye's width: a nose seen from the side hides the far eye). ``gaze`` moves the irises.
 
 Example:
-    >>> import torch
     >>> from torchface.builtin import load_builtin_rig
     >>> from torchface.render.preview import PreviewRenderer
     >>> from torchface.geometry.camera import fit_camera

@@ -2,8 +2,8 @@
 
 Pure torch (CPU or GPU), batched, no OpenGL context, no window: it serves the figures of the
 demo and the report, the known-truth clips of the benchmarks and the face-mesh model's view
-of a rig (the tracking preview has its own compiled renderer, :mod:`torchface.render.preview`).
-A 9k-vertex face at 256 x 256 renders in a few tens of milliseconds on one CPU core.
+of a rig (the tracking preview has its own compiled renderer, :mod:`torchface.render.preview`,
+since this one is too slow for every frame: docs/tracking.md, "Measurements and history").
 
 Conventions: the rig's and the camera's are :mod:`torchface.geometry.camera`'s (``+y`` up,
 ``+z`` out of the face towards the viewer, ``+x`` the subject's left, so it appears on the right

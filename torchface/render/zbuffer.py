@@ -1,13 +1,12 @@
 """The preview's compiled kernels: a z-buffer rasteriser and per-triangle shading (numba).
 
 The torch renderer (:func:`torchface.render.raster.rasterize`) expands every triangle into the
-pixels of its bounding box as tensors: exact and batched, but a 9k-vertex face at preview size
-costs tens of milliseconds, most of it in building and masking candidate arrays. Here the same
-rasterisation (pixel centres at ``+0.5``, edge functions with a small tolerance, the nearest
-triangle wins, ties to the lower index, two-sided) is a plain loop over triangles and their
-bounding-box pixels, compiled by numba (``cache=True``: compiled once per installation, then
-loaded; ``nogil=True``: the preview's threads render in parallel). A 9k-vertex face at
-360 x 360 takes about a millisecond.
+pixels of its bounding box as tensors: exact and batched, but most of its time goes to building
+and masking candidate arrays. Here the same rasterisation (pixel centres at ``+0.5``, edge
+functions with a small tolerance, the nearest triangle wins, ties to the lower index,
+two-sided) is a plain loop over triangles and their bounding-box pixels, compiled by numba
+(``cache=True``: compiled once per installation, then loaded; ``nogil=True``: the preview's
+threads render in parallel), many times faster (docs/tracking.md, "Measurements and history").
 
 Depth: the rasteriser interpolates ``q`` linearly in screen space and keeps the smallest,
 ``q = depth`` for an orthographic camera and ``q = -1 / depth`` for a pinhole camera (``1/Z``

@@ -6,18 +6,16 @@ as MediaPipe, Live Link Face and ARKit do, and as the paper's intermediate model
 (section III: the expression is solved on one model and carried to another face). Three ways,
 chosen per avatar by :func:`plan_drive`:
 
-* ``"names"``: the avatar has ARKit shapes (``eyeBlinkLeft``, ``eyeBlink_L``,
-  ``EyeBlinkLeft``, ``blendShape1.jawOpen``, any case): each avatar shape takes the tracking
-  face's shape of the same ARKit name (an unsided one, ``browInnerUp``, the mean of both
-  sides);
+* ``"names"``: the avatar has ARKit shapes (``eyeBlinkLeft``, ``eyeBlink_L``, ``EyeBlinkLeft``,
+  ``blendShape1.jawOpen``, any case): each takes the tracking face's shape of the same ARKit
+  name (an unsided one, ``browInnerUp``, the mean of both sides);
 * ``"facs"``: the avatar names FACS Action Units (``AU12L``; the built-in rig): the map of
   :func:`torchface.names.name_map`;
 * ``"transfer"``: any other avatar. The tracking face's neutral is registered onto the
   avatar's (landmark-guided non-rigid ICP, :func:`~torchface.retarget.registration.register`,
   the landmark pairs placed by the landmark network on a render of each face), its shapes are
-  transferred onto the avatar's own vertices
-  (:meth:`~torchface.retarget.intermediate.IntermediateSpace.target_mesh_rig`), and each
-  frame's expression, so carried, is fitted with the avatar's own shapes (eq 9 on every
+  transferred onto the avatar's vertices (:meth:`~.intermediate.IntermediateSpace.target_mesh_rig`),
+  and each frame's expression, so carried, is fitted with the avatar's own shapes (eq 9 on every
   vertex). The carried expression is linear in the weights, so the whole per-frame fit is one
   small box-QP: ``q = C w`` with ``C`` ``(M, N)`` made once (and cached on disk per avatar).
 

@@ -118,15 +118,13 @@ def _mesh_arrays(mesh, name: str) -> tuple[np.ndarray, np.ndarray]:
 class IntermediateSpace:
     r"""The one-off part of the intermediate model space for one target face.
 
-    Registers the rig's neutral onto the target's neutral (unless the target already has the
-    rig's topology and no landmarks are given), transfers the rig's blendshapes onto the
-    registered template, and builds the maps between template and target.
+    Registers the rig's neutral onto the target's (unless the target has the rig's topology and
+    no landmarks are given), transfers the rig's shapes onto it, maps template and target.
 
     Args:
-        rig: the source rig (its neutral is the template; needs faces and, for
-            registration, the landmark set ``landmark_set``).
-        target_neutral: the target's neutral face: ``trimesh.Trimesh``, ``(vertices, faces)``
-            or a mesh file path; any units, frame, topology.
+        rig: the source rig (its neutral is the template; needs faces, and ``landmark_set``).
+        target_neutral: ``trimesh.Trimesh``, ``(vertices, faces)`` or a mesh path; any units,
+            frame, topology.
         landmarks: ``(K,)`` target vertex indices matching ``rig.landmarks[landmark_set]``
             one for one (in that order), or ``None`` when the target has the rig's topology.
         landmark_set: the rig's landmark set that ``landmarks`` follow (``"ibug68"``).
@@ -135,14 +133,13 @@ class IntermediateSpace:
         **register_kwargs: passed to :func:`~torchface.retarget.registration.register`.
 
     Attributes:
-        rig: the source rig; target_rig: the transferred rig (template topology, the rig's
-        frame and units, float64); registration: the :class:`RegistrationResult` (``None``
-        when skipped); map: the :class:`BarycentricMap` template -> target; seconds: dict of
-        the one-off timings (``register``, ``transfer``, ``map``).
+        rig, target_rig (the transferred rig: template topology, the rig's frame and units,
+        float64), registration (the :class:`RegistrationResult`, ``None`` when skipped), map
+        (the :class:`BarycentricMap` template -> target), seconds (a dict of one-off timings).
 
     Raises:
-        ValueError: bad meshes (empty, non-manifold, NaN), landmarks missing where the
-            topology differs, out of range, fewer than 5, or not matching the rig's set.
+        ValueError: bad meshes (empty, non-manifold, NaN); landmarks missing (other topology),
+            out of range, fewer than 5, or not matching the rig's set.
     """
 
     def __init__(
@@ -298,21 +295,16 @@ class IntermediateSpace:
                 the template.
             gamma: a fixed gamma (overrides ``gammas``).
             lower, upper: the weights' box.
-            trim: the largest fraction of template vertices left out of the fit as outliers
-                of the residual (:func:`trim_outliers`: what no combination of shapes
-                explains, such as the registration's residual sliding at the lips and lids or
-                the sketch's own spikes, which would otherwise pull in helper shapes; a vertex
-                that moves with the shapes is never left out). Algorithm 1 then runs on the
-                rest as on a simplified mesh, with e_rms measured on the whole template; if
-                that leaves every weight at 0 the whole template is fitted. 0 fits every
-                vertex.
-            fit_on: where eq (9) is solved. ``"target"``: on the target's own vertices, with
-                the transferred shapes sampled there (:meth:`target_mesh_rig`), so the sketch
-                is used as it was drawn, never interpolated; ``"template"``: on the template,
-                the sketch carried in (the paper's layout; on a target coarser than the
-                template that interpolation smooths the sketch and blurs which shapes moved);
-                ``"auto"`` (default): ``"target"`` when the target was registered,
-                ``"template"`` when it shares the rig's topology.
+            trim: the largest fraction of vertices left out of the fit as outliers of the
+                residual (:mod:`torchface.retarget.outliers`: what no combination of shapes
+                explains; a vertex that moves with the shapes is never left out); Algorithm 1
+                runs on the rest (e_rms on all), unless that costs what the shapes explain or
+                leaves every weight at 0. 0 fits every vertex.
+            fit_on: where eq (9) is solved: ``"target"``, the target's own vertices with the
+                transferred shapes sampled there (:meth:`target_mesh_rig`: the sketch as drawn,
+                never interpolated); ``"template"``, the sketch carried into the template (the
+                paper's layout; on a coarser target that smooths the sketch); ``"auto"``
+                (default): ``"target"`` when the target was registered, else ``"template"``.
 
         Returns:
             :class:`SketchResult`.
@@ -412,10 +404,9 @@ def optimize_sketch(
 ) -> SketchResult:
     r"""Optimise a sketch on a face that is not the rig's (the intermediate model space).
 
-    Registers the rig's neutral onto ``target_neutral`` (landmark-guided non-rigid ICP),
-    transfers the rig's AUs onto it (deformation transfer), carries ``target_sketch`` into the
-    template, runs Algorithm 1 there (gamma sweep, or a fixed ``gamma``) and maps the
-    optimised expression back onto the target's own mesh.
+    Registers the rig's neutral onto ``target_neutral``, transfers the rig's AUs onto it,
+    carries ``target_sketch`` into the template, runs Algorithm 1 there (gamma sweep, or a
+    fixed ``gamma``) and maps the optimised expression back onto the target's own mesh.
 
     Args:
         rig: the source AU rig (needs faces; ``landmarks["ibug68"]`` when registering).
@@ -429,13 +420,9 @@ def optimize_sketch(
         landmark_set: the rig's landmark set that ``landmarks`` follow (default ``"ibug68"``;
             any set added with ``rig.add_landmarks(name, ids)``, 5 points or more).
         progress: progress bars (``None``: only on a terminal).
-        **options: the per-sketch options of :meth:`IntermediateSpace.fit`, with its
-            defaults: ``gammas`` (0..100, the paper's), ``lam``, ``gamma`` (a fixed gamma
-            instead of the sweep), ``lower``, ``upper`` (the weights' box, ``[0, 1]``),
-            ``trim`` (the largest fraction of vertices left out as residual outliers) and
-            ``fit_on`` (``"auto"``, ``"target"`` or ``"template"``); the rest (``epsilon``
-            and those of :func:`~torchface.retarget.registration.register`) make the
-            :class:`IntermediateSpace`.
+        **options: ``gammas``, ``lam``, ``gamma``, ``lower``, ``upper``, ``trim`` and ``fit_on``
+            go to :meth:`IntermediateSpace.fit` (its defaults and meanings); the rest
+            (``epsilon``, :func:`~.registration.register`'s) make the :class:`IntermediateSpace`.
 
     Returns:
         :class:`SketchResult` with ``weights (N,)``, ``best_gamma``, ``gammas (G,)``,

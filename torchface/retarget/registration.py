@@ -1,36 +1,27 @@
 r"""Landmark-guided non-rigid registration of a template face onto a target face.
 
-This is the first half of the paper's intermediate model space (Yu & Liu 2014, section III):
-a template with the source rig's topology is fitted to the target's neutral face, so that the
-target gets a mesh in one-to-one correspondence with the rig.
+The first half of the paper's intermediate model space (Yu & Liu 2014, section III): a
+template with the source rig's topology is fitted to the target's neutral face, so that the
+target gets a mesh in one-to-one correspondence with the rig. :func:`register` is optimal-step
+non-rigid ICP (Amberg, Romdhani & Vetter, CVPR 2007): one affine transform ``X_v`` (4 x 3) per
+template vertex, energy
 
-* :func:`register` -- optimal-step non-rigid ICP (Amberg, Romdhani & Vetter, CVPR 2007):
-  one affine transform ``X_v`` (4 x 3) per template vertex, energy
+.. math::
+    E(X) = \alpha^2 \|(M \otimes G) X\|^2 + \|W (D X - U)\|^2 + \beta^2 \|D_L X - U_L\|^2
 
-  .. math::
-      E(X) = \alpha^2 \|(M \otimes G) X\|^2 + \|W (D X - U)\|^2 + \beta^2 \|D_L X - U_L\|^2
+(``M`` the node-arc incidence matrix of the template's edges, ``G = diag(1, 1, 1, g)`` with
+``g`` the ``translation_weight``, ``D`` the template vertices in homogeneous form, ``U`` their
+closest points on the target, ``W`` the match weights -- 0 for rejected matches -- and ``D_L``,
+``U_L`` the landmarks), minimised for a decreasing stiffness ``alpha``, each step one sparse
+Cholesky solve. The pre-alignment (:func:`torchface.geometry.alignment.similarity_transform`),
+the closest points (:func:`torchface.geometry.closest.closest_points`) and the map back
+(:mod:`torchface.retarget.barycentric`) are re-exported here. Plain arrays in (numpy or torch,
+``float64`` inside), numpy arrays out.
 
-  (``M`` the node-arc incidence matrix of the template's edges, ``G = diag(1, 1, 1, g)`` with
-  ``g`` the ``translation_weight``, ``D`` the template vertices in homogeneous form, ``U`` their
-  closest points on the target, ``W`` the match weights -- 0 for rejected matches -- and
-  ``D_L``, ``U_L`` the landmarks), minimised for a decreasing stiffness ``alpha``; each step is
-  one sparse Cholesky solve.
-* The landmark pre-alignment is :func:`torchface.geometry.alignment.similarity_transform`,
-  the closest points :func:`torchface.geometry.closest.closest_points`, the map back to the
-  target's own mesh :mod:`torchface.retarget.barycentric` (all re-exported here).
-
-All of this works on plain arrays (numpy or torch, ``float64`` inside); results come back as
-numpy arrays.
-
-Why our own NRICP and not ``trimesh.registration.nricp_amberg``: trimesh's version (the same
-energy) solves the normal equations with SciPy's ``spsolve`` and finds matches with
-``trimesh.proximity`` at every one of its up to 40 iterations. On a re-meshed new ICT identity
-(``python benchmarks/transfer.py --compare-trimesh``, case 0) it took 21.6 s against 7.0 s here,
-for about the same accuracy (correspondence error 1.63 / 3.22 mm mean / 95th percentile there,
-1.56 / 3.81 mm here; surface distance 0.35 / 1.03 mm there, 0.09 / 0.20 mm here).
-The speed comes from one sparse Cholesky factor per stiffness (``cholespy``; the later
-iterations of a step reuse it as a conjugate-gradient preconditioner) and a k-d tree +
-vectorised point-triangle search for the matches.
+Our own NRICP rather than ``trimesh.registration.nricp_amberg`` (the same energy), for speed:
+one sparse Cholesky factor per stiffness, reused by the step's later iterations as a
+conjugate-gradient preconditioner, and a k-d tree + vectorised point-triangle match search
+(``docs/intermediate.md``, "Measured" and "Choices and why").
 """
 
 from __future__ import annotations

@@ -1,34 +1,27 @@
 r"""Deformation transfer of blendshapes onto a new face (Sumner & Popovic, SIGGRAPH 2004).
 
-The second half of the paper's intermediate model space: once a template with the source
-rig's topology has been registered onto the target's neutral face
-(:func:`~.registration.register`), each source blendshape is re-created on it so the
-target has its own AU shapes, which keep the source's motion but follow the target's shape.
-
-For every triangle ``f`` and shape ``i`` the source deformation gradient is
+The second half of the paper's intermediate model space: each source blendshape is re-created
+on a template registered onto the target's neutral (:func:`~.registration.register`), so the
+target has its own AU shapes, with the source's motion and the target's shape. For triangle
+``f`` and shape ``i`` the source deformation gradient is
 
 .. math::
     Q_{f,i} = [\tilde e_1\; \tilde e_2\; \tilde n]\,[e_1\; e_2\; n]^{-1},
     \qquad n = \frac{e_1 \times e_2}{\sqrt{\|e_1 \times e_2\|}}
 
 (``e_1, e_2`` the edges of ``f`` on the source neutral, tildes on shape ``i``; Sumner's fourth
-vertex). The target shape's displacements ``u`` (per coordinate) solve
+vertex), and the target shape's displacements ``u`` (per coordinate) solve
 
 .. math::
     \min_u \sum_f A_f \|J_f(y + u) - Q_{f,i}\|_F^2 + \epsilon \sum_v a_v \|u_v - d_{v,i}\|^2
 
-with ``J_f`` the Jacobian of the piecewise-linear map on the target's neutral ``y`` (``A_f``
-triangle areas, ``a_v`` vertex areas, ``d_i`` the source delta): the normal equations are
+(``J_f`` the Jacobian of the piecewise-linear map on the target's neutral ``y``, ``A_f``
+triangle areas, ``a_v`` vertex areas, ``d_i`` the source delta): the normal equations
 ``(G^T A G + epsilon M) u = G^T A (Q - I) + epsilon M d``, the cotangent Laplacian plus a small
-mass term that pins the translation the gradients leave free and keeps the smooth part of
-each motion near the source's (see ``epsilon`` of :func:`transfer_blendshapes`). The matrix
-is the same for every shape and coordinate, so it is factored once (float64 sparse Cholesky,
-``cholespy``) and all ``3 N`` right-hand sides are solved together: the 53 ICT shapes on the
-9,409-vertex face take about half a second in all.
-
-The target may be in any frame and units: it is brought onto the source neutral by a
-least-squares similarity first (the gradients are frame-dependent) and the deltas are rotated
-and scaled back.
+mass term (``epsilon`` of :func:`transfer_blendshapes`), are the same for every shape and
+coordinate: one float64 sparse Cholesky factor (``cholespy``), all ``3 N`` right-hand sides
+solved together. A target in any frame and units is first brought onto the source neutral by
+a least-squares similarity (the gradients are frame-dependent), the deltas rotated back.
 """
 
 from __future__ import annotations
@@ -134,13 +127,11 @@ def transfer_blendshapes(
             (a template registered onto the target, e.g. ``register(...).vertices``); any
             frame and units.
         epsilon: weight of the mass term, relative to the cotangent Laplacian's mean
-            diagonal. It fixes each shape's free translation and, at the default 1e-2, also
-            keeps the smooth, large-scale part of each motion (wavelengths of more than about
-            ten edges, where the Laplacian's eigenvalues fall below it) close to the source's
-            displacement, while the gradients decide the detail. ``1e-6`` is pure deformation
-            transfer; on ``benchmarks/transfer.py`` it recovered the known weights less well
-            (F1 0.89 against 0.95 on 18 cases: the ICT identities share their expression
-            displacements exactly, which pure gradient transfer does not keep).
+            diagonal. It fixes each shape's free translation and, at the default 1e-2, keeps
+            the smooth part of each motion (wavelengths over about ten edges) near the source's
+            displacement while the gradients decide the detail; ``1e-6`` is pure deformation
+            transfer, which recovers known weights less well (``docs/intermediate.md``,
+            "Choices and why").
         align: bring the target onto the source neutral with a similarity first (needed
             when the frames differ; harmless otherwise).
         units: units of the new rig (default: the source's when the target is about the

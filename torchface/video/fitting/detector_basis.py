@@ -1,14 +1,13 @@
 r"""A detector-aware basis: the rig's shapes as the landmark network reports them.
 
-A face-mesh network does not report every motion at its true size: on rendered faces with
-known weights its eyelids, brows and lip corners move about half as far as the mesh does. Fitting
-the rig's own deltas to such landmarks reads a full blink as a half one. Here each shape is
-rendered at full weight (frontal, as :func:`~torchface.video.landmarks.schemes.render_neutral`
-renders the
-neutral), the network run on the render with the crop it found on the neutral, and the image
-motion of each landmark against the neutral's, mapped back to rig units at the point's depth,
-becomes that shape's delta at the landmark (its depth component stays the rig's). The result is
-cached on disk next to the correspondence (keyed by the rig, the scheme and the model file).
+A face-mesh network reports some motions short (lids, brows, lip corners: docs/tracking.md,
+"Against the detector's compression"), so the rig's own deltas fitted to its landmarks read a
+full blink as a partial one. Here each shape is rendered at full weight (frontal, as
+:func:`~torchface.video.landmarks.schemes.render_neutral` renders the neutral), the network
+run on the render with the crop it found on the neutral, and the image motion of each landmark
+against the neutral's, mapped back to rig units at the point's depth, becomes that shape's delta
+at the landmark (its depth component stays the rig's). The result is cached on disk next to the
+correspondence (keyed by the rig, the scheme and the model file).
 """
 
 from __future__ import annotations

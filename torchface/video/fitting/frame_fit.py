@@ -2,12 +2,11 @@ r"""One frame's joint fit of head pose and weights, in NumPy, for live tracking.
 
 :class:`~torchface.video.fitting.solver.SequenceSolver` fits batches of frames with torch; for one
 frame its tensors are tiny (``K`` landmarks, ``N`` shapes) and the time goes to the per-call
-overhead of torch's small operations (about 25 ms a frame on one core, against a frame budget
-of 33 ms). :class:`FrameFit` runs the *same* fit (``fit="joint"`` or ``"blocks"``, with the
-solver's refit setting) for a single frame started from the previous frame's result, on the
-solver's own data
-(the person's neutral, the detector-gain deltas, the rigidity weights, the camera, lambda,
-gamma and the bounds), in float64 NumPy with OpenCV's Rodrigues formula:
+overhead of torch's small operations, more than a live frame's budget. :class:`FrameFit` runs
+the *same* fit (``fit="joint"`` or ``"blocks"``, with the solver's refit setting) for a single
+frame started from the previous frame's result, on the solver's own data (the person's neutral,
+the detector-gain deltas, the rigidity weights, the camera, lambda, gamma and the bounds), in
+float64 NumPy with OpenCV's Rodrigues formula:
 
 * ``fit="joint"`` (the default): rounds of one Gauss-Newton step of pose and weights together:
   the image residual (each point's scaled by its depth, so lambda keeps its meaning) is
@@ -21,8 +20,8 @@ gamma and the bounds), in float64 NumPy with OpenCV's Rodrigues formula:
   ``refit`` the penalty (3 x lambda) only picks the support, whose weights are then fitted
   again without it (2 more rounds), as the solver does.
 
-On the py-feat clips it agrees with ``SequenceSolver.solve(points, init=...)`` to about 1e-3
-in the weights (float32 there, float64 here) at about a tenth of the time.
+It agrees with ``SequenceSolver.solve(points, init=...)`` within 2e-3 in the weights (float32
+there; ``tests/test_live.py``) in much less time (docs/tracking.md, "Measurements and history").
 """
 
 from __future__ import annotations
@@ -37,8 +36,8 @@ __all__ = ["FrameFit", "FrameRotation", "box_qp"]
 def _mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``a @ b`` through torch, for the products large enough that NumPy's BLAS splits them
     over threads: torch runs on the threads it is given (one, while a live frame is tracked),
-    where a split ``(42, 936) @ (936, 42)`` waits for busy cores (15 times slower on a loaded
-    2-core machine). The smaller products stay in NumPy, single-threaded anyway."""
+    where a split ``(42, 936) @ (936, 42)`` waits for busy cores (docs/tracking.md,
+    "Measurements and history"). The smaller products stay in NumPy, single-threaded anyway."""
     return (torch.from_numpy(np.ascontiguousarray(a)) @ torch.from_numpy(
         np.ascontiguousarray(b))).numpy()
 
@@ -302,9 +301,8 @@ def _nearest_rotation(M: np.ndarray) -> np.ndarray:
 
 class FrameRotation:
     r"""The fused head rotation of :mod:`torchface.video.fitting.orientation` for one frame at a
-    time,
-    causally, in NumPy (live tracking: torch's per-call cost on 3x3 matrices is about 2 ms a
-    frame, this about 0.1 ms).
+    time, causally, in NumPy (for live tracking: torch's per-call cost on 3x3 matrices is many
+    times this; docs/tracking.md, "Measurements and history").
 
     Each frame's network rotation (the rig's neutral aligned to the network's 3D points, turned
     from the ray to the head's origin to the optical axis) is compared with the fit's; the

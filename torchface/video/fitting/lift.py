@@ -87,9 +87,9 @@ def solve_pose(
 
     Minimises ``sum_k w_k ||proj(R X_k + t) - x_k||^2`` (normalised image coordinates) with
     Levenberg-Marquardt on a left-multiplicative rotation update, every frame of the batch at
-    once; started from a closed-form scaled-orthographic pose (or ``init``). A tensor version
-    of ``cv2.solvePnP(..., SOLVEPNP_ITERATIVE)``: for 68 points it agrees with OpenCV to
-    round-off and runs about 10,000 frames in a few tens of milliseconds.
+    once; started from a closed-form scaled-orthographic pose (or ``init``). A batched tensor
+    version of ``cv2.solvePnP(..., SOLVEPNP_ITERATIVE)`` (docs/tracking.md, "Measurements and
+    history").
 
     Args:
         model_points: ``(K, 3)`` or ``(B, K, 3)`` rig-frame points.

@@ -137,7 +137,7 @@ class NeutralEstimation:
         quantile = 0.5 if neutral_frames is not None else 0.25
         tol = self.tol
         # the neutral's rounds need the weights only to rank frames and take expression out:
-        # a looser stop (the same neutral on the known-truth takes, a sixth less time)
+        # a looser stop (docs/tracking.md, "Measurements and history")
         self.tol = max(tol, self.calibration_tol)
         try:
             return self._calibrate_joint(points, idx, first_index, quantile)

@@ -2,35 +2,26 @@ r"""Head rotation from the network's own 3D points, fused with the fit's.
 
 The joint fit finds the head pose that, with the rig's shapes, best reprojects the network's
 2D points. Where the network moves its points in ways the rig's geometry does not predict (a
-lowered brow, a wink, an open jaw), the fit's pose takes up part of that motion: on rendered
-faces of known pose the fit's pitch follows the true pitch with a gain of about 0.7, and its
-error tracks the expression (a wink rolls the head, an open jaw pitches it).
+lowered brow, a wink, an open jaw), the fit's pose takes up part of that motion: its pitch
+under-reads the true pitch, and its error tracks the expression.
 
 The MediaPipe networks also report a relative depth per point. Aligning the rig's neutral
-landmark vertices to those 3D points (orthogonal Procrustes, :func:`network_rotation`) gives
-a second rotation estimate, with other errors: its changes follow the true ones more closely
-(pitch gain 0.7-0.95, mostly about 0.9), but its absolute orientation carries the network's
-own idea of a frontal face, a bias of 1-2 degrees. The network sees the face as the image
-shows it, along the ray from the camera to the head, so the estimate is turned from that ray
-to the optical axis (:func:`ray_rotation`).
+landmark vertices to those 3D points (orthogonal Procrustes, :func:`network_rotation`) gives a
+second estimate with other errors: its changes follow the truth more closely, but its absolute
+orientation carries the network's own idea of a frontal face. The network sees the face along
+the ray from the camera, so the estimate is turned from that ray to the optical axis
+(:func:`ray_rotation`). Expressions bias it too (it is the rig's *neutral* fitted to an
+expressive face), but differently, so :func:`fuse_rotations` averages the two per frame
+(chordal mean, equal weights), the network's shifted by one constant ``offset`` onto the fit's
+over the calibration frames (:func:`rotation_offset`); :func:`fuse_pose` applies it to
+``(T, 6)`` poses, keeping the fitted face's centre where the fit put it. The numbers behind
+each choice: docs/tracking.md, "Head rotation: the fit's and the network's 3D points', fused".
 
-:func:`fuse_rotations` keeps the best of both: the network's rotation, shifted by one constant
-``offset`` that takes it onto the fit's on average over the calibration frames
-(:func:`rotation_offset`), is averaged with the fit's per frame (chordal mean, equal weights).
-On the known-truth benchmark this takes the mean rotation error from 1.61 to 1.30 degrees over
-8 takes (``docs/tracking.md``). :func:`fuse_pose` applies it to ``(T, 6)`` poses, moving the
-translation so that the fitted face's centre stays where the fit put it.
-
-The network's rotation is that of the rig's *neutral* fitted to an expressive face, so
-expressions bias it too; averaged with the fit's, the two sets of errors partly cancel. For
-landmarks without the networks' errors (exact projections of a rig, markers) the fit's
-rotation alone is the better one: ``track(..., rotation="fit")``.
-
-Live tracking, one frame at a time and causally, uses the NumPy twin
-:class:`~torchface.video.fitting.frame_fit.FrameRotation` (its offset the running mean so far).
-
-All functions are batched, differentiable where SVD is, and follow their inputs' dtype and
-device.
+For landmarks without the networks' errors (exact projections of a rig, markers) the fit's
+rotation alone is the better one: ``track(..., rotation="fit")``. Live tracking uses the NumPy
+twin :class:`~torchface.video.fitting.frame_fit.FrameRotation` (its offset the running mean so
+far). All functions are batched, differentiable where SVD is, and follow their inputs' dtype
+and device.
 """
 
 from __future__ import annotations
@@ -43,9 +34,8 @@ from torchface.geometry.camera import axis_angle_to_matrix, matrix_to_axis_angle
 __all__ = ["FUSION_WEIGHT", "MIN_POINTS", "fuse_pose", "fuse_rotations", "network_rotation",
            "project_to_rotation", "ray_rotation", "rotation_offset"]
 
-#: the network rotation's share in the fused one (chosen on the read-out's training renders,
-#: not on the benchmark: 0.5 gave the least error there after a constant offset, 1.33 degrees
-#: against 1.49 for the fit alone and 1.55 for the network alone)
+#: the network rotation's share in the fused one: the least error on the read-out's training
+#: renders, not chosen on the benchmark (docs/tracking.md, sixth pass)
 FUSION_WEIGHT = 0.5
 #: frames with fewer points that have a finite depth keep the fit's rotation
 MIN_POINTS = 32
@@ -107,8 +97,8 @@ def ray_rotation(centre: Tensor) -> Tensor:
     camera-frame point ``centre (B, 3)`` (rig units; the face is at ``z < 0``).
 
     :func:`fuse_pose` takes the ray to the rig frame's origin (the pose's translation; for the
-    ICT rig the middle of the head): on the benchmark renders that did better than the ray to
-    the face's landmark centroid, 10 cm in front of it (1.35 against 1.46 degrees on take 1)."""
+    ICT rig the middle of the head), which did better than the ray to the face's landmark
+    centroid (docs/tracking.md, "Head rotation: the fit's and the network's 3D points', fused")."""
     ray = centre / centre.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     axis = torch.stack([ray[:, 1], -ray[:, 0], torch.zeros_like(ray[:, 0])], -1)  # -z x ray
     s = axis.norm(dim=-1)

@@ -114,25 +114,23 @@ def jitter(weights, face_found=None) -> float:
 class OneEuroFilter:
     r"""Causal smoothing for live input: the One-Euro filter (Casiez, Roussel & Vogel, CHI 2012).
 
-    An exponential low-pass whose cut-off rises with the signal's speed: steady values are
-    smoothed hard (little jitter), fast movements pass with little lag. Per channel, for a
-    sample ``x_t`` after ``dt`` seconds::
+    Per channel, a sample ``x_t`` after ``dt`` seconds, ``a(fc) = 1 / (1 + 1 / (2 pi fc dt))``::
 
-        alpha(fc) = 1 / (1 + 1 / (2 pi fc dt))
-        dx_t  = alpha(d_cutoff) (x_t - z_{t-1}) / dt + (1 - alpha(d_cutoff)) dx_{t-1}
-        fc_t  = min_cutoff + beta |dx_t|
-        z_t   = alpha(fc_t) x_t + (1 - alpha(fc_t)) z_{t-1}
+        dx_t = a(d_cutoff) (x_t - z_{t-1}) / dt + (1 - a(d_cutoff)) dx_{t-1}
+        z_t  = a(fc_t) x_t + (1 - a(fc_t)) z_{t-1},    fc_t = min_cutoff + beta |dx_t|
 
-    Output ``t`` depends on samples ``<= t`` only. The lag of a slowly moving signal is the
-    low-pass time constant ``1 / (2 pi min_cutoff)``: ``latency`` sets ``min_cutoff`` from that
-    budget (the default 1/30 s: one frame at 30 frames/s).
+    a low-pass whose cut-off rises with speed (steady values smoothed hard, fast moves pass with
+    little lag); output ``t`` depends on samples ``<= t`` only.
 
     Args:
-        latency: lag budget in seconds at rest (sets ``min_cutoff = 1 / (2 pi latency)``);
-            ignored when ``min_cutoff`` is given.
+        latency: lag budget in seconds at rest, the low-pass time constant (sets ``min_cutoff =
+            1 / (2 pi latency)``; default 1/30 s); ignored when ``min_cutoff`` is given.
         min_cutoff: cut-off frequency at rest, Hz.
         beta: how fast the cut-off rises with speed (per unit of ``|dx/dt|``).
         d_cutoff: cut-off of the speed estimate, Hz.
+
+    Raises:
+        ValueError: ``latency``, ``min_cutoff`` or ``d_cutoff`` not positive, or ``beta < 0``.
 
     Example:
         >>> f = OneEuroFilter(latency=0.05)

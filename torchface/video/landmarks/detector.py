@@ -237,24 +237,22 @@ class FaceMesh:
 
 
 class FaceTracker:
-    """468 face-mesh landmarks frame after frame, as MediaPipe's face-mesh graph does it.
+    """Face-mesh landmarks (478 or 468) frame after frame, as MediaPipe's face-mesh graph does.
 
     The detector runs on the first frame and whenever the face is lost; otherwise the crop
-    follows the previous frame's landmarks (rotated by the eye-corner line 33 -> 263), which is
-    both faster and steadier than detecting every frame.
+    follows the previous frame's landmarks (rotated by the eye-corner line 33 -> 263), which
+    is faster and steadier than detecting every frame.
 
     Args:
         models_dir: model cache folder (default ``$TORCHFACE_HOME/models``, ...).
         min_detection_score: BlazeFace confidence to accept a face (MediaPipe: 0.5).
-        min_tracking_score: face-mesh score below which the face counts as lost and the
-            detector runs again (MediaPipe: 0.5).
+        min_tracking_score: face-mesh score below which the face is lost and the detector runs
+            again (MediaPipe: 0.5).
         static: treat every call as a new image (always detect; for unrelated photos).
         haar_fallback: when BlazeFace finds nothing, try OpenCV's Haar cascade boxes as crops
-            (faces too small or too large for the short-range detector); a face counts only if
-            the face mesh scores it above ``min_tracking_score``.
+            (faces too small or large for it), kept if the mesh scores above the tracking score.
         num_threads: OpenCV threads (default: leave OpenCV's setting).
-        model: landmark network, ``"auto"`` (478 points where installed, else 468), ``"478"``
-            or ``"468"`` (:func:`landmark_model`).
+        model: ``"auto"`` (478 points where installed, else 468), ``"478"`` or ``"468"``.
 
     Attributes:
         num_landmarks: 468 or 478; scheme: ``"mediapipe468"`` or ``"mediapipe478"``.
@@ -262,11 +260,7 @@ class FaceTracker:
     Raises:
         ModelNotInstalledError: the models are not installed (run ``torchface models install``).
 
-    Example:
-        >>> tracker = FaceTracker()                     # doctest: +SKIP
-        >>> face = tracker(frame_bgr)                   # doctest: +SKIP
-        >>> face.landmarks.shape if face else None      # doctest: +SKIP
-        (468, 3)
+    Example: ``FaceTracker()(frame_bgr)``: a :class:`FaceMesh` (``(478, 3)`` landmarks) or ``None``.
     """
 
     def __init__(
@@ -286,9 +280,9 @@ class FaceTracker:
         self.mesh = landmark_model(models_dir, model)
         self.num_landmarks = self.mesh.num_landmarks
         self.scheme = f"mediapipe{self.num_landmarks}"
-        # on a fresh detector box the 478 network is less reliable than the 468 mesh (it
-        # passes a non-face of face_noface.mov the mesh scores 0.05, and misses small faces
-        # of multi_face.jpg): the mesh confirms a new face and refines its crop first
+        # on a fresh detector box the 468 mesh is the more reliable judge of a face: it
+        # confirms a new face and refines its crop first (docs/tracking.md, "Measurements
+        # and history")
         self._confirm = (FaceMeshModel(models_dir)
                          if isinstance(self.mesh, FaceLandmarkerModel) else None)
         self.min_tracking_score = float(min_tracking_score)

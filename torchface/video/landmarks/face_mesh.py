@@ -7,9 +7,9 @@ Two TFLite models (see :mod:`torchface.video.landmarks.models`), read with
   ``(x, y, z)`` in crop pixels and a face-presence logit.
 * **FaceLandmarker's landmark network** (:class:`FaceLandmarkerModel`, optional): a 256 x 256
   RGB crop in ``[0, 1]`` -> 478 x ``(x, y, z)`` (the 468 mesh points in the same order, then
-  5 + 5 iris points) and a face-presence logit. Its eyelids close on a blink (lid gap down to
-  10-25 % of the open gap on rendered faces) where the 468 model's stay more than half open,
-  so it is the default where it is installed (:func:`landmark_model`).
+  5 + 5 iris points) and a face-presence logit. Its eyelids close on a blink where the 468
+  model's stay open (docs/tracking.md, "Measurements and history"), so it is the default
+  where it is installed (:func:`landmark_model`).
 
 The crop is a :class:`Roi`: a square, rotated so the eye line is level. Blobs go in as NCHW;
 outputs are picked by size (or by name), because their order differs between OpenCV versions.

@@ -12,24 +12,14 @@ Three schemes:
   irises follow the gaze, not the rig's shapes, so no rig vertex is given to them.
 
 :func:`scheme_vertices` answers, for a rig and a scheme, which points of the scheme are used and
-which rig vertex each one moves. For ``mediapipe468`` the answer is (first that applies):
-
-(the same for ``mediapipe478``, with its own model and ``rig.landmarks["mediapipe478"]``)
-
-1. the rig's own ``rig.landmarks["mediapipe468"]`` (468 vertex ids), if it has them;
-2. ``method="render"``: the face-mesh model itself places its points on the rig. The rig's
-   neutral is rendered frontally (pinhole camera, Phong shading, :mod:`torchface.render`), the
-   model runs on the render (crop refined from its own output, as when tracking), and every
-   point takes the nearest vertex that is visible in the render (z-buffer test) within 3 % of
-   the face height; points with no vertex that near (e.g. off the mesh) are left out. The
-   result is computed once per rig and cached, in memory and on disk
-   (``$TORCHFACE_HOME/cache`` or ``~/.cache/torchface/cache``, keyed by a hash of the rig's
-   neutral, triangles and the model file).
-3. ``method="ibug68"``: only the 68 points of :data:`MEDIAPIPE_TO_IBUG68`, each on the rig's
-   ``ibug68`` vertex.
-
-``method="auto"`` (default) picks 2 when the rig has triangles and the models are installed,
-else 3 (with a warning).
+which rig vertex each one moves. For ``mediapipe468`` (and ``mediapipe478``, with its own network
+and ``rig.landmarks["mediapipe478"]``) the answer is, first that applies: the rig's own
+``rig.landmarks["mediapipe468"]``; ``method="render"``, the network's own points placed on a
+frontal render of the rig's neutral, each on the nearest visible vertex, cached per rig in memory
+and on disk (:func:`mediapipe_correspondence`); ``method="ibug68"``, the 68 points of
+:data:`MEDIAPIPE_TO_IBUG68` on the rig's ``ibug68`` vertices. ``method="auto"`` (default) renders
+when the rig has triangles and the models are installed, else takes the 68 (with a warning).
+The procedure, and why it is made this way: ``docs/landmarks.md``, "Schemes and the rig".
 """
 
 from __future__ import annotations
@@ -266,7 +256,9 @@ def mediapipe_correspondence(rig, models_dir=None, *, cache: bool = True,
                              scheme: str = "mediapipe468") -> dict:
     """Place MediaPipe's face-mesh points on a rig by running the model on its render.
 
-    See the module docstring (``method="render"``) for the procedure.
+    Each point takes the nearest vertex visible in the render within 3 % of the face height
+    (others are left out); cached in memory and under :func:`default_cache_dir`, keyed by the
+    rig's neutral, triangles and the model file (``docs/landmarks.md``, "Schemes and the rig").
 
     Args:
         rig: a :class:`~torchface.core.rig.BlendshapeRig` with triangles (``rig.faces``).

@@ -65,14 +65,12 @@ class LiveTracker:
         latency: the One-Euro filter's lag budget at rest, seconds (0: no filter).
         beta: the filter's speed coefficient.
         calibration_frames: face frames after which the neutral is estimated again and fixed.
-        tracker: landmark tracker (default
-        :class:`~torchface.video.landmarks.detector.FaceTracker`).
+        tracker: landmark tracker (default a new :class:`~torchface.video.FaceTracker`).
         focal, lam, gamma, iterations, scheme: as for :func:`torchface.video.tracking.tracker.track`
             (``iterations`` alternations on a face's first frame).
-        warm_start: after a face's first frame, the joint fit started from the previous
-            frame's result, in NumPy (:class:`~torchface.video.fitting.frame_fit.FrameFit`: the
-            solver's fit for one frame, about 4 times faster than torch's on one frame;
-            ``False``: the solver's fit from scratch every frame).
+        warm_start: after a face's first frame, the solver's fit in NumPy started from the
+            previous frame's result (:class:`~torchface.video.fitting.frame_fit.FrameFit`, the
+            faster; ``False``: the solver's fit from scratch every frame).
         threads: torch threads while a frame is solved (one frame's matrices are small: more
             threads only add synchronisation; ``None`` leaves torch's setting).
         rotation: ``"fused"`` (default: for the MediaPipe scheme, once calibrated, the fit's

@@ -2,12 +2,11 @@
 
 * :func:`detect_faces`: BlazeFace on the whole frame and on four overlapping quarter tiles.
   The short-range detector sees a 128 x 128 letterboxed copy of the frame, so a group photo's
-  small faces fall below its threshold on the whole frame (py-feat's ``multi_face.jpg``: 3 of
-  5 at score 0.5); on quarters each face is twice as large. Duplicates are merged by IoU.
+  small faces fall below its threshold on the whole frame (docs/tracking.md, "Measurements and
+  history"); on quarters each face is twice as large. Duplicates are merged by IoU.
 * :class:`MultiFaceTracker`: the face mesh per face, each face's crop following its own
   previous landmarks (as :class:`~torchface.video.landmarks.detector.FaceTracker` does for one
-  face);
-  the detector runs again every ``detect_every`` frames and whenever a face is lost, and a
+  face); the detector runs again every ``detect_every`` frames and whenever a face is lost, and a
   detection that overlaps a tracked face (IoU of the boxes above ``iou_match``) is that face.
   A new face gets the next id; ids of the first frame go left to right. Faces that drift onto
   one another are merged (the older id stays).
