@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from torchface.core.fit import fit_weights  # noqa: E402
-from torchface.io.gltf import write_morph_gltf  # noqa: E402
+from torchface.io.gltf_write import write_morph_gltf  # noqa: E402
 from torchface.io.obj import write_obj  # noqa: E402
 from torchface.io.rigs import load_rig  # noqa: E402
 from torchface.retarget.intermediate import IntermediateSpace  # noqa: E402

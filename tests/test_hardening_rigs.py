@@ -231,7 +231,7 @@ def test_obj_folder_sized_before_its_shapes_are_parsed(tmp_path, monkeypatch):
 
 # -- glTF: accessors and buffers sized before a buffer is decoded ------------------------------
 def _glb(tmp_path) -> Path:
-    from torchface.io.gltf import write_morph_gltf
+    from torchface.io.gltf_write import write_morph_gltf
 
     v = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0.1, 0.1, 0.01]])
     d = np.zeros((2, 4, 3))

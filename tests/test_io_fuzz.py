@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from torchface.core.rig import BlendshapeRig
-from torchface.io.gltf import write_morph_gltf
+from torchface.io.gltf_write import write_morph_gltf
 from torchface.io.rigs import load_rig
 
 V = 6

@@ -8,7 +8,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from torchface.io.gltf import gltf_meshes, read_gltf_rig, write_morph_gltf
+from torchface.io.gltf import gltf_meshes, read_gltf_rig
+from torchface.io.gltf_write import write_morph_gltf
 from torchface.io.rigs import load_rig
 
 #: a node transform: rotation, uniform scale 2, translation (metres)

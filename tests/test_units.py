@@ -8,7 +8,7 @@ import warnings
 
 import pytest
 
-from torchface.io.gltf import write_morph_gltf
+from torchface.io.gltf_write import write_morph_gltf
 from torchface.io.obj import write_obj
 from torchface.io.rig_checks import check_units
 from torchface.io.rigs import load_rig
