@@ -299,32 +299,27 @@ def solve_box_qp(
 ) -> Tensor:
     r"""Solve ``min_w 0.5 w^T (Q + diag(shift)) w + q^T w  s.t.  lower <= w <= upper``, exactly.
 
-    Batched over the rows of ``q``.
-
     Args:
         Q: ``(N, N)`` shared or ``(B, N, N)`` per-row symmetric positive (semi-)definite matrix.
-        q: ``(N,)`` or ``(B, N)`` linear term.
-        lower, upper: bounds: ``None`` (unbounded), a float, or a tensor broadcastable to
-            ``(B, N)``.
+        q: ``(N,)`` or ``(B, N)`` linear term, one problem per row.
+        lower, upper: ``None`` (unbounded), a float, or a tensor broadcastable to ``(B, N)``.
         shift: optional ``(B,)`` per-row ridge added to ``Q``'s diagonal (the ``2 lam gamma``
             of a gamma sweep: one shared ``Q`` serves every gamma).
-        init: ``(B, N)`` starting point (clipped to the box; e.g. the previous frame). With a
-            shared ``Q``, ``warm_iters`` ADMM steps from it (or from zero) guess the active
-            set; with per-row ``Q`` the guess is ``init`` itself.
+        init: ``(B, N)`` starting point (clipped to the box; e.g. the previous frame); with
+            per-row ``Q`` it is the first guess of the active set.
+        warm_iters: with a shared ``Q``, ADMM steps from ``init`` (or 0) that guess it.
         max_iter: pivoting iterations (sparse problems take 2-10).
         tol: relative tolerance of the KKT test on the gradient.
 
     Returns:
-        ``(B, N)`` (or ``(N,)`` for an unbatched ``q``) minimiser, dtype/device of ``q``.
-        Differentiable w.r.t. ``Q``, ``q`` and ``shift`` (implicit differentiation on the
-        active set).
+        ``(B, N)`` (``(N,)`` for an unbatched ``q``) minimiser, dtype/device of ``q``,
+        differentiable w.r.t. ``Q``, ``q``, ``shift`` (implicit differentiation on the active set).
 
     Raises:
         ValueError: inconsistent shapes or ``lower > upper``.
 
     Example:
-        >>> Q = torch.tensor([[2.0, 0.0], [0.0, 2.0]])
-        >>> solve_box_qp(Q, torch.tensor([-1.0, 1.0]), 0.0, 1.0)
+        >>> solve_box_qp(2 * torch.eye(2), torch.tensor([-1.0, 1.0]), 0.0, 1.0)
         tensor([0.5000, 0.0000])
     """
     if Q.ndim not in (2, 3) or Q.shape[-1] != Q.shape[-2]:

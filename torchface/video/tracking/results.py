@@ -18,27 +18,23 @@ class TrackInfo:
     """The facts of one tracking run, known before its first chunk.
 
     Attributes:
-        fps: frames per second; length: frame count of the source (a video's may be
-            approximate; 0 when unknown).
-        image_size: ``(W, H)`` pixels.
+        fps: frames per second; length: the source's frame count (a video's may be approximate;
+            0 when unknown); image_size: ``(W, H)`` pixels.
         scheme: landmark scheme fitted (``"ibug68"``, ``"mediapipe468"``, ``"mediapipe478"``).
         camera: ``(3, 3)`` intrinsics used (:mod:`torchface.geometry.camera`).
         focal_source: where the focal length came from: ``"given"``, ``"file"`` (the
             landmark file's intrinsics), ``"estimated"`` (from the sequence) or ``"default"``.
-        margin: frames of look-ahead the smoother needs.
         neutral: ``(K, 3)`` the person's neutral landmarks (rig frame, rig units).
         neutral_frames: the frames the neutral was estimated from (``None``: given).
-        neutral_activation: how expressive those frames still look against the rig's
-            neutral (sum of fitted weights; large: the clip may hold no neutral face).
-        solver: the :class:`~torchface.video.fitting.solver.SequenceSolver` (camera,
-        correspondence).
+        neutral_activation: those frames' mean summed weights against the rig's neutral
+            (large: the clip may hold no neutral face); margin: the smoother's look-ahead, frames.
+        solver: the :class:`~torchface.video.fitting.solver.SequenceSolver` (camera, points).
         readout: whether the learned read-out (:mod:`torchface.video.fitting.readout`) gave the
             weights: ``"on"``, or ``"off"`` / ``"off: <why>"``.
         readout_reference: the person's neutral in the read-out's terms
             (:class:`~torchface.video.fitting.readout.ReadoutReference`; ``None`` when off).
-        rotation: where the head rotation came from: ``"fused"`` (the fit's and the
-            network's 3D points', :mod:`torchface.video.fitting.orientation`), or ``"fit"`` /
-            ``"fit: <why>"``.
+        rotation: where the head rotation came from: ``"fused"`` (the fit's and the network's
+            3D points', :mod:`~torchface.video.fitting.orientation`), ``"fit"``, ``"fit: <why>"``.
         rotation_offset: ``(3, 3)`` float64, the fused rotation's offset (``None`` when off).
         calibration: the run's :class:`~torchface.video.tracking.calibration.Calibration`
             (what ``track_state.npz`` holds; pass it to another run as ``calibration=``).
