@@ -256,12 +256,7 @@ def gltf_meshes(path) -> list[tuple[str, int, int]]:
     for i, m in enumerate(r.g.meshes or []):
         prims = m.primitives or []
         n_t = len(prims[0].targets or []) if prims else 0
-        n_v = 0
-        for p in prims:
-            pos = getattr(p.attributes, "POSITION", None)
-            if isinstance(pos, int) and 0 <= pos < len(r.g.accessors or []):
-                n_v += int(r.g.accessors[pos].count or 0)
-        out.append((m.name or f"mesh{i}", n_t, n_v))
+        out.append((m.name or f"mesh{i}", n_t, _mesh_vertices(r, m)))
     return out
 
 
@@ -310,61 +305,22 @@ def read_gltf_rig(path, *, mesh: str | None = None, max_bytes: int | None = None
 
 
 def _read(r: _Reader, p: Path, mesh: str | None, dtype: np.dtype) -> dict:
+    """The arrays of the chosen mesh of ``r`` (what :func:`read_gltf_rig` returns)."""
     meshes = r.g.meshes or []
-    listing = []
-    for i, m in enumerate(meshes):
-        prims = m.primitives or []
-        n_t = len(prims[0].targets or []) if prims else 0
-        listing.append((i, m.name or f"mesh{i}", n_t))
+    listing = _mesh_listing(meshes)
     if mesh is not None:
-        hits = [i for i, name, _ in listing if name == mesh]
-        if not hits:
-            r.fail(f"no mesh named {mesh!r} (meshes: "
-                   f"{', '.join(f'{n} ({t} targets)' for _, n, t in listing) or 'none'})")
-        mi = hits[0]
-        if listing[mi][2] == 0:
-            r.fail(f"mesh {mesh!r} has no morph targets (a rig needs them)")
+        mi = _named_mesh(r, listing, mesh)
     else:
-        with_targets = [x for x in listing if x[2] > 0]
-        if not with_targets:
-            r.fail(f"no mesh has morph targets ({len(listing)} meshes: "
-                   f"{', '.join(n for _, n, _ in listing) or 'none'}); a glTF rig keeps its "
-                   "expressions as morph targets")
-
-        def nverts(i):
-            tot = 0
-            for pr in meshes[i].primitives or []:
-                pos = getattr(pr.attributes, "POSITION", None)
-                if isinstance(pos, int) and 0 <= pos < len(r.g.accessors or []):
-                    tot += int(r.g.accessors[pos].count or 0)
-            return tot
-
-        mi = max(with_targets, key=lambda x: (x[2], nverts(x[0])))[0]
-        rivals = [n for i, n, t in with_targets if i != mi and t == listing[mi][2]]
-        if rivals:
-            warnings.warn(f"{p}: meshes {rivals} have as many morph targets as "
-                          f"{listing[mi][1]!r}, which is read; pass mesh=NAME (--mesh) to "
-                          "choose", stacklevel=3)
+        mi = _busiest_mesh(r, p, listing)
     m = meshes[mi]
     mname = listing[mi][1]
     n_t = listing[mi][2]
     prims = m.primitives or []
     if not prims:
         r.fail(f"mesh {mname!r} has no primitives")
-    # the rig's size from the accessors' counts, before any buffer is decoded
-    accs = r.g.accessors or []
-    counts = []
-    for k, pr in enumerate(prims):
-        pos = getattr(pr.attributes, "POSITION", None)
-        n = accs[pos].count if isinstance(pos, int) and 0 <= pos < len(accs) else 0
-        if not isinstance(n, (int, type(None))) or isinstance(n, bool):
-            r.fail(f"mesh {mname!r} primitive {k} POSITION: accessor {pos} has count {n!r}")
-        counts.append(max(int(n or 0), 0))
+    counts = _position_counts(r, prims, mname)
     n_v = sum(counts)
-    nbytes = (n_t + 1) * n_v * 3 * dtype.itemsize
-    if nbytes > r.max_bytes:
-        raise too_large(p, f"mesh {mname!r} declares {n_t} morph targets of {n_v} vertices:",
-                        nbytes, r.max_bytes, f" as {dtype.name}")
+    _check_rig_size(r, p, mname, n_t, n_v, dtype)
     M = _world_matrix(r.g, mi)
     if not np.isfinite(M).all():
         r.fail(f"the node transform of mesh {mname!r} has NaN or Inf")
@@ -374,49 +330,9 @@ def _read(r: _Reader, p: Path, mesh: str | None, dtype: np.dtype) -> dict:
     base = 0
     for k, pr in enumerate(prims):
         where = f"mesh {mname!r} primitive {k}"
-        targets = pr.targets or []
-        if len(targets) != n_t:
-            r.fail(f"{where} has {len(targets)} morph targets, primitive 0 has {n_t}")
-        pos_i = getattr(pr.attributes, "POSITION", None)
-        if pos_i is None:
-            r.fail(f"{where} has no POSITION attribute")
-        v = r.accessor(pos_i, what=f"{where} POSITION")
-        if len(v) != counts[k]:
-            r.fail(f"{where} POSITION has {len(v)} vertices, its accessor declares {counts[k]}")
-        if v.shape[1] != 3:
-            r.fail(f"{where} POSITION must be VEC3, got width {v.shape[1]}")
-        mode = 4 if pr.mode is None else int(pr.mode)
-        if pr.indices is not None:
-            idx = r.accessor(pr.indices, what=f"{where} indices").reshape(-1).astype(np.int64)
-        else:
-            idx = np.arange(len(v), dtype=np.int64)
-        if mode == 4:
-            if len(idx) % 3:
-                r.fail(f"{where}: {len(idx)} triangle indices, not a multiple of 3")
-            f = idx.reshape(-1, 3)
-        elif mode in (5, 6) and len(idx) >= 3:
-            j = np.arange(len(idx) - 2)
-            if mode == 5:  # strip: every other triangle flipped to keep the winding
-                f = np.stack([idx[j], idx[j + 1 + (j % 2)], idx[j + 2 - (j % 2)]], 1)
-            else:
-                f = np.stack([np.full_like(j, idx[0]), idx[j + 1], idx[j + 2]], 1)
-        else:
-            r.fail(f"{where} has mode {mode} (points or lines): a rig needs triangles")
-        if f.size and (f.min() < 0 or f.max() >= len(v)):
-            r.fail(f"{where}: triangle indices outside 0..{len(v) - 1}")
-        rows = slice(base, base + len(v))
-        for ti_, tgt in enumerate(targets):
-            ti = tgt.get("POSITION") if isinstance(tgt, dict) else getattr(tgt, "POSITION", None)
-            if ti is None:
-                continue  # a target that moves only normals or colours
-            dt = r.accessor(ti, what=f"{where} target {ti_} POSITION", expect=len(v))
-            if dt.shape != v.shape:
-                r.fail(f"{where} target {ti_} POSITION has {dt.shape[0]} x {dt.shape[1]} "
-                       f"values, the base mesh {v.shape[0]} x 3")
-            dt = dt @ A.T
-            if not np.isfinite(dt).all():
-                r.fail(f"mesh {mname!r} has NaN or Inf positions")
-            stack.put((ti_, rows), dt)
+        v = _primitive_positions(r, pr, where, n_t, counts[k])
+        f = _primitive_triangles(r, pr, where, len(v))
+        _put_targets(r, pr, where, v, A, mname, stack, slice(base, base + len(v)))
         verts.append(v)
         tris.append(f + base)
         base += len(v)
@@ -427,3 +343,134 @@ def _read(r: _Reader, p: Path, mesh: str | None, dtype: np.dtype) -> dict:
     neutral = stack.cast(neutral)
     return {"neutral": neutral, "deltas": stack.array, "faces": faces,
             "names": _target_names(m, n_t), "mesh": mname}
+
+
+def _mesh_listing(meshes) -> list[tuple[int, str, int]]:
+    """``(index, name, morph target count)`` of each mesh (the first primitive's targets)."""
+    listing = []
+    for i, m in enumerate(meshes):
+        prims = m.primitives or []
+        n_t = len(prims[0].targets or []) if prims else 0
+        listing.append((i, m.name or f"mesh{i}", n_t))
+    return listing
+
+
+def _mesh_vertices(r: _Reader, m) -> int:
+    """The vertex count a mesh's primitives' ``POSITION`` accessors declare together."""
+    tot = 0
+    for pr in m.primitives or []:
+        pos = getattr(pr.attributes, "POSITION", None)
+        if isinstance(pos, int) and 0 <= pos < len(r.g.accessors or []):
+            tot += int(r.g.accessors[pos].count or 0)
+    return tot
+
+
+def _named_mesh(r: _Reader, listing, mesh: str) -> int:
+    """The index of the mesh named ``mesh``, which must have morph targets."""
+    hits = [i for i, name, _ in listing if name == mesh]
+    if not hits:
+        r.fail(f"no mesh named {mesh!r} (meshes: "
+               f"{', '.join(f'{n} ({t} targets)' for _, n, t in listing) or 'none'})")
+    mi = hits[0]
+    if listing[mi][2] == 0:
+        r.fail(f"mesh {mesh!r} has no morph targets (a rig needs them)")
+    return mi
+
+
+def _busiest_mesh(r: _Reader, p: Path, listing) -> int:
+    """The index of the mesh with the most morph targets (then vertices), warning of ties."""
+    meshes = r.g.meshes or []
+    with_targets = [x for x in listing if x[2] > 0]
+    if not with_targets:
+        r.fail(f"no mesh has morph targets ({len(listing)} meshes: "
+               f"{', '.join(n for _, n, _ in listing) or 'none'}); a glTF rig keeps its "
+               "expressions as morph targets")
+    mi = max(with_targets, key=lambda x: (x[2], _mesh_vertices(r, meshes[x[0]])))[0]
+    rivals = [n for i, n, t in with_targets if i != mi and t == listing[mi][2]]
+    if rivals:
+        # stacklevel: this, _read, read_gltf_rig, its caller
+        warnings.warn(f"{p}: meshes {rivals} have as many morph targets as "
+                      f"{listing[mi][1]!r}, which is read; pass mesh=NAME (--mesh) to "
+                      "choose", stacklevel=4)
+    return mi
+
+
+def _position_counts(r: _Reader, prims, mname: str) -> list[int]:
+    """Each primitive's vertex count as its ``POSITION`` accessor declares it (unread)."""
+    accs = r.g.accessors or []
+    counts = []
+    for k, pr in enumerate(prims):
+        pos = getattr(pr.attributes, "POSITION", None)
+        n = accs[pos].count if isinstance(pos, int) and 0 <= pos < len(accs) else 0
+        if not isinstance(n, (int, type(None))) or isinstance(n, bool):
+            r.fail(f"mesh {mname!r} primitive {k} POSITION: accessor {pos} has count {n!r}")
+        counts.append(max(int(n or 0), 0))
+    return counts
+
+
+def _check_rig_size(r: _Reader, p: Path, mname: str, n_t: int, n_v: int,
+                    dtype: np.dtype) -> None:
+    """Refuse a mesh whose neutral and targets would take more than the cap, before any
+    buffer is decoded."""
+    nbytes = (n_t + 1) * n_v * 3 * dtype.itemsize
+    if nbytes > r.max_bytes:
+        raise too_large(p, f"mesh {mname!r} declares {n_t} morph targets of {n_v} vertices:",
+                        nbytes, r.max_bytes, f" as {dtype.name}")
+
+
+def _primitive_positions(r: _Reader, pr, where: str, n_t: int, count: int) -> np.ndarray:
+    """A primitive's ``(V, 3)`` base ``POSITION`` (checked against its targets and count)."""
+    targets = pr.targets or []
+    if len(targets) != n_t:
+        r.fail(f"{where} has {len(targets)} morph targets, primitive 0 has {n_t}")
+    pos_i = getattr(pr.attributes, "POSITION", None)
+    if pos_i is None:
+        r.fail(f"{where} has no POSITION attribute")
+    v = r.accessor(pos_i, what=f"{where} POSITION")
+    if len(v) != count:
+        r.fail(f"{where} POSITION has {len(v)} vertices, its accessor declares {count}")
+    if v.shape[1] != 3:
+        r.fail(f"{where} POSITION must be VEC3, got width {v.shape[1]}")
+    return v
+
+
+def _primitive_triangles(r: _Reader, pr, where: str, n_v: int) -> np.ndarray:
+    """A primitive's ``(F, 3)`` triangles (triangle lists, strips and fans) of its ``n_v``
+    vertices."""
+    mode = 4 if pr.mode is None else int(pr.mode)
+    if pr.indices is not None:
+        idx = r.accessor(pr.indices, what=f"{where} indices").reshape(-1).astype(np.int64)
+    else:
+        idx = np.arange(n_v, dtype=np.int64)
+    if mode == 4:
+        if len(idx) % 3:
+            r.fail(f"{where}: {len(idx)} triangle indices, not a multiple of 3")
+        f = idx.reshape(-1, 3)
+    elif mode in (5, 6) and len(idx) >= 3:
+        j = np.arange(len(idx) - 2)
+        if mode == 5:  # strip: every other triangle flipped to keep the winding
+            f = np.stack([idx[j], idx[j + 1 + (j % 2)], idx[j + 2 - (j % 2)]], 1)
+        else:
+            f = np.stack([np.full_like(j, idx[0]), idx[j + 1], idx[j + 2]], 1)
+    else:
+        r.fail(f"{where} has mode {mode} (points or lines): a rig needs triangles")
+    if f.size and (f.min() < 0 or f.max() >= n_v):
+        r.fail(f"{where}: triangle indices outside 0..{n_v - 1}")
+    return f
+
+
+def _put_targets(r: _Reader, pr, where: str, v: np.ndarray, A: np.ndarray, mname: str,
+                 stack: ShapeStack, rows: slice) -> None:
+    """A primitive's target displacements, transformed by ``A``, into ``stack``'s ``rows``."""
+    for ti_, tgt in enumerate(pr.targets or []):
+        ti = tgt.get("POSITION") if isinstance(tgt, dict) else getattr(tgt, "POSITION", None)
+        if ti is None:
+            continue  # a target that moves only normals or colours
+        dt = r.accessor(ti, what=f"{where} target {ti_} POSITION", expect=len(v))
+        if dt.shape != v.shape:
+            r.fail(f"{where} target {ti_} POSITION has {dt.shape[0]} x {dt.shape[1]} "
+                   f"values, the base mesh {v.shape[0]} x 3")
+        dt = dt @ A.T
+        if not np.isfinite(dt).all():
+            r.fail(f"mesh {mname!r} has NaN or Inf positions")
+        stack.put((ti_, rows), dt)
