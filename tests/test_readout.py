@@ -4,6 +4,7 @@ head through the real network, a lowered brow that the fit alone does not read."
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -12,6 +13,7 @@ import torch
 
 from tests._render import ict_head_clip, rotation
 from torchface.video.fitting.readout import (
+    MANIFEST_KEY,
     SHIPPED_FILE,
     Readout,
     ReadoutReference,
@@ -119,6 +121,7 @@ def test_applies_to_says_why_not():
                                              model.vertex_ids, ["x", "y", "z"])
     assert "correspondence" in model.applies_to("mediapipe478", model.point_ids,
                                                 model.vertex_ids + 1, model.names)
+    assert model.manifest is None and "not checked" in model.unchecked
 
 
 def test_forward_features_missing_points_and_dtype():
@@ -397,3 +400,152 @@ def test_tracker_fits_the_pose_correction_on_a_real_clip(feat_media, models_dir,
     other = [i for i in range(N) if i not in given]
     assert torch.equal(on.weights[:, other], off.weights[:, other])
     assert (on.weights[:, given] - off.weights[:, given]).abs().max() > 0.01
+
+
+# ------------------------------------------------------------------ the manifest
+
+
+def _fingerprint(rig) -> str:
+    try:
+        from torchface.jobs.outputs import rig_fingerprint
+    except ImportError:  # where the command layer still holds it
+        from torchface.cli._safety import rig_fingerprint
+    return rig_fingerprint(rig)
+
+
+def _with_manifest(src, dst, **change):
+    """A copy of read-out file ``src`` at ``dst`` whose manifest has ``change`` (dotted keys)
+    applied (``None``: the key removed; ``manifest=None``: no manifest at all)."""
+    d = dict(np.load(src))
+    if change.pop("manifest", 1) is None:
+        d.pop(MANIFEST_KEY, None)
+    else:
+        m = json.loads(str(d[MANIFEST_KEY]))
+        for key, value in change.items():
+            *path, last = key.split("__")
+            node = m
+            for p in path:
+                node = node[p]
+            if value is None:
+                node.pop(last)
+            else:
+                node[last] = value
+        d[MANIFEST_KEY] = np.asarray(json.dumps(m))
+    np.savez(dst, **d)
+    return dst
+
+
+def test_shipped_readout_has_a_manifest_for_the_ict_rig_and_its_network():
+    """The shipped file says what it was trained for: the ICT face rig as ``load_rig("ict")``
+    gives it (the same fingerprint as the kit's own ``ict_face.npz``), the 478-point network
+    that ``torchface models install`` pins, its seeds and a penalty per shape."""
+    from torchface import load_rig
+    from torchface.video.landmarks.models import LANDMARKER_FILE, LANDMARKER_SOURCE
+
+    model = Readout.load(SHIPPED_FILE)
+    m = model.manifest
+    assert m is not None and model.unchecked is None
+    rig = load_rig("ict")
+    assert m["rig"]["sha256"] == _fingerprint(rig) and m["rig"]["shapes"] == 53
+    assert m["scheme"] == model.scheme == "mediapipe478"
+    assert m["landmark_model"] == {"file": LANDMARKER_FILE, "sha256": LANDMARKER_SOURCE.sha256}
+    assert m["seeds"] == "200:280" and m["coactivation_seeds"] == "500:560"
+    assert set(m["penalties"]) == set(model.names)
+    assert {s for s, a in m["penalties"].items() if a == 0.01} == {"eyeBlink_L", "eyeBlink_R"}
+    assert m["channels"] == model.channels
+    assert model.applies_to("mediapipe478", model.point_ids, model.vertex_ids, rig.names,
+                            rig_sha256=_fingerprint(rig)) is None
+
+
+def test_shipped_readout_was_trained_on_the_installed_network(models_dir):
+    from torchface.video.landmarks.models import LANDMARKER_FILE, model_sha256
+
+    m = shipped_readout().manifest
+    assert m["landmark_model"]["sha256"] == model_sha256(LANDMARKER_FILE, models_dir)
+
+
+def test_a_readout_for_another_rig_or_network_is_refused(tmp_path):
+    from torchface import load_rig
+
+    rig = load_rig("ict")
+    mine = _fingerprint(rig)
+    other = _with_manifest(SHIPPED_FILE, tmp_path / "other.npz", rig__sha256="0" * 64,
+                           rig__spec="my_avatar.glb")
+    model = Readout.load(other)
+    why = model.applies_to("mediapipe478", model.point_ids, model.vertex_ids, rig.names,
+                           rig_sha256=mine)
+    assert why.startswith("it was trained for another rig: rig sha256 000000000000")
+    assert "my_avatar.glb" in why and mine[:12] in why and "\n" not in why
+    # a rig with other shape names says which rig the file was for
+    why = model.applies_to("mediapipe478", model.point_ids, model.vertex_ids, ["a"] * 53)
+    assert "shape names differ" in why and "my_avatar.glb" in why
+    net = Readout.load(_with_manifest(SHIPPED_FILE, tmp_path / "net.npz",
+                                      landmark_model__sha256="f" * 64))
+    why = net.applies_to("mediapipe478", net.point_ids, net.vertex_ids, rig.names,
+                         rig_sha256=mine, model_sha256="e" * 64)
+    assert why.startswith("it was trained on the landmarks of another network") and \
+        "face_landmarks_detector.tflite sha256 ffffffffffff" in why
+
+
+def test_the_tracker_refuses_a_readout_of_another_network(tmp_path, models_dir):
+    """Through the tracker, which checks the network installed for the scheme."""
+    from torchface import load_rig
+    from torchface.video import LandmarkTrack
+    from torchface.video.tracking.tracker import SequenceTracker
+
+    path = _with_manifest(SHIPPED_FILE, tmp_path / "net.npz", landmark_model__sha256="f" * 64)
+    pts = np.random.default_rng(0).uniform(200, 300, (4, 478, 3))
+    lm = LandmarkTrack(pts, "mediapipe478", 30.0, (640, 480), np.ones(4, bool))
+    with pytest.raises(ValueError, match="does not apply: it was trained on the landmarks of "
+                                         "another network"):
+        SequenceTracker(lm, load_rig("ict"), readout=path)
+    SequenceTracker(lm, load_rig("ict"), readout=SHIPPED_FILE)  # the shipped one applies
+
+
+def test_manifest_is_checked_at_load_and_an_old_file_still_loads(tmp_path):
+    old = Readout.load(_with_manifest(SHIPPED_FILE, tmp_path / "old.npz", manifest=None))
+    assert old.manifest is None and "no manifest" in old.unchecked
+    assert old.scheme == "mediapipe478"
+    assert old.applies_to("mediapipe478", old.point_ids, old.vertex_ids, old.names,
+                          rig_sha256="0" * 64, model_sha256="0" * 64) is None
+    with pytest.raises(ValueError, match="manifest has no 'rig.sha256'"):
+        Readout.load(_with_manifest(SHIPPED_FILE, tmp_path / "a.npz", rig__sha256=None))
+    with pytest.raises(ValueError, match="manifest has no 'penalties'"):
+        Readout.load(_with_manifest(SHIPPED_FILE, tmp_path / "b.npz", penalties=None))
+    with pytest.raises(ValueError, match="penalties are not per shape"):
+        Readout.load(_with_manifest(SHIPPED_FILE, tmp_path / "c.npz",
+                                    penalties={"teeth": 0.1}))
+    with pytest.raises(ValueError, match="format 7"):
+        Readout.load(_with_manifest(SHIPPED_FILE, tmp_path / "d.npz", format=7))
+    with pytest.raises(ValueError, match="scheme 'ibug68'"):
+        Readout.load(_with_manifest(SHIPPED_FILE, tmp_path / "e.npz", scheme="ibug68"))
+    d = dict(np.load(SHIPPED_FILE))
+    d[MANIFEST_KEY] = np.asarray("{not json")
+    np.savez(tmp_path / "f.npz", **d)
+    with pytest.raises(ValueError, match="manifest is not JSON"):
+        Readout.load(tmp_path / "f.npz")
+
+
+def test_manifest_round_trips_and_survives_with_channels(tmp_path):
+    model, _, _ = _toy()
+    m = {"format": 1, "scheme": "mediapipe468", "rig": {"sha256": "ab" * 32, "spec": "toy"},
+         "landmark_model": {"file": "face_landmark.tflite", "sha256": "cd" * 32},
+         "seeds": "1:3", "penalties": {n: 0.0 for n in model.names}}
+    toy = model._copy(manifest=m)
+    assert toy.scheme == "mediapipe468"  # the manifest's
+    toy.save(tmp_path / "t.npz")
+    back = Readout.load(tmp_path / "t.npz")
+    assert back.manifest == m and back.scheme == "mediapipe468"
+    assert back.with_channels("s1").manifest == m
+    assert "scheme" in back.applies_to("mediapipe478", back.point_ids, back.vertex_ids,
+                                       back.names)
+    with pytest.raises(ValueError, match="not the manifest's"):
+        model._copy(manifest=m, scheme="mediapipe478")
+
+
+def test_match_channels_reads_any_arkit_spelling():
+    from torchface.video.fitting.readout import match_channels
+
+    names = ["EyeBlinkLeft", "blendShape1.eyeBlinkRight", "browDown_L", "jawOpen"]
+    assert match_channels(names, "eyeBlink") == names[:2]
+    assert match_channels(names, "brow,jaw") == names[2:]

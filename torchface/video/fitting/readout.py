@@ -1,10 +1,8 @@
 r"""A learned read-out: the weights the fit cannot see, read from what the network reports.
 
 The landmark network's points move with brow lowering, cheek puff or a pucker, but not the way
-the rig's vertices move: fitting the rig's geometry to them reads a lowered brow as nothing, a
-puff as a mouth shape and a wink at about half its depth. How they move instead was measured
-(``benchmarks/landmark_signal.py``) to depend on the face's look: a model of it learned on one
-appearance does not carry over.
+the rig's vertices move, and how they move instead depends on the face's look (measured in
+``benchmarks/landmark_signal.py``; docs/tracking.md), so the rig's geometry alone cannot say.
 
 :class:`Readout` is a ridge regression from three things per frame to the rig's weights:
 
@@ -17,27 +15,20 @@ appearance does not carry over.
 * the **fit's weights**.
 
 The first two have the person's neutral taken out: their mean over the frames the neutral was
-estimated from (:func:`neutral_reference`, made when the tracker calibrates). The regression
-is trained on renders of the ICT FaceKit head under random appearance (skin, brows, lips,
-irises), identity (the kit's 20 identity modes), lighting, background, framing, focal length
-and head motion, with the random expression schedules of the known-truth benchmark, each run
-through the same network and the same fit (``benchmarks/train_readout.py``; no benchmark take
-is among them). It is trained for one rig and correspondence: the ICT face rig with the
-``mediapipe478`` scheme. :func:`shipped_readout` loads the one shipped with the package; its
-coefficients cover all 53 shapes and it gives the six brow shapes, the lids (``eyeBlink``),
-``mouthPucker`` and ``mouthFunnel`` (``channels``; the other shapes keep the fit's weights: on
-a real clip the cheek, jaw and lip-corner channels read shapes the face does not show);
-:meth:`Readout.with_channels` widens it. The lids are fitted on more takes too, whose faces
-also raise their cheeks, squint, sneer and cry with their mouths (without them, the shut eyes
-of a real cry read 0.70; with them 0.91). Pucker and funnel are read from the first two
-feature groups alone (:meth:`Readout.fit`'s ``points_only``): the fit's weights on a real
-laugh come in combinations the renders never show, and a read-out that used them read a
-pucker through the laugh. :meth:`Readout.applies_to` says whether a read-out fits a
-tracking run.
+estimated from (:func:`neutral_reference`, made when the tracker calibrates). It is trained on
+renders of a rig's head under random looks, identities, lighting, framing and head motion,
+each run through the same network and fit (``benchmarks/train_readout.py``; docs/train-readout.md),
+for one rig, one landmark scheme and one landmark network; a file says which in its manifest
+(:attr:`Readout.manifest`), and :meth:`Readout.applies_to` refuses a run of another.
+:func:`shipped_readout` loads the one shipped with the package: the ICT face rig with the
+``mediapipe478`` scheme; its coefficients cover all 53 shapes and it gives the brows, the lids,
+``mouthPucker`` and ``mouthFunnel`` (``channels``; the other shapes keep the fit's weights, which
+read a real clip's cheeks, jaw and lip corners better); :meth:`Readout.with_channels` widens it.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -49,12 +40,29 @@ from torchface.video.landmarks.schemes import EYE_CORNERS, FACE_POINTS
 
 __all__ = ["Readout", "ReadoutReference", "align_3d", "head_direction", "match_channels",
            "neutral_reference", "pose_correction", "readout_features", "shipped_readout",
-           "SHIPPED_FILE"]
+           "MANIFEST_KEY", "MANIFEST_KEYS", "SCHEMES", "SHIPPED_FILE"]
 
 #: the read-out shipped with the package (ICT face rig, ``mediapipe478``)
 SHIPPED_FILE = Path(__file__).parents[1] / "data" / "readout_ict_mediapipe478.npz"
+#: the scheme of a read-out file that does not name one (every file before the manifest)
 SCHEME = "mediapipe478"
+#: the schemes a read-out can read: the MediaPipe networks' (468 face points with depth)
+SCHEMES = ("mediapipe468", "mediapipe478")
+#: the landmark network file of each scheme (:mod:`torchface.video.landmarks.models`)
+SCHEME_MODEL_FILE = {"mediapipe468": "face_landmark.tflite",
+                     "mediapipe478": "face_landmarks_detector.tflite"}
 VERSION = 1
+#: the file's key holding its manifest (JSON), and the manifest's format
+MANIFEST_KEY = "manifest_json"
+MANIFEST_FORMAT = 1
+#: what a manifest must hold (dotted paths): what the loader and :meth:`Readout.applies_to`
+#: check, and what the training chose
+MANIFEST_KEYS = ("format", "scheme", "rig.sha256", "landmark_model.file",
+                 "landmark_model.sha256", "seeds", "penalties")
+#: why a file without a manifest is not checked (:attr:`Readout.unchecked`)
+NO_MANIFEST = ("no manifest (a read-out file older than manifests): the rig and landmark "
+               "network it was trained for are not checked, only its shape names and "
+               "correspondence")
 
 
 def align_3d(points: Tensor, ref: Tensor) -> Tensor:
@@ -75,7 +83,7 @@ def align_3d(points: Tensor, ref: Tensor) -> Tensor:
 def _raw(landmarks: Tensor, fitted: Tensor, point_ids: Tensor, ref3: Tensor):
     """The residual ``(T, K, 2)`` and the aligned points ``(T, 468, 3)``, before the
     neutral is taken out (both over the inter-ocular unit)."""
-    a, b = EYE_CORNERS[SCHEME]
+    a, b = EYE_CORNERS[SCHEME]  # the same points in both MediaPipe schemes
     iod = (landmarks[:, a, :2] - landmarks[:, b, :2]).norm(dim=-1).clamp_min(1e-9)
     res = (landmarks[:, point_ids, :2] - fitted) / iod[:, None, None]
     pts = align_3d(landmarks[:, :FACE_POINTS, :3], ref3)
@@ -138,17 +146,13 @@ def pose_correction(read: Tensor, direction: Tensor, quantile: float = POSE_QUAN
     """The read-out's dependence on the head's direction, within one clip, to take out.
 
     On frames without a shape, the read-out of it still follows the head's pitch and yaw a
-    little, with a slope that differs from person to person (the network moves its points
-    with the head's turn in a way that depends on the face): on the training renders,
-    cross-validated by take, the read-out on frames without a lowered brow correlates with
-    the true pitch by ``|r|`` 0.40 (median), with either sign. For each shape this fits a
-    line from ``direction`` to ``read`` over the frames where the shape reads lowest (below
-    its ``quantile``), which are the ones least likely to hold it; the correction
+    little, with a slope that differs from person to person (so no fixed term in the pose
+    can take it out; docs/tracking.md, "The read-out's pose correction"). For each shape this
+    fits a line from ``direction`` to ``read`` over the frames where the shape reads lowest
+    (below its ``quantile``), which are the ones least likely to hold it; the correction
     ``read - (direction - centre) @ slope`` is then zero on average over those frames.
-    Choosing the frames on the reading itself shrinks the slope somewhat (the frames where
-    the head's turn raises the reading are left out more often); on the training renders,
-    cross-validated, that beat re-choosing them on the line's residual (read-out MAE of the
-    lowered brow 0.075 against 0.080-0.084; 0.090 without a correction).
+    Choosing the frames on the reading itself (not again on the line's residual) won on the
+    training renders.
 
     Args:
         read: ``(T, N)`` the read-out's weights of a clip's frames (before clamping).
@@ -231,12 +235,16 @@ class Readout(nn.Module):
     the features' standardisation; ``coef (F, N)``, ``bias (N,)``; ``point_ids``,
     ``vertex_ids`` ``(K,)`` the correspondence it was trained with. ``names``: the rig's shape
     names (the columns); ``channels``: those it gives (default all; the others keep the fit's
-    weights); ``alpha``: the ridge penalty, ``takes``: training takes.
+    weights); ``alpha``: the ridge penalty, ``takes``: training takes; ``scheme``: the landmark
+    scheme it reads (:data:`SCHEMES`); ``manifest``: what it was trained for and how (a dict,
+    :data:`MANIFEST_KEYS` at least; docs/train-readout.md), or ``None``, :attr:`unchecked`
+    then saying what goes unchecked.
     """
 
     def __init__(self, ref3: Tensor, mean: Tensor, scale: Tensor, coef: Tensor, bias: Tensor,
                  point_ids: Tensor, vertex_ids: Tensor, names, *, alpha: float = 0.0,
-                 takes: int = 0, channels=None) -> None:
+                 takes: int = 0, channels=None, scheme: str | None = None,
+                 manifest: dict | None = None) -> None:
         super().__init__()
         for k, v in (("ref3", ref3), ("mean", mean), ("scale", scale), ("coef", coef),
                      ("bias", bias)):
@@ -256,19 +264,61 @@ class Readout(nn.Module):
             raise ValueError(f"a read-out for {len(self.point_ids)} points and "
                              f"{len(self.names)} shapes needs coef ({F}, {len(self.names)}), "
                              f"got {tuple(self.coef.shape)}")
+        if manifest is not None:
+            check_manifest(manifest, self.names)
+            if scheme is not None and scheme != manifest["scheme"]:
+                raise ValueError(f"scheme {scheme!r} is not the manifest's "
+                                 f"{manifest['scheme']!r}")
+            scheme = manifest["scheme"]
+        #: the landmark scheme it reads
+        self.scheme = SCHEME if scheme is None else str(scheme)
+        if self.scheme not in SCHEMES:
+            raise ValueError(f"a read-out reads one of {SCHEMES}, not {self.scheme!r}")
+        #: what it was trained for and how (``None``: a file from before manifests)
+        self.manifest = manifest
+        #: ``None``, or why its rig and landmark network are not checked (no manifest)
+        self.unchecked = None if manifest is not None else NO_MANIFEST
+
+    def _copy(self, **kw) -> Readout:
+        args = dict(alpha=self.alpha, takes=self.takes, channels=self.channels,
+                    scheme=None if "manifest" in kw else self.scheme,
+                    manifest=self.manifest) | kw
+        return Readout(self.ref3, self.mean, self.scale, self.coef, self.bias, self.point_ids,
+                       self.vertex_ids, self.names, **args)
 
     # ------------------------------------------------------------------ use
-    def applies_to(self, scheme: str, point_ids, vertex_ids, names) -> str | None:
-        """``None`` when this read-out fits a run with this scheme, correspondence and rig
-        shape names; else why not (one line)."""
-        if scheme != SCHEME:
-            return f"it reads the {SCHEME} scheme, not {scheme}"
+    def applies_to(self, scheme: str, point_ids, vertex_ids, names, *,
+                   rig_sha256: str | None = None, model_sha256: str | None = None,
+                   models_dir=None) -> str | None:
+        """``None`` when this read-out fits a run; else why not (one line).
+
+        A run fits when its scheme, the correspondence of the scheme to the rig
+        (``point_ids``, ``vertex_ids``) and the rig's shape ``names`` are the read-out's and,
+        where the read-out has a manifest, its rig and landmark network are the ones it was
+        trained for: ``rig_sha256`` (the rig's fingerprint, ``rig_fingerprint``; not checked
+        when not given) and ``model_sha256`` (the network's file; when not given, the one
+        installed for the scheme in ``models_dir``, not checked where none is).
+        """
+        if scheme != self.scheme:
+            return f"it reads the {self.scheme} scheme, not {scheme}"
+        m = self.manifest
+        if m is not None and rig_sha256 is not None and rig_sha256 != m["rig"]["sha256"]:
+            return (f"it was trained for another rig: rig sha256 {m['rig']['sha256'][:12]}... "
+                    f"({_rig_label(m)}), this rig's is {rig_sha256[:12]}...")
         if list(names) != self.names:
-            return "it was trained for another rig (its shape names differ)"
+            trained = f"; it was trained for {_rig_label(m)}" if m is not None else ""
+            return f"it was trained for another rig (its shape names differ{trained})"
         p = torch.as_tensor(point_ids).cpu().long()
         v = torch.as_tensor(vertex_ids).cpu().long()
         if not (torch.equal(p, self.point_ids.cpu()) and torch.equal(v, self.vertex_ids.cpu())):
             return "it was trained with another correspondence of the scheme to the rig"
+        if m is not None:
+            want, file = m["landmark_model"]["sha256"], m["landmark_model"]["file"]
+            have = model_sha256 if model_sha256 is not None else _installed_sha256(
+                self.scheme, models_dir)
+            if have is not None and have != want:
+                return (f"it was trained on the landmarks of another network: {file} sha256 "
+                        f"{want[:12]}..., this one's is {have[:12]}...")
         return None
 
     def forward(self, landmarks: Tensor, fitted: Tensor, weights: Tensor,
@@ -317,15 +367,13 @@ class Readout(nn.Module):
     @classmethod
     def fit(cls, features: Tensor, targets: Tensor, *, ref3, point_ids, vertex_ids, names,
             alpha: float = 0.01, takes: int = 0, channels=None,
-            points_only=()) -> Readout:
+            points_only=(), scheme: str | None = None, manifest: dict | None = None) -> Readout:
         """Ridge regression of ``targets (n, N)`` on standardised ``features (n, F)``
         (penalty ``alpha * n``), in float64.
 
         ``points_only``: shape names whose regression leaves out the fit's weights (the last
         ``N`` features; their coefficients there are 0): the residual and the 3D points
-        alone. The fit's weights on a real face come in combinations the renders never show
-        (a laugh's smile with an open jaw), which a read-out of the mouth shapes that uses them
-        turns into a pucker.
+        alone (the fit's weights on a real face come in combinations no render shows).
         """
         X = torch.as_tensor(features, dtype=torch.float64)
         Y = torch.as_tensor(targets, dtype=torch.float64)
@@ -346,7 +394,7 @@ class Readout(nn.Module):
             coef[:, cols] = 0.0
             coef[:m, cols] = torch.linalg.solve(A[:m, :m], Z[:, :m].T @ (Y[:, cols] - ym[cols]))
         return cls(ref3, mean, scale, coef, ym, point_ids, vertex_ids, names, alpha=alpha,
-                   takes=takes, channels=channels)
+                   takes=takes, channels=channels, scheme=scheme, manifest=manifest)
 
     def with_channels(self, channels) -> Readout:
         """A copy that gives the shapes named, or starting with a prefix, in ``channels``
@@ -355,24 +403,26 @@ class Readout(nn.Module):
         Raises:
             ValueError: a name or prefix that matches none of its shapes.
         """
-        return Readout(self.ref3, self.mean, self.scale, self.coef, self.bias, self.point_ids,
-                       self.vertex_ids, self.names, alpha=self.alpha, takes=self.takes,
-                       channels=match_channels(self.names, channels))
+        return self._copy(channels=match_channels(self.names, channels))
 
     def save(self, path) -> None:
-        """Write an ``.npz`` (float32)."""
+        """Write an ``.npz`` (float32), with its manifest where it has one."""
         arrays = {k: getattr(self, k).cpu().numpy() for k in
                   ("ref3", "mean", "scale", "coef", "bias", "point_ids", "vertex_ids")}
+        if self.manifest is not None:
+            arrays[MANIFEST_KEY] = np.asarray(json.dumps(self.manifest, sort_keys=True))
         np.savez_compressed(path, names=np.asarray(self.names), alpha=self.alpha,
                             takes=self.takes, version=VERSION, channels=np.asarray(self.channels),
                             **arrays)
 
     @classmethod
     def load(cls, path) -> Readout:
-        """Read a file written by :meth:`save`.
+        """Read a file written by :meth:`save`, checking its manifest (a file without one, from
+        before manifests, loads with :attr:`unchecked` saying so).
 
         Raises:
-            FileNotFoundError: no such file; ValueError: not a read-out file.
+            FileNotFoundError: no such file; ValueError: not a read-out file, or a manifest
+            that is damaged or does not match the file's arrays.
         """
         path = Path(path)
         if not path.is_file():
@@ -382,27 +432,89 @@ class Readout(nn.Module):
                 if int(d["version"]) != VERSION:
                     raise ValueError(f"{path}: read-out version {int(d['version'])}, "
                                      f"this torchface reads {VERSION}")
-                return cls(d["ref3"], d["mean"], d["scale"], d["coef"], d["bias"],
-                           d["point_ids"], d["vertex_ids"], [str(n) for n in d["names"]],
-                           alpha=float(d["alpha"]), takes=int(d["takes"]),
-                           channels=[str(c) for c in d["channels"]])
+                manifest = None
+                if MANIFEST_KEY in d.files:
+                    try:
+                        manifest = json.loads(str(d[MANIFEST_KEY]))
+                    except ValueError as exc:
+                        raise ValueError(f"{path}: its manifest is not JSON ({exc})") from exc
+                try:
+                    return cls(d["ref3"], d["mean"], d["scale"], d["coef"], d["bias"],
+                               d["point_ids"], d["vertex_ids"], [str(n) for n in d["names"]],
+                               alpha=float(d["alpha"]), takes=int(d["takes"]),
+                               channels=[str(c) for c in d["channels"]], manifest=manifest)
+                except ManifestError as exc:
+                    raise ValueError(f"{path}: {exc}") from exc
         except (KeyError, OSError) as exc:
             raise ValueError(f"{path} is not a torchface read-out file ({exc})") from exc
 
 
+class ManifestError(ValueError):
+    """A read-out manifest that lacks what it must hold or does not match the read-out."""
+
+
+def check_manifest(manifest, names) -> None:
+    """Check a read-out's manifest: :data:`MANIFEST_KEYS` present, a known format and
+    scheme, penalties for shapes among ``names``.
+
+    Raises:
+        ManifestError: what is wrong (one line).
+    """
+    if not isinstance(manifest, dict):
+        raise ManifestError(f"its manifest is a {type(manifest).__name__}, not a mapping")
+    for key in MANIFEST_KEYS:
+        node = manifest
+        for part in key.split("."):
+            if not isinstance(node, dict) or part not in node:
+                raise ManifestError(f"its manifest has no {key!r}")
+            node = node[part]
+    if manifest["format"] != MANIFEST_FORMAT:
+        raise ManifestError(f"its manifest is format {manifest['format']!r}, this torchface "
+                            f"reads {MANIFEST_FORMAT}")
+    if manifest["scheme"] not in SCHEMES:
+        raise ManifestError(f"its manifest names the scheme {manifest['scheme']!r}, not one "
+                            f"of {SCHEMES}")
+    pen = manifest["penalties"]
+    unknown = sorted(set(pen) - set(names)) if isinstance(pen, dict) else None
+    if unknown is None or unknown:
+        raise ManifestError(f"its manifest's penalties are not per shape of the read-out "
+                            f"({unknown or pen!r})")
+
+
+def _rig_label(manifest) -> str:
+    rig = manifest["rig"]
+    return f"{rig['spec']}, {rig.get('shapes', '?')} shapes" if rig.get("spec") else \
+        f"{rig['sha256'][:12]}..."
+
+
+def _installed_sha256(scheme: str, models_dir=None) -> str | None:
+    """The sha256 of the landmark network installed for ``scheme``, or ``None`` where none
+    is (or it fails its hash check)."""
+    from torchface.video.landmarks.models import model_sha256
+
+    try:
+        return model_sha256(SCHEME_MODEL_FILE[scheme], models_dir)
+    except (FileNotFoundError, ValueError):
+        return None
+
+
 def match_channels(names, channels) -> list[str]:
     """The shapes of ``names`` (in their order) named, or starting with a prefix, in
-    ``channels`` (a list, or one comma-separated string).
+    ``channels`` (a list, or one comma-separated string); a shape in another ARKit spelling
+    matches by its ARKit name (``eyeBlink`` matches ``EyeBlinkLeft``, ``blendShape1.eyeBlinkLeft``).
 
     Raises:
         ValueError: a name or prefix that matches none of ``names``.
     """
+    from torchface.names import arkit_key
+
     items = channels.split(",") if isinstance(channels, str) else list(channels)
+    bases = {n: (arkit_key(n) or ("",))[0] for n in names}
     chosen: set = set()
     for c in (str(c).strip() for c in items):
         if not c:
             continue
-        hit = {n for n in names if n.startswith(c)}
+        hit = {n for n in names if n.startswith(c) or (bases[n] and bases[n].startswith(c))}
         if not hit:
             raise ValueError(f"read-out channel {c!r} matches none of its shapes")
         chosen |= hit
