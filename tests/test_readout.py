@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -403,6 +406,8 @@ def test_tracker_fits_the_pose_correction_on_a_real_clip(feat_media, models_dir,
 
 
 # ------------------------------------------------------------------ the manifest
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "benchmarks" / "train_readout.py"
 
 
 def _fingerprint(rig) -> str:
@@ -549,3 +554,74 @@ def test_match_channels_reads_any_arkit_spelling():
     names = ["EyeBlinkLeft", "blendShape1.eyeBlinkRight", "browDown_L", "jawOpen"]
     assert match_channels(names, "eyeBlink") == names[:2]
     assert match_channels(names, "brow,jaw") == names[2:]
+
+
+def _script(*args, timeout=120):
+    return subprocess.run([sys.executable, str(SCRIPT), *map(str, args)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_train_script_needs_out_and_keeps_off_the_shipped_file(tmp_path):
+    before = SHIPPED_FILE.read_bytes()
+    r = _script("--help")
+    assert r.returncode == 0 and "--rig" in r.stdout and "--overwrite-shipped" in r.stdout
+    r = _script("--workdir", tmp_path)
+    assert r.returncode == 2 and "--out" in r.stderr
+    r = _script("--workdir", tmp_path, "--out", SHIPPED_FILE)
+    assert r.returncode == 2 and "shipped with the package" in r.stderr
+    assert "--overwrite-shipped" in r.stderr
+    assert SHIPPED_FILE.read_bytes() == before and not any(tmp_path.iterdir())
+
+
+def test_head_parts_of_the_ict_head_are_the_kits_table(ict_head_path):
+    """The training renders' parts, found from the geometry, are the kit's own part table
+    (ICT-FaceKit-README.md), so the ICT read-out trains as it did with the indices written out."""
+    code = (
+        "import json, readout_data as RD, track_known_truth as KT\n"
+        "from torchface import load_rig\n"
+        "print(json.dumps(RD.describe_head(load_rig('ict'), load_rig(KT.DATA / 'ict_head.npz'))))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT / "benchmarks",
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    parts = json.loads(r.stdout.splitlines()[-1])
+    assert parts == {"face": [0, 9408], "skin": [9409, 11247], "mouth_socket": [11248, 13293],
+                     "eye_sockets": [13294, 14061], "gums": [14062, 17038],
+                     "teeth": [17039, 21450], "eyeballs": [[21451, 23020], [23021, 24590]],
+                     "hidden": [24591, 25350], "eyelashes": [25351, 26718], "other": 0}
+
+
+@pytest.mark.slow
+def test_train_script_trains_a_readout_for_another_rig(tmp_path, models_dir):
+    """A tiny training run (one short take, small renders) for a rig that is not the ICT face:
+    its shapes renamed to another ARKit spelling (``eyeBlinkLeft``). The file's manifest names
+    that rig, loads, applies to it and refuses the ICT face."""
+    from torchface import load_rig, save_rig
+
+    rig = load_rig("ict")
+    rig.names = [n.replace("_L", "Left").replace("_R", "Right") for n in rig.names]
+    save_rig(rig, tmp_path / "renamed.npz")
+    rig = load_rig(tmp_path / "renamed.npz")
+    out = tmp_path / "r.npz"
+    r = _script("--rig", tmp_path / "renamed.npz", "--workdir", tmp_path / "w", "--out", out,
+                "--seeds", "200:201", "--coactivation-seeds", "none", "--frames", "36",
+                "--size", "320x240", timeout=600)
+    assert r.returncode == 0, r.stderr
+    model = Readout.load(out)
+    m = model.manifest
+    assert m["rig"]["sha256"] == _fingerprint(rig) and m["seeds"] == "200:201"
+    assert model.names == list(rig.names) and "eyeBlinkLeft" in model.channels
+    assert m["penalties"]["eyeBlinkLeft"] == 0.001 and m["points_only"] == ["mouthFunnel",
+                                                                           "mouthPucker"]
+    assert model.applies_to("mediapipe478", model.point_ids, model.vertex_ids, rig.names,
+                            rig_sha256=_fingerprint(rig)) is None
+    ict = load_rig("ict")
+    assert "another rig" in model.applies_to("mediapipe478", model.point_ids,
+                                             model.vertex_ids, ict.names,
+                                             rig_sha256=_fingerprint(ict))
+    # and the tracker takes it for that rig (the take's own landmarks)
+    from torchface.video import read_landmarks
+    from torchface.video.tracking.tracker import track
+
+    res = track(read_landmarks(tmp_path / "w" / "rand200_auto.landmarks.npz"), rig,
+                readout=out)
+    assert res.info.readout.startswith("on")
