@@ -121,6 +121,46 @@ from torchface.builtin.muscles import action_units  # noqa: E402
 def generate() -> dict:
     """Build the rig. Returns a dict of numpy arrays (the keys of the shipped ``.npz``)."""
     rng = np.random.default_rng(SEED)
+    pts2, tags, faces, eye_curves = _skin_layout(rng)
+    ez = _eye_center_z()
+    skin = _skin_vertices(pts2, ez)
+    n_skin = len(skin)
+    eyes, eye_tris, eye_cols, n_disc = _eyeballs(ez, n_skin)
+    cav, cav_tri = _mouth_cavity(n_skin + sum(len(ev) for ev in eyes))
+    verts = np.concatenate([skin] + eyes + [cav], 0)
+    all_faces = np.concatenate([faces] + eye_tris + [cav_tri], 0)
+    colors = np.concatenate(
+        [np.tile([0.80, 0.66, 0.58], (n_skin, 1))] + eye_cols + [np.tile([0.28, 0.08, 0.09],
+                                                                        (len(cav), 1))],
+        0,
+    )
+    colors[:n_skin] = _skin_colors(pts2, colors[:n_skin])
+    # landmarks
+    lm = _ibug68(pts2, tags)
+    regions = {
+        "skin": np.arange(n_skin),
+        "eyeballs": np.arange(n_skin, n_skin + 2 * n_disc),
+        "mouth_cavity": np.arange(n_skin + 2 * n_disc, len(verts)),
+    }
+    deltas = action_units(verts, pts2, n_skin, ez, eye_curves, regions, AU_NAMES)
+    return {
+        "neutral": verts.astype(np.float32),
+        "deltas": deltas.astype(np.float32),
+        "names": np.array(AU_NAMES),
+        "faces": all_faces.astype(np.int32),
+        "landmarks_ibug68": lm.astype(np.int32),
+        "vertex_colors": colors.astype(np.float32),
+        "region_skin": regions["skin"].astype(np.int32),
+        "region_eyeballs": regions["eyeballs"].astype(np.int32),
+        "region_mouth_cavity": regions["mouth_cavity"].astype(np.int32),
+        "units": np.array("cm"),
+        "meta_json": np.array(json.dumps(_meta())),
+    }
+
+
+def _skin_layout(rng):
+    """The skin's parameter-plane points, tags and triangles (eye and mouth openings cut out,
+    unused points dropped), and the eye curves."""
     pts2, tags, outline, eye_curves, (mu, ml) = _point_set(rng)
     holes = []
     for side in (1, -1):
@@ -131,19 +171,22 @@ def generate() -> dict:
     used = np.unique(faces)
     remap = -np.ones(len(pts2), int)
     remap[used] = np.arange(len(used))
-    pts2, tags, faces = pts2[used], tags[used], remap[faces]
+    return pts2[used], tags[used], remap[faces], eye_curves
 
-    ez = _eye_center_z()
+
+def _skin_vertices(pts2, ez):
+    """The skin's 3-D vertices: the height field over the points, the mouth squeezed shut."""
     px, py = pts2[:, 0], pts2[:, 1]
     z, lid_blend = _surface(px, py, ez)
     y3 = _mouth_warp(px, py)
-    skin = np.stack([px, y3, z], 1)
-    n_skin = len(skin)
+    return np.stack([px, y3, z], 1)
 
-    # eyeballs
+
+def _eyeballs(ez, offset):
+    """The two eyeball caps (right, then left): vertices, triangles numbered from
+    ``offset``, colours (pupil, iris, sclera), and the vertex count of one cap."""
     disc, dtri = _disc_mesh(9, 7)
     eyes, eye_tris, eye_cols = [], [], []
-    offset = n_skin
     for side in (-1, 1):
         ex = side * EYE_X
         r = np.linalg.norm(disc, axis=1)
@@ -164,28 +207,21 @@ def generate() -> dict:
         eye_cols.append(col)
         eye_tris.append(dtri + offset)
         offset += len(ev)
-    # mouth cavity: a dark shell behind the lips
+    return eyes, eye_tris, eye_cols, len(disc)
+
+
+def _mouth_cavity(offset):
+    """The mouth cavity, a dark shell behind the lips: vertices and triangles numbered from
+    ``offset``."""
     cav2, ctri = _disc_mesh(5, 8)
     zc = _face_height(cav2[:, 0] * 2.4, MOUTH_Y + cav2[:, 1] * 1.6) - 1.4
     cav = np.stack([2.4 * cav2[:, 0], MOUTH_Y - 0.5 + 2.0 * cav2[:, 1], zc - 0.3], 1)
-    cav_tri = ctri + offset
-    verts = np.concatenate([skin] + eyes + [cav], 0)
-    all_faces = np.concatenate([faces] + eye_tris + [cav_tri], 0)
-    colors = np.concatenate(
-        [np.tile([0.80, 0.66, 0.58], (n_skin, 1))] + eye_cols + [np.tile([0.28, 0.08, 0.09],
-                                                                        (len(cav), 1))],
-        0,
-    )
-    colors[:n_skin] = _skin_colors(pts2, colors[:n_skin])
-    # landmarks
-    lm = _ibug68(pts2, tags)
-    regions = {
-        "skin": np.arange(n_skin),
-        "eyeballs": np.arange(n_skin, n_skin + 2 * len(disc)),
-        "mouth_cavity": np.arange(n_skin + 2 * len(disc), len(verts)),
-    }
-    deltas = action_units(verts, pts2, n_skin, ez, eye_curves, regions, AU_NAMES)
-    meta = {
+    return cav, ctri + offset
+
+
+def _meta() -> dict:
+    """The rig's description, stored as ``meta_json``."""
+    return {
         "name": "torchface built-in FACS rig",
         "version": VERSION,
         "units": "cm",
@@ -193,19 +229,6 @@ def generate() -> dict:
         "source": "procedural (the project's own code; no scanned or third-party data)",
         "axes": "+y up, +z out of the face, +x the subject's left",
         "facs": {k: list(v) for k, v in FACS.items()},
-    }
-    return {
-        "neutral": verts.astype(np.float32),
-        "deltas": deltas.astype(np.float32),
-        "names": np.array(AU_NAMES),
-        "faces": all_faces.astype(np.int32),
-        "landmarks_ibug68": lm.astype(np.int32),
-        "vertex_colors": colors.astype(np.float32),
-        "region_skin": regions["skin"].astype(np.int32),
-        "region_eyeballs": regions["eyeballs"].astype(np.int32),
-        "region_mouth_cavity": regions["mouth_cavity"].astype(np.int32),
-        "units": np.array("cm"),
-        "meta_json": np.array(json.dumps(meta)),
     }
 
 
