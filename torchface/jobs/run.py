@@ -70,6 +70,7 @@ def run_locked(job, rig, source, src, out, tracker=None, took_over=None, driver=
 
     from torchface.jobs.outputs import describe_holder
 
+    _check_readout_shapes(job)
     settings = _settings(job)
     begun = _begin(job, rig, source, src, out, settings, driver)
     if took_over:
@@ -78,6 +79,22 @@ def run_locked(job, rig, source, src, out, tracker=None, took_over=None, driver=
     calibration = begun.calibration or _given_neutral(job)
     info, acc = _track(job, rig, src, out, tracker, begun, settings, calibration, driver)
     return _finish(job, rig, src, out, begun.writer, info, acc, driver)
+
+
+def _check_readout_shapes(job) -> None:
+    """``--readout-shapes`` that match none of the read-out's shapes: one line, before any
+    output is touched."""
+    from torchface.video.fitting.readout import SHIPPED_FILE, Readout
+
+    o = job.options
+    if not o.readout_shapes or o.readout in (None, False, "off") or not isinstance(
+            o.readout, str):
+        return
+    try:
+        Readout.load(SHIPPED_FILE if o.readout == "auto" else o.readout).with_channels(
+            o.readout_shapes)
+    except (OSError, ValueError) as exc:
+        raise JobError(f"--readout-shapes: {exc}") from None
 
 
 def _begin(job, rig, source, src, out, settings, driver=None) -> _Begun:
