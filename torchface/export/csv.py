@@ -203,6 +203,26 @@ class WeightsCSVWriter:
         self.close()
 
 
+def _header(f, path) -> list[str]:
+    """The column names of an open ``weights.csv`` (its first line), checked."""
+    header = f.readline().strip().split(",")
+    if tuple(header[: len(_LEAD)]) != _LEAD:
+        raise ValueError(f"{path}: not a torchface weights.csv (columns {header[:4]}...)")
+    return header
+
+
+def _rows(data: np.ndarray, names: list) -> dict:
+    """The one dict form of ``weights.csv`` rows ``data (T, 9 + N)``."""
+    return {
+        "frame": data[:, 0].astype(np.int64),
+        "time_s": data[:, 1],
+        "face_found": data[:, 2] > 0.5,
+        "pose": data[:, 3:9],
+        "weights": data[:, 9:],
+        "names": names,
+    }
+
+
 def read_weights_csv(path) -> dict:
     """Read a ``weights.csv`` back.
 
@@ -215,20 +235,11 @@ def read_weights_csv(path) -> dict:
     """
     path = Path(path)
     with open(path) as f:
-        header = f.readline().strip().split(",")
-    if tuple(header[: len(_LEAD)]) != _LEAD:
-        raise ValueError(f"{path}: not a torchface weights.csv (columns {header[:4]}...)")
+        header = _header(f, path)
     data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
     if data.size == 0:
         data = np.zeros((0, len(header)))
-    return {
-        "frame": data[:, 0].astype(np.int64),
-        "time_s": data[:, 1],
-        "face_found": data[:, 2] > 0.5,
-        "pose": data[:, 3:9],
-        "weights": data[:, 9:],
-        "names": header[len(_LEAD):],
-    }
+    return _rows(data, header[len(_LEAD):])
 
 
 def iter_weights_csv(path, rows: int = 4096):
@@ -244,9 +255,7 @@ def iter_weights_csv(path, rows: int = 4096):
     """
     path = Path(path)
     with open(path) as f:
-        header = f.readline().strip().split(",")
-        if tuple(header[: len(_LEAD)]) != _LEAD:
-            raise ValueError(f"{path}: not a torchface weights.csv (columns {header[:4]}...)")
+        header = _header(f, path)
         names = header[len(_LEAD):]
         ncol = len(header)
         line_no = 1
@@ -269,14 +278,7 @@ def iter_weights_csv(path, rows: int = 4096):
                     data[j] = [float(v) for v in vals]
                 except ValueError:
                     raise ValueError(f"{path}, line {no}: a value that is not a number") from None
-            yield {
-                "frame": data[:, 0].astype(np.int64),
-                "time_s": data[:, 1],
-                "face_found": data[:, 2] > 0.5,
-                "pose": data[:, 3:9],
-                "weights": data[:, 9:],
-                "names": names,
-            }
+            yield _rows(data, names)
 
 
 def _canonical(name: str) -> str:
