@@ -59,11 +59,10 @@ SHIPPED_DIR = Path(__file__).resolve().parents[1] / "torchface" / "video" / "dat
 
 
 def rig_fingerprint(rig) -> str:
-    """The project's fingerprint of a rig (names, neutral, deltas, triangles, landmarks)."""
-    try:
-        from torchface.jobs.outputs import rig_fingerprint as fingerprint
-    except ImportError:  # where the command layer still holds it
-        from torchface.cli._safety import rig_fingerprint as fingerprint
+    """The project's fingerprint of a rig (names, neutral, deltas, triangles, landmarks; the
+    one ``run.json`` records)."""
+    from torchface.jobs.outputs import rig_fingerprint as fingerprint
+
     return fingerprint(rig)
 
 

@@ -411,10 +411,8 @@ SCRIPT = ROOT / "benchmarks" / "train_readout.py"
 
 
 def _fingerprint(rig) -> str:
-    try:
-        from torchface.jobs.outputs import rig_fingerprint
-    except ImportError:  # where the command layer still holds it
-        from torchface.cli._safety import rig_fingerprint
+    from torchface.jobs.outputs import rig_fingerprint
+
     return rig_fingerprint(rig)
 
 
