@@ -56,20 +56,7 @@ def _decimate(vertices, faces, n_target, rng, min_angle=12.0, min_cos=0.6):
     nv = len(vertices)
     F = [list(t) for t in faces.tolist()]
     alive = [True] * len(F)
-    vf = [set() for _ in range(nv)]
-    ecount: dict = {}
-    for fi, t in enumerate(F):
-        for x in t:
-            vf[x].add(fi)
-        a, b, c = t
-        for x, y in ((a, b), (b, c), (c, a)):
-            k = (x, y) if x < y else (y, x)
-            ecount[k] = ecount.get(k, 0) + 1
-    boundary = np.zeros(nv, bool)
-    for (x, y), n in ecount.items():
-        if n == 1:
-            boundary[x] = boundary[y] = True
-    edges = set(ecount)
+    vf, boundary, edges = _adjacency(F, nv)
     removed = np.zeros(nv, bool)
     n_alive = nv
     cos_lim = np.cos(np.radians(min_angle))
@@ -83,60 +70,101 @@ def _decimate(vertices, faces, n_target, rng, min_angle=12.0, min_cos=0.6):
             if boundary[u] or removed[u]:
                 continue
             fs = list(vf[u])
-            nx = {}
-            for fi in fs:
-                t = F[fi]
-                i = t.index(u)
-                nx[t[(i + 1) % 3]] = t[(i + 2) % 3]
-            if len(nx) != len(fs) or len(fs) < 3:
+            ring = _one_ring(F, u, fs)
+            if ring is None:
                 continue
-            ring = [next(iter(nx))]
-            while len(ring) <= len(fs):
-                n = nx.get(ring[-1])
-                if n is None or n == ring[0]:
-                    break
-                ring.append(n)
-            if len(ring) != len(fs) or nx.get(ring[-1]) != ring[0]:
-                continue
-            ref = np.cross(P[ring] - P[u], P[ring[1:] + ring[:1]] - P[u]).sum(0)
-            ref /= max(float(np.linalg.norm(ref)), 1e-300)
-            dist = np.linalg.norm(P[ring] - P[u], axis=1)
-            chosen = None
-            for j in np.argsort(dist).tolist():
-                v = ring[j]
-                rr = ring[j:] + ring[:j]
-                new_edges = [(v, w) if v < w else (w, v) for w in rr[2:-1]]
-                if any(e in edges for e in new_edges):
-                    continue
-                a, b = np.array(rr[1:-1]), np.array(rr[2:])
-                tn = np.cross(P[a] - P[v], P[b] - P[v])
-                nn = tn / np.maximum(np.linalg.norm(tn, axis=1, keepdims=True), 1e-300)
-                if (nn @ ref).min() < min_cos:
-                    continue
-                if _largest_cos(P[v][None], P[a], P[b]).max() > cos_lim:
-                    continue
-                chosen = (v, rr, new_edges)
-                break
+            chosen = _choose_fan(P, u, ring, edges, min_cos, cos_lim)
             if chosen is None:
                 continue
-            v, rr, new_edges = chosen
-            for fi in fs:
-                alive[fi] = False
-                for x in F[fi]:
-                    vf[x].discard(fi)
-            for w in rr:
-                edges.discard((u, w) if u < w else (w, u))
-            edges.update(new_edges)
-            for i in range(1, len(rr) - 1):
-                F.append([v, rr[i], rr[i + 1]])
-                alive.append(True)
-                for x in F[-1]:
-                    vf[x].add(len(F) - 1)
+            _collapse(F, alive, vf, edges, u, fs, *chosen)
             removed[u] = True
             n_alive -= 1
+    return _compact(F, alive, removed)
+
+
+def _adjacency(F, nv):
+    """Each vertex's triangles, the boundary vertices and the set of (sorted) edges."""
+    vf = [set() for _ in range(nv)]
+    ecount: dict = {}
+    for fi, t in enumerate(F):
+        for x in t:
+            vf[x].add(fi)
+        a, b, c = t
+        for x, y in ((a, b), (b, c), (c, a)):
+            k = (x, y) if x < y else (y, x)
+            ecount[k] = ecount.get(k, 0) + 1
+    boundary = np.zeros(nv, bool)
+    for (x, y), n in ecount.items():
+        if n == 1:
+            boundary[x] = boundary[y] = True
+    return vf, boundary, set(ecount)
+
+
+def _one_ring(F, u, fs):
+    """The neighbours of ``u`` in order around it (from its triangles ``fs``), or None where
+    they do not form one closed ring."""
+    nx = {}
+    for fi in fs:
+        t = F[fi]
+        i = t.index(u)
+        nx[t[(i + 1) % 3]] = t[(i + 2) % 3]
+    if len(nx) != len(fs) or len(fs) < 3:
+        return None
+    ring = [next(iter(nx))]
+    while len(ring) <= len(fs):
+        n = nx.get(ring[-1])
+        if n is None or n == ring[0]:
+            break
+        ring.append(n)
+    if len(ring) != len(fs) or nx.get(ring[-1]) != ring[0]:
+        return None
+    return ring
+
+
+def _choose_fan(P, u, ring, edges, min_cos, cos_lim):
+    """The nearest ring vertex whose fan over the ring adds no existing edge, keeps the
+    orientation and the minimum angle: ``(v, ring from v, new edges)``, or None."""
+    ref = np.cross(P[ring] - P[u], P[ring[1:] + ring[:1]] - P[u]).sum(0)
+    ref /= max(float(np.linalg.norm(ref)), 1e-300)
+    dist = np.linalg.norm(P[ring] - P[u], axis=1)
+    for j in np.argsort(dist).tolist():
+        v = ring[j]
+        rr = ring[j:] + ring[:j]
+        new_edges = [(v, w) if v < w else (w, v) for w in rr[2:-1]]
+        if any(e in edges for e in new_edges):
+            continue
+        a, b = np.array(rr[1:-1]), np.array(rr[2:])
+        tn = np.cross(P[a] - P[v], P[b] - P[v])
+        nn = tn / np.maximum(np.linalg.norm(tn, axis=1, keepdims=True), 1e-300)
+        if (nn @ ref).min() < min_cos:
+            continue
+        if _largest_cos(P[v][None], P[a], P[b]).max() > cos_lim:
+            continue
+        return v, rr, new_edges
+    return None
+
+
+def _collapse(F, alive, vf, edges, u, fs, v, rr, new_edges):
+    """Remove ``u``'s triangles ``fs`` and edges, and fan its ring ``rr`` from ``v``."""
+    for fi in fs:
+        alive[fi] = False
+        for x in F[fi]:
+            vf[x].discard(fi)
+    for w in rr:
+        edges.discard((u, w) if u < w else (w, u))
+    edges.update(new_edges)
+    for i in range(1, len(rr) - 1):
+        F.append([v, rr[i], rr[i + 1]])
+        alive.append(True)
+        for x in F[-1]:
+            vf[x].add(len(F) - 1)
+
+
+def _compact(F, alive, removed):
+    """The live triangles renumbered over the kept vertices, and the kept vertex ids."""
     out = np.asarray([t for t, a in zip(F, alive, strict=True) if a], np.int64)
     keep = np.flatnonzero(~removed)
-    remap = -np.ones(nv, np.int64)
+    remap = -np.ones(len(removed), np.int64)
     remap[keep] = np.arange(len(keep))
     return remap[out], keep
 
