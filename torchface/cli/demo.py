@@ -116,17 +116,15 @@ def run(args) -> int:
 
 
 def _demo(args, out, t0) -> int:
+    """The demo written into ``out``: the sketches' runs, the track, the report."""
     import json
     import sys
-    import time
 
     import torch
     from tqdm.auto import tqdm
 
     from torchface.builtin import builtin_vertex_colors, load_builtin_rig
-    from torchface.core.algorithm import optimize_expression
-    from torchface.export.figures import expression_figure, png_bytes, rms_figure, track_figure
-    from torchface.export.report import GammaSlider
+    from torchface.export.figures import png_bytes, rms_figure
     from torchface.render.raster import fit_camera, render_mesh
 
     torch.manual_seed(args.seed)
@@ -142,47 +140,17 @@ def _demo(args, out, t0) -> int:
     bar = tqdm(total=steps, desc="torchface demo", file=sys.stderr, disable=None)
     g = torch.Generator().manual_seed(args.seed)
     results, sliders, expr_figs, curves = {}, [], [], {}
-    for name, (aus, desc) in SKETCHES.items():
-        w_true = torch.zeros(rig.num_shapes)
-        for au, v in aus.items():
-            w_true[rig.index(au)] = v
-        sketch = twist(rig, rig(w_true), generator=g)
-        sketch_img = render(sketch)
-        for mode, kwargs in (("full mesh", {}),
-                             ("68 landmarks", {"vertex_ids": "ibug68", "rebuild": "laplacian"})):
-            bar.set_postfix_str(f"{name}, {mode}")
-            res = optimize_expression(rig, sketch, gammas=gammas, **kwargs)
-            key = f"{name} ({mode})"
-            results[key] = {**res.to_dict(), "true_weights": dict(aus), "description": desc}
-            shown = sorted(set(SHOWN_GAMMAS) | {int(res.best_gamma)})
-            idx = [gammas.index(x) for x in shown]
-            imgs = render(res.meshes[idx])
-            slug = (name.replace(" ", "_") + "_" + mode.split()[0]).lower()
-            fig = expression_figure(
-                out / f"expression_{slug}.png", sketch_img, list(imgs), res.weights[idx],
-                shown, rig.names, title=f"{name} ({desc}): {mode}", true_weights=w_true,
-                best_gamma=res.best_gamma,
-            )
-            expr_figs.append((f"{key}: sketch (true AU weights in red) and the optimised face "
-                              f"for several gamma (AU weights in blue)", fig))
-            curves[key] = (res.gammas, res.rms, res.best_gamma)
-            # every 5th gamma and the suggested one: the slider starts where the note says
-            sliders.append(GammaSlider.from_result(
-                key, res, lambda meshes: list(render(meshes)), every=5,
-                sketch_image=png_bytes(sketch_img),
-                note=f"{desc}. Suggested gamma over 0..100: {res.best_gamma:g} "
-                     f"(e_rms {float(res.rms[res.best_index]):.4f} {rig.units}).",
-            ))
-            bar.update(1)
+    for run in _sketch_runs(rig, render, gammas, g, bar):
+        name, desc, aus, w_true, sketch_img, mode, res = run
+        key = f"{name} ({mode})"
+        results[key] = {**res.to_dict(), "true_weights": dict(aus), "description": desc}
+        expr_figs.append(_expression_figure(out, rig, render, gammas, run))
+        curves[key] = (res.gammas, res.rms, res.best_gamma)
+        sliders.append(_gamma_slider(key, rig, render, run))
     rms_png = rms_figure(out / "rms_vs_gamma.png", curves, units=rig.units)
     bar.set_postfix_str("frame-by-frame track")
 
-    track, w_true_t, _ = synthetic_track(rig, args.frames, seed=args.seed)
-    est = _track(track, rig)
-    times = torch.arange(args.frames) / track.fps
-    track_png = track_figure(out / "track_weights.png", times, w_true_t, est, rig.names,
-                             title="synthetic landmark track: tracked (solid) vs truth (dashed)")
-    err = float((est - w_true_t).abs().mean())
+    err, track_png = _track_experiment(out, rig, args.frames, args.seed)
     results["track"] = {"frames": args.frames, "mean_abs_weight_error": err}
     bar.update(1)
 
@@ -194,13 +162,89 @@ def _demo(args, out, t0) -> int:
                            track_png, sliders)
     bar.update(1)
     bar.close()
+    _print_written(out, report, t0)
+    return 0
+
+
+def _sketch_runs(rig, render, gammas, generator, bar):
+    """Each sketch (twisted) optimised on the full mesh, then on the 68 landmarks: yields
+    ``(name, description, AU weights, true weights, sketch image, mode, result)``."""
+    import torch
+
+    from torchface.core.algorithm import optimize_expression
+
+    for name, (aus, desc) in SKETCHES.items():
+        w_true = torch.zeros(rig.num_shapes)
+        for au, v in aus.items():
+            w_true[rig.index(au)] = v
+        sketch = twist(rig, rig(w_true), generator=generator)
+        sketch_img = render(sketch)
+        for mode, kwargs in (("full mesh", {}),
+                             ("68 landmarks", {"vertex_ids": "ibug68", "rebuild": "laplacian"})):
+            bar.set_postfix_str(f"{name}, {mode}")
+            res = optimize_expression(rig, sketch, gammas=gammas, **kwargs)
+            yield name, desc, aus, w_true, sketch_img, mode, res
+            bar.update(1)
+
+
+def _expression_figure(out, rig, render, gammas, run):
+    """A sketch's figure (Fig. 5-7) at the shown gammas and the best: ``(caption, png)``."""
+    from torchface.export.figures import expression_figure
+
+    name, desc, _, w_true, sketch_img, mode, res = run
+    shown = sorted(set(SHOWN_GAMMAS) | {int(res.best_gamma)})
+    idx = [gammas.index(x) for x in shown]
+    imgs = render(res.meshes[idx])
+    slug = (name.replace(" ", "_") + "_" + mode.split()[0]).lower()
+    fig = expression_figure(
+        out / f"expression_{slug}.png", sketch_img, list(imgs), res.weights[idx],
+        shown, rig.names, title=f"{name} ({desc}): {mode}", true_weights=w_true,
+        best_gamma=res.best_gamma,
+    )
+    return (f"{name} ({mode}): sketch (true AU weights in red) and the optimised face "
+            f"for several gamma (AU weights in blue)", fig)
+
+
+def _gamma_slider(key, rig, render, run):
+    """A sketch's gamma slider in the report."""
+    from torchface.export.figures import png_bytes
+    from torchface.export.report import GammaSlider
+
+    _, desc, _, _, sketch_img, _, res = run
+    # every 5th gamma and the suggested one: the slider starts where the note says
+    return GammaSlider.from_result(
+        key, res, lambda meshes: list(render(meshes)), every=5,
+        sketch_image=png_bytes(sketch_img),
+        note=f"{desc}. Suggested gamma over 0..100: {res.best_gamma:g} "
+             f"(e_rms {float(res.rms[res.best_index]):.4f} {rig.units}).",
+    )
+
+
+def _track_experiment(out, rig, frames, seed):
+    """The synthetic landmark track tracked frame by frame: its mean absolute weight error
+    and the figure of the recovered curves over the truth."""
+    import torch
+
+    from torchface.export.figures import track_figure
+
+    track, w_true_t, _ = synthetic_track(rig, frames, seed=seed)
+    est = _track(track, rig)
+    times = torch.arange(frames) / track.fps
+    track_png = track_figure(out / "track_weights.png", times, w_true_t, est, rig.names,
+                             title="synthetic landmark track: tracked (solid) vs truth (dashed)")
+    return float((est - w_true_t).abs().mean()), track_png
+
+
+def _print_written(out, report, t0) -> None:
+    """The files written, the time taken and where the report is."""
+    import time
+
     written = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
     print(f"torchface demo: wrote {len(written)} files to {out.resolve()} "
           f"in {time.perf_counter() - t0:.1f} s")
     print(f"  open {report.resolve()}")
     for n in written:
         print(f"  {n}")
-    return 0
 
 
 def _write_report(out, rig, frames, err, neutral_png, expr_figs, rms_png, track_png, sliders):
