@@ -46,8 +46,11 @@ def _bounds(lower, upper, like: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def _matvec(Q: Tensor, w: Tensor, shift: Tensor | None = None) -> Tensor:
-    """``(Q + diag(shift)) w`` per row; ``Q`` (N,N) or (B,N,N), ``shift`` (B,) or None."""
-    out = w @ Q.T if Q.ndim == 2 else (Q @ w.unsqueeze(-1)).squeeze(-1)
+    """``(Q + diag(shift)) w`` per row; ``Q`` (N,N) or (B,N,N) symmetric, ``shift`` (B,) or None.
+
+    Per-row ``Q`` is applied as ``w^T Q`` (the same for a symmetric ``Q``): a row vector times
+    each matrix runs several times faster than each matrix times a column."""
+    out = w @ Q.T if Q.ndim == 2 else (w.unsqueeze(-2) @ Q).squeeze(-2)
     return out if shift is None else out + shift.unsqueeze(-1) * w
 
 
@@ -82,6 +85,7 @@ def _free_solve(Q: Tensor, rhs: Tensor, free: Tensor, shift: Tensor | None = Non
     counts = free.sum(1)
     # the free indices of each row first, then the fixed ones (a stable sort keeps them ordered)
     order = torch.argsort((~free).to(torch.int8), dim=1, stable=True)
+    zero = torch.zeros((), dtype=rhs.dtype, device=rhs.device)
     prev = 0
     for size in (*[b for b in _BUCKETS if b < N], N):
         rows = ((counts > prev) & (counts <= size)).nonzero().flatten()
@@ -94,17 +98,15 @@ def _free_solve(Q: Tensor, rhs: Tensor, free: Tensor, shift: Tensor | None = Non
             sub = Q[idx[:, :, None], idx[:, None, :]]
         else:
             sub = Q[rows[:, None, None], idx[:, :, None], idx[:, None, :]]
+        if shift is not None:
+            sub.diagonal(dim1=-2, dim2=-1).add_(shift[rows, None])
         pair = valid[:, :, None] & valid[:, None, :]
         eye = torch.eye(size, dtype=Q.dtype, device=Q.device)
-        if shift is not None:
-            sub = sub + shift[rows, None, None] * eye
         sub = torch.where(pair, sub, eye)
-        b = torch.where(valid, rhs[rows[:, None], idx], torch.zeros((), dtype=rhs.dtype))
-        sol = _spd_solve(sub, b)
-        sol = torch.where(valid, sol, torch.zeros((), dtype=sol.dtype))
-        block = torch.zeros(rows.numel(), N, dtype=rhs.dtype, device=rhs.device)
-        block.scatter_(1, idx, sol)
-        out[rows] = block
+        b = torch.where(valid, rhs[rows[:, None], idx], zero)
+        sol = torch.where(valid, _spd_solve(sub, b), zero)
+        # the padding's indices are fixed variables of the row: they get the zero they have
+        out[rows[:, None], idx] = sol
     return out
 
 
@@ -222,7 +224,8 @@ def _solve(Q, q, lo, hi, init, max_iter, tol, shift=None, warm_iters=20):
         L, U = (at_lo, at_hi) if whole else (at_lo[rows], at_hi[rows])
         fixed = torch.where(L, lor, torch.where(U, hir, zero))
         free = ~(L | U)
-        rhs = -(qr + _matvec(Qr, fixed, sr))
+        # (with lower = 0 and none at the upper bound, as is usual, the product is zero)
+        rhs = -(qr + _matvec(Qr, fixed, sr)) if bool(fixed.any()) else -qr
         wr = torch.where(free, _free_solve(Qr, rhs, free, sr), fixed)
         gr = _matvec(Qr, wr, sr) + qr
         tol_w = 1e-12 * (span if whole else span[rows])
