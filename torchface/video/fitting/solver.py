@@ -286,11 +286,12 @@ class SequenceSolver(NeutralEstimation):
         return self._dt
 
     def _weight_gram(self, R: Tensor, px: Tensor, py: Tensor, cx: Tensor, cy: Tensor,
-                     m: Tensor) -> Tensor:
+                     m: Tensor, cols: Tensor | None = None) -> Tensor:
         r"""``(B, N, N)``: the weights' block of the Gauss-Newton matrix,
         ``H = sum_k D_k^T (c_xk c_xk^T + c_yk c_yk^T) D_k`` with the rows
         ``c_xk = R_0 + p_xk R_2``, ``c_yk = R_1 + p_yk R_2`` (``p`` the point's ray slope;
-        ``cx, cy (B, K, 3)`` those rows, masked by ``m``).
+        ``cx, cy (B, K, 3)`` those rows, masked by ``m``); with ``cols`` only those shapes'
+        rows and columns, ``(B, S, S)``.
 
         ``hessian="exact"`` sums over the points (``2 B K N^2``). ``"gram"`` (default) expands
         the rows' products, ``M_0 + p_x M_1 + p_y M_2 + (p_x^2 + p_y^2) M_3`` (``M`` 3 x 3
@@ -299,7 +300,7 @@ class SequenceSolver(NeutralEstimation):
         depth over its distance) and sums the basis' precomputed weighted Gram matrices:
         ``36 B N^2``, about 25x less on 478 points. Frames with missing points are summed
         exactly. The gradient is always exact, so the fit's fixed point is the same."""
-        Dt = self._dt
+        Dt = self._dt if cols is None else self._dt[..., cols]
 
         def exact(cx, cy):
             Jx = torch.einsum("bkj,kjn->bkn", cx, Dt)
@@ -309,6 +310,10 @@ class SequenceSolver(NeutralEstimation):
         if self.hessian == "exact":
             return exact(cx, cy)
         B, N = R.shape[0], Dt.shape[-1]
+        gram = self._gram
+        if cols is not None:
+            n = self._dt.shape[-1]
+            gram = gram.view(36, n, n)[:, cols][:, :, cols].reshape(36, N * N)
         r0, r1, r2 = R[:, 0], R[:, 1], R[:, 2]
 
         def outer(u, v):
@@ -323,39 +328,74 @@ class SequenceSolver(NeutralEstimation):
         a = torch.cat([const, fitted], 1)  # (B, 4 terms, 4 functions)
         c = torch.einsum("btl,btij->blij", a, M).reshape(B, 1, 36)
         # batched, so that each frame's sum runs in one thread (thread-count independent)
-        H = torch.bmm(c, self._gram.to(c).expand(B, -1, -1)).reshape(B, N, N)
+        H = torch.bmm(c, gram.to(c).expand(B, -1, -1)).reshape(B, N, N)
         partial = ~(m > 0).all(-1)
         if bool(partial.any()):
             H[partial] = exact(cx[partial], cy[partial])
         return H
 
-    def _weight_qp(self, uv, mask, pose, w0, lam, upper, joint=False):
-        """The box-QP of the weights on the image residual linearised at ``(pose, w0)``.
-
-        ``joint=True``: one Gauss-Newton step of pose and weights together: the residual is
-        linearised in the pose as well, the pose step eliminated (its normal equations solved
-        for any weights: the Schur complement), the box-QP solved on what remains, and the
-        pose step recovered from the weights; returns ``(weights, pose)``."""
-        from torchface.core.solvers import solve_box_qp
-
-        L = self.lifter
+    def _linearise(self, uv, mask, pose, w0):
+        """The image residual at ``(pose, w0)``, in rig units at each point's depth: the
+        pieces :meth:`_weight_qp` builds its Gauss-Newton step from (a dict)."""
         cam = self.camera.to(uv)
         f = cam[0, 0]
         x = (uv[..., 0] - cam[0, 2]) / f
         y = -(uv[..., 1] - cam[1, 2]) / f
         R = axis_angle_to_matrix(pose[:, :3])
-        X = L.shape(w0)
-        P = X @ R.transpose(-1, -2) + pose[:, None, 3:]
+        P = self.lifter.shape(w0) @ R.transpose(-1, -2) + pose[:, None, 3:]
         d = (-P[..., 2]).clamp_min(1e-9)
         px, py = P[..., 0] / d, P[..., 1] / d
         m = mask.to(uv.dtype)
         # d proj / d P, times the depth (the residual in rig units at the point's depth), as
         # a row per point applied to that point's deltas: J_x = (R_0 + px R_2) D_k, ...
-        Dt = self._deltas_t(uv)  # (K, 3, N)
+        self._deltas_t(uv)  # (K, 3, N), cached
         cx = (R[:, None, 0] + px[..., None] * R[:, None, 2]) * m[..., None]
         cy = (R[:, None, 1] + py[..., None] * R[:, None, 2]) * m[..., None]
         ex, ey = (px - x) * d * m, (py - y) * d * m
-        H = self._weight_gram(R, px, py, cx, cy, m)  # (B, N, N)
+        return {"R": R, "P": P, "px": px, "py": py, "m": m, "cx": cx, "cy": cy, "ex": ex,
+                "ey": ey}
+
+    def _pose_block(self, lin, pose):
+        """``(Jpx, Jpy, Hpp, gp)``: the residual's derivative in the pose (rotation update,
+        translation; rig units), its damped normal matrix and gradient."""
+        P, px, py, m, ex, ey = (lin[k] for k in ("P", "px", "py", "m", "ex", "ey"))
+        a = P - pose[:, None, 3:]
+        ax, ay, az = a.unbind(-1)
+        one, zero = torch.ones_like(px), torch.zeros_like(px)
+        Jpx = torch.stack([px * ay, az - px * ax, -ay, one, zero, px], -1) * m[..., None]
+        Jpy = torch.stack([py * ay - az, -py * ax, ax, zero, one, py], -1) * m[..., None]
+        Hpp = Jpx.transpose(-1, -2) @ Jpx + Jpy.transpose(-1, -2) @ Jpy
+        Hpp = Hpp + 1e-6 * torch.diag_embed(Hpp.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12))
+        gp = Jpx.transpose(-1, -2) @ ex[..., None] + Jpy.transpose(-1, -2) @ ey[..., None]
+        return Jpx, Jpy, Hpp, gp
+
+    @staticmethod
+    def _step_pose(pose, R, step):
+        R_new = axis_angle_to_matrix(step[:, :3]) @ R
+        return torch.cat([matrix_to_axis_angle(R_new), pose[:, 3:] + step[:, 3:]], -1)
+
+    def _weight_qp(self, uv, mask, pose, w0, lam, upper, joint=False, cols=None):
+        """The box-QP of the weights on the image residual linearised at ``(pose, w0)``.
+
+        ``joint=True``: one Gauss-Newton step of pose and weights together: the residual is
+        linearised in the pose as well, the pose step eliminated (its normal equations solved
+        for any weights: the Schur complement), the box-QP solved on what remains, and the
+        pose step recovered from the weights; returns ``(weights, pose)``.
+
+        ``cols``: only those shapes (a LongTensor; the refit's supports) are solved for; the
+        others must be zero in ``w0`` and stay zero. Empty: a step of the pose alone."""
+        from torchface.core.solvers import solve_box_qp
+
+        lin = self._linearise(uv, mask, pose, w0)
+        if cols is not None and cols.numel() == 0:  # nothing to solve but the pose
+            if not joint:
+                return w0.clone()
+            _, _, Hpp, gp = self._pose_block(lin, pose)
+            return w0.clone(), self._step_pose(pose, lin["R"], -torch.linalg.solve(Hpp, gp)[..., 0])
+        Dt = self._dt if cols is None else self._dt[..., cols]  # (K, 3, S)
+        w0s = w0 if cols is None else w0[:, cols]
+        cx, cy, ex, ey = lin["cx"], lin["cy"], lin["ex"], lin["ey"]
+        H = self._weight_gram(lin["R"], lin["px"], lin["py"], cx, cy, lin["m"], cols)
         if self.damping:
             H = H + self.damping * torch.diag_embed(H.diagonal(dim1=-2, dim2=-1))
         # J^T e: (1, 3K) @ (3K, N) per frame (a batched product, so each frame's sum runs in
@@ -364,19 +404,11 @@ class SequenceSolver(NeutralEstimation):
         v = (cx * ex[..., None] + cy * ey[..., None]).reshape(B, 1, K * 3)
         g = torch.bmm(v, Dt.reshape(K * 3, N).expand(B, -1, -1)).transpose(-1, -2)  # (B, N, 1)
         if joint:
-            # d(residual)/d(rotation update, translation), residual in rig units
-            a = P - pose[:, None, 3:]
-            ax, ay, az = a.unbind(-1)
-            one, zero = torch.ones_like(px), torch.zeros_like(px)
-            Jpx = torch.stack([px * ay, az - px * ax, -ay, one, zero, px], -1) * m[..., None]
-            Jpy = torch.stack([py * ay - az, -py * ax, ax, zero, one, py], -1) * m[..., None]
-            Hpp = Jpx.transpose(-1, -2) @ Jpx + Jpy.transpose(-1, -2) @ Jpy
-            Hpp = Hpp + 1e-6 * torch.diag_embed(Hpp.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12))
+            Jpx, Jpy, Hpp, gp = self._pose_block(lin, pose)
             # the coupling C = J_p^T J = sum_k (J_px^T c_x + J_py^T c_y)_k D_k, one rig axis
             # at a time: (B, 6, K) @ (K, N), batched
             C = sum(torch.bmm((Jpx * cx[..., j:j + 1] + Jpy * cy[..., j:j + 1]).transpose(-1, -2),
                               Dt[:, j].expand(B, -1, -1)) for j in range(3))  # (B, 6, N)
-            gp = Jpx.transpose(-1, -2) @ ex[..., None] + Jpy.transpose(-1, -2) @ ey[..., None]
             Gp = torch.linalg.solve(Hpp, torch.cat([C, gp], -1))  # (B, 6, N + 1)
             # the Schur complement: the weights' problem with the pose step optimal for them
             H = H - C.transpose(-1, -2) @ Gp[..., :-1]
@@ -385,16 +417,22 @@ class SequenceSolver(NeutralEstimation):
         # 1.5: two of three coordinates are seen; keeps lambda on the scale of a 3D sketch
         scale = 1.5 / (n * self._s2)
         Q = 2 * scale * H
-        q = 2 * scale[..., 0] * (g[..., 0] - (H @ w0[..., None])[..., 0]) + lam
+        q = 2 * scale[..., 0] * (g[..., 0] - (H @ w0s[..., None])[..., 0]) + lam
         if self.gamma:
             Q = Q + 2 * lam * self.gamma * torch.eye(Q.shape[-1], dtype=Q.dtype,
                                                      device=Q.device)
-        w = solve_box_qp(Q, q, self.lower, upper, init=w0)
+        if cols is not None and torch.is_tensor(upper):
+            upper = upper[:, cols]
+        ws = solve_box_qp(Q, q, self.lower, upper, init=w0s)
+        if cols is None:
+            w = ws
+        else:
+            w = torch.zeros_like(w0)
+            w[:, cols] = ws
         if not joint:
             return w
-        step = -(Gp[..., -1] + (Gp[..., :-1] @ (w - w0)[..., None]).squeeze(-1))
-        R_new = axis_angle_to_matrix(step[:, :3]) @ R
-        return w, torch.cat([matrix_to_axis_angle(R_new), pose[:, 3:] + step[:, 3:]], -1)
+        step = -(Gp[..., -1] + (Gp[..., :-1] @ (ws - w0s)[..., None]).squeeze(-1))
+        return w, self._step_pose(pose, lin["R"], step)
 
     def _solve_joint(self, uv, mask, init=None):
         B = uv.shape[0]
@@ -431,13 +469,16 @@ class SequenceSolver(NeutralEstimation):
             hi = self.upper if self.upper is not None else float("inf")
             support = torch.where(w > self.refit_min, torch.full_like(w, hi), torch.zeros_like(w))
             w = torch.minimum(w, support)
+            # only the shapes in some frame's support are solved for (the others are zero;
+            # none: the steps are the pose's alone)
+            cols = (support > 0).any(0).nonzero().flatten()
             for _ in range(2):
                 if self.joint_step:
                     w, pose = self._weight_qp(uv, mask, pose, w, self.refit_scale * self.lam,
-                                              support, joint=True)
+                                              support, joint=True, cols=cols)
                 else:
                     w = self._weight_qp(uv, mask, pose, w, self.refit_scale * self.lam,
-                                        support)
+                                        support, cols=cols)
                     pose = self._pose(uv, mask, w, init=pose, iterations=2)
         return pose, w
 
