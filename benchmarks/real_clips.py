@@ -177,18 +177,41 @@ def _cached(out: Path, cmd: list, env: dict, product: Path) -> dict:
     if r.returncode != 0:
         raise RuntimeError(f"{' '.join(map(str, cmd))} failed ({r.returncode}): "
                            f"{r.stderr.strip()[-2000:]}")
+    (out / "stderr.txt").write_text(r.stderr)
     st = {"cmd": [str(c) for c in cmd], "wall_s": round(wall, 1),
           "date": time.strftime("%Y-%m-%d %H:%M")}
     stamp.write_text(json.dumps(st, indent=1))
     return st
 
 
-def run_torchface(src: Path, out: Path, threads: str) -> dict:
+def run_torchface(src: Path, out: Path, threads: str, extra: list = ()) -> dict:
     tf = Path(sys.executable).parent / "torchface"
     cmd = [str(tf)] if tf.exists() else [sys.executable, "-m", "torchface.cli"]
-    cmd += ["track", str(src), "--out", str(out / "track"), "--no-preview"]
+    cmd += ["track", str(src), "--out", str(out / "track"), "--no-preview", *extra]
     st = _cached(out, cmd, _env(threads), out / "track" / "live_link.csv")
     return st
+
+
+def parse_also(specs: list) -> list[tuple[str, str]]:
+    """``NAME=ARGS`` -> (name, args); ``{rest}`` in ARGS stands for the clip's first labelled
+    rest window as ``A:B``."""
+    out = []
+    for spec in specs:
+        name, sep, extra = spec.partition("=")
+        if not sep or not name.strip() or not name.replace("-", "").replace("_", "").isalnum():
+            raise SystemExit(f"real_clips.py: error: --also {spec!r}: expected NAME=ARGS")
+        out.append((name.strip(), extra.strip()))
+    return out
+
+
+def also_args(extra: str, clip: str, labels: dict) -> list | None:
+    """The extra torchface arguments for ``clip`` (None: the clip has no rest to give)."""
+    if "{rest}" in extra:
+        rest = labels.get("clips", {}).get(_stem(clip), {}).get("rest") or []
+        if not rest:
+            return None
+        extra = extra.replace("{rest}", f"{rest[0][0]}:{rest[0][1]}")
+    return extra.split()
 
 
 def read_torchface(out: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -425,12 +448,17 @@ def main(argv=None) -> int:
     ap.add_argument("--labels", type=Path, default=DATA / "labels.json")
     ap.add_argument("--rise", type=float, default=0.15, help="an event's pass threshold")
     ap.add_argument("--quiet", type=float, default=0.10, help="a quiet window's ceiling")
+    ap.add_argument("--also", action="append", default=[], metavar="NAME=ARGS",
+                    help="a further torchface setting, as diagnosis beside the defaults "
+                    "(repeatable): NAME=ARGS, e.g. 'given-neutral=--neutral-frames {rest}' "
+                    "({rest}: the clip's labelled rest window A:B; clips without one skip it)")
     ap.add_argument("--sheets", action="store_true",
-                    help="also write thumbnails (work/thumbs) and the contact sheets")
+                    help="also write the labelling pages (work/pages) and the contact sheets")
     ap.add_argument("--mediapipe-only", action="store_true",
                     help="only the MediaPipe runs (and --sheets); no torchface, no report")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "real_clips.md")
     args = ap.parse_args(argv)
+    also = parse_also(args.also)
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
 
@@ -440,43 +468,46 @@ def main(argv=None) -> int:
     if isinstance(mp, str):
         print(f"MediaPipe unavailable: {mp}", file=sys.stderr)
         return 2
+    labels = json.loads(args.labels.read_text()) if args.labels.exists() else {"clips": {}}
     runs: dict = {}
+    curves: dict = {}
     for clip in CLIPS:
         for v in VARIANTS:
             src = source_of(clip, v, work)
-            runs[("mp", clip, v)] = run_mediapipe(mp, src, work / "mp" / f"{_stem(clip)}_{v}")
-    labels = json.loads(args.labels.read_text()) if args.labels.exists() else {"clips": {}}
+            out = work / "mp" / f"{_stem(clip)}_{v}"
+            runs[("mp", clip, v)] = run_mediapipe(mp, src, out)
+            curves[("mp", clip, v)] = read_mediapipe(out)[0]
     if args.mediapipe_only:
         if args.sheets:
             make_sheets(work, labels)
         return 0
-    for clip in CLIPS:
-        for v in VARIANTS:
-            src = source_of(clip, v, work)
-            runs[("tf", clip, v)] = run_torchface(src, work / "tf" / f"{_stem(clip)}_{v}",
-                                                  args.threads)
-
-    curves = {}
-    for clip in CLIPS:
-        for v in VARIANTS:
-            curves[("tf", clip, v)] = read_torchface(work / "tf" / f"{_stem(clip)}_{v}")[0]
-            curves[("mp", clip, v)] = read_mediapipe(work / "mp" / f"{_stem(clip)}_{v}")[0]
+    tools = [("tf", "torchface", "")] + [(f"tf:{n}", f"torchface {n}", e) for n, e in also]
+    for key, _, extra in tools:
+        for clip in CLIPS:
+            ex = also_args(extra, clip, labels)
+            if ex is None:
+                continue
+            suffix = "" if key == "tf" else "__" + key[3:]
+            for v in VARIANTS:
+                src = source_of(clip, v, work)
+                out = work / "tf" / f"{_stem(clip)}_{v}{suffix}"
+                runs[(key, clip, v)] = run_torchface(src, out, args.threads, ex)
+                curves[(key, clip, v)] = read_torchface(out)[0]
     if args.sheets:
         make_sheets(work, labels)
-    text = report(args, runs, curves, labels)
+    tools = [(k, name) for k, name, _ in tools[:1]] + [("mp", "MediaPipe")] + \
+        [(k, name) for k, name, _ in tools[1:]]
+    text = report(args, runs, curves, labels, tools, also)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(text)
     print(text)
     return 0
 
 
-TOOLS = (("tf", "torchface"), ("mp", "MediaPipe"))
-
-
-def report(args, runs, curves, labels) -> str:
+def report(args, runs, curves, labels, tools, also) -> str:
     cmd = (f".venv/bin/python benchmarks/real_clips.py --work {args.work} --threads "
            f"{args.threads} --mediapipe-venv {args.mediapipe_venv} --rise {args.rise} "
-           f"--quiet {args.quiet}")
+           f"--quiet {args.quiet}" + "".join(f" --also '{a}'" for a in args.also))
     tf_cmd = " ".join(runs[("tf", CLIPS[0], "orig")]["cmd"][1:]).replace(str(ROOT) + "/", "")
     L = ["# Real clips: mirror consistency and labelled events, torchface vs MediaPipe",
          "",
@@ -485,43 +516,49 @@ def report(args, runs, curves, labels) -> str:
          f"Machine: {machine()}; Python {platform.python_version()}; "
          f"date {time.strftime('%Y-%m-%d %H:%M')}.",
          "",
-         f"torchface: `torchface {tf_cmd}` per clip (defaults; `--no-preview` only skips "
-         f"the preview video), OMP/MKL threads {args.threads}; curves from `live_link.csv` "
-         "(its ARKit curves but tongueOut: the 51 MediaPipe also gives), frames with `face_found = 0` in `weights.csv` left out. "
-         "MediaPipe: Tasks 0.10.21 FaceLandmarker (`face_landmarker.task`), VIDEO mode, "
-         "`output_face_blendshapes=True`, its 52 scores less `_neutral` (51), frames without "
-         "a face left out. Run times are each whole subprocess on a busy 2-core machine.",
-         "", "## 1. Mirror consistency", "",
-         "Mean |curve(clip) - swapLR(curve(mirror))| over the 51 channels and the frames where "
-         "both runs found a face. *raw*: the curves as output; *rest-sub*: each run's "
-         "per-channel 10th percentile subtracted first (takes out a constant per-side bias). "
-         "*recode*: the same against the clip re-encoded unflipped with the same writer "
-         "(the floor from re-encoding and tracker noise). *level*: the mean |curve| of the "
-         "clip (rest-sub), for scale. *worst*: the three channels with the largest raw "
-         "difference (mean over frames).",
-         "",
-         "| clip | tool | frames | mirror raw | mirror rest-sub | recode raw | level | "
-         "mirror / level | worst channels (mirror, raw) |",
-         "|---|---|---|---|---|---|---|---|---|"]
-    summary = {}
+         f"torchface: `torchface {tf_cmd}` per clip and variant (defaults; `--no-preview` "
+         f"only skips the preview video), OMP/MKL threads {args.threads}; curves from "
+         "`live_link.csv` (its ARKit curves but tongueOut: the 51 MediaPipe also gives), "
+         "frames with `face_found = 0` in `weights.csv` left out. MediaPipe: Tasks 0.10.21 "
+         "FaceLandmarker (`face_landmarker.task`), VIDEO mode, `output_face_blendshapes=True`, "
+         "its 52 scores less `_neutral` (51), frames without a face left out. Run times are "
+         "each whole subprocess on a busy 2-core machine."]
+    if also:
+        L += ["", "Diagnosis beside the defaults (not the comparison the issue asks for): "
+              + "; ".join(f"*torchface {n}* = `torchface track ... {e}`" for n, e in also)
+              + " (`{rest}`: the clip's labelled rest window; clips without one have none)."]
+    L += ["", "## 1. Mirror consistency", "",
+          "Mean |curve(clip) - swapLR(curve(mirror))| over the 51 channels and the frames "
+          "where both runs found a face. *raw*: the curves as output; *rest-sub*: each run's "
+          "per-channel 10th percentile subtracted first (takes out a constant per-side bias). "
+          "*recode*: the same against the clip re-encoded unflipped with the same writer "
+          "(the floor from re-encoding and tracker noise). *level*: the mean |curve| of the "
+          "clip (rest-sub), for scale. *worst*: the three channels with the largest raw "
+          "difference (mean over frames).",
+          "",
+          "| clip | tool | frames | mirror raw | mirror rest-sub | recode raw | level | "
+          "mirror / level | worst channels (mirror, raw) |",
+          "|---|---|---|---|---|---|---|---|---|"]
     for clip in CLIPS:
-        for t, tname in TOOLS:
+        for t, tname in tools:
+            if (t, clip, "orig") not in curves:
+                continue
             a = curves[(t, clip, "orig")]
             m_raw = mirror_diff(a, curves[(t, clip, "mirror")], True, False)
             m_sub = mirror_diff(a, curves[(t, clip, "mirror")], True, True)
             r_raw = mirror_diff(a, curves[(t, clip, "recode")], False, False)
-            summary[(t, clip)] = m_raw
             worst = ", ".join(f"{n} {v:.3f}" for n, v in m_raw["worst"])
             L.append(f"| {_stem(clip)} | {tname} | {m_raw['frames']} | {m_raw['mad']:.4f} | "
                      f"{m_sub['mad']:.4f} | {r_raw['mad']:.4f} | {m_sub['level']:.4f} | "
                      f"{m_sub['mad'] / m_sub['level']:.2f} | {worst} |")
-    L += ["", "Run times (s, whole subprocess; cached runs keep their first time):", "",
-          "| clip | torchface orig / mirror / recode | MediaPipe orig / mirror / recode |",
-          "|---|---|---|"]
+    L += ["", "Run times (s, whole subprocess; cached runs keep their first time), "
+          "orig / mirror / recode:", "",
+          "| clip | " + " | ".join(n for _, n in tools) + " |",
+          "|---|" + "---|" * len(tools)]
     for clip in CLIPS:
-        tt = " / ".join(f"{runs[('tf', clip, v)]['wall_s']:.0f}" for v in VARIANTS)
-        mm = " / ".join(f"{runs[('mp', clip, v)]['wall_s']:.0f}" for v in VARIANTS)
-        L.append(f"| {_stem(clip)} | {tt} | {mm} |")
+        cells = [" / ".join(f"{runs[(t, clip, v)]['wall_s']:.0f}" for v in VARIANTS)
+                 if (t, clip, "orig") in runs else "-" for t, _ in tools]
+        L.append(f"| {_stem(clip)} | " + " | ".join(cells) + " |")
 
     L += ["", "Face found (the clip itself): frames with a face inside the labelled face "
           "windows / their length, and outside them (a face reported where none is shown):",
@@ -536,42 +573,49 @@ def report(args, runs, curves, labels) -> str:
         for a, b in lab["face"]:
             shown[a:b] = True
         cells = []
-        for t, _ in TOOLS:
+        for t in ("tf", "mp"):
             found = ~np.isnan(curves[(t, clip, "orig")]).any(1)[:T]
             cells += [f"{(found & shown).sum()} / {shown.sum()}",
                       f"{(found & ~shown).sum()} / {(~shown).sum()}"]
         L.append(f"| {_stem(clip)} | {lab['face']} | " + " | ".join(cells) + " |")
 
     L += ["", "## 2. Labelled events", "",
-          f"Labels: `benchmarks/data/real_clips/labels.json` (contact sheets "
+          "Labels: `benchmarks/data/real_clips/labels.json` (contact sheets "
           "`benchmarks/data/real_clips/*_sheet.jpg`: every 4th frame and every frame of the "
-          "blinks (numbers in yellow), the frame number in each tile's corner). Each tool's curves have their rest subtracted per channel: "
-          "the mean over the clip's labelled rest frames where it has them, else the clip's "
-          "10th percentile (column *rest*). A group is the mean of the channels it names "
-          f"(`mouthSmile` = Left and Right). rise: window mean - rest >= {args.rise}; "
-          f"quiet: window mean - rest <= {args.quiet}. Frames without a face left out.", ""]
-    totals = {t: [0, 0] for t, _ in TOOLS}
-    kinds = {(t, k): [0, 0] for t, _ in TOOLS for k in ("rise", "quiet")}
-    smile = {t: [] for t, _ in TOOLS}
-    fails = {t: [] for t, _ in TOOLS}
+          "blinks (numbers in yellow), the frame number in each tile's corner). Each tool's "
+          "curves have their rest subtracted per channel: the mean over the clip's labelled "
+          "rest frames where it has them, else the clip's 10th percentile (line *rest*). A "
+          "group is the mean of the channels it names (`mouthSmile` = Left and Right). "
+          f"rise: window mean - rest >= {args.rise}; quiet: window mean - rest <= "
+          f"{args.quiet}. Frames without a face left out.", ""]
+    totals = {t: [0, 0] for t, _ in tools}
+    kinds = {(t, k): [0, 0] for t, _ in tools for k in ("rise", "quiet")}
+    smile = {t: [] for t, _ in tools}
+    fails = {t: [] for t, _ in tools}
     for clip in CLIPS:
         lab = labels.get("clips", {}).get(_stem(clip))
         if not lab:
             continue
+        here = [(t, n) for t, n in tools if (t, clip, "orig") in curves]
         sc = {t: score_clip(lab, curves[(t, clip, "orig")], args.rise, args.quiet)
-              for t, _ in TOOLS}
-        for t, _ in TOOLS:
-            smile[t] += [(clip, v) for v in smile_brow(lab, curves[(t, clip, "orig")])]
+              for t, _ in here}
+        for t, _ in here:
+            evs = [ev for ev in lab.get("events", [])
+                   if any(g.startswith("mouthSmile") for g in ev["rise"])]
+            vals = smile_brow(lab, curves[(t, clip, "orig")])
+            smile[t] += [(f"{_stem(clip)}: {ev['name']}", v)
+                         for ev, v in zip(evs, vals, strict=True)]
         descs = {e["name"]: e.get("description", "")
                  for e in lab.get("events", []) + lab.get("quiet", [])}
         L += [f"### {_stem(clip)}", "",
-              f"rest: torchface {sc['tf']['rest']}, MediaPipe {sc['mp']['rest']}; "
-              f"labelled rest windows {lab.get('rest', [])}.", "",
-              "| check | frames | channels | what is seen | torchface | MediaPipe |",
-              "|---|---|---|---|---|---|"]
+              "rest: " + ", ".join(f"{n} {sc[t]['rest']}" for t, n in here)
+              + f"; labelled rest windows {lab.get('rest', [])}.", "",
+              "| check | frames | channels | what is seen | "
+              + " | ".join(n for _, n in here) + " |",
+              "|---|---|---|---|" + "---|" * len(here)]
         for k, row in enumerate(sc["tf"]["rows"]):
             cells = []
-            for t, _ in TOOLS:
+            for t, _ in here:
                 r = sc[t]["rows"][k]
                 cells.append(f"{r['value']:+.3f} {'pass' if r['pass'] else '**FAIL**'}")
                 totals[t][0] += r["pass"]
@@ -584,26 +628,37 @@ def report(args, runs, curves, labels) -> str:
             lim = args.rise if row["kind"] == "rise" else args.quiet
             L.append(f"| {row['kind']} {row['name']} | [{row['frames'][0]}, "
                      f"{row['frames'][1]}) | {'+'.join(row['groups'])} {op} {lim} | "
-                     f"{descs.get(row['name'], '')} | {cells[0]} | {cells[1]} |")
+                     f"{descs.get(row['name'], '')} | " + " | ".join(cells) + " |")
         L.append("")
-    L += ["### Totals", "", "| | torchface | MediaPipe |", "|---|---|---|"]
+    L += ["### Totals", "", "| | " + " | ".join(n for _, n in tools) + " |",
+          "|---|" + "---|" * len(tools)]
     for k in ("rise", "quiet"):
-        L.append(f"| {k} checks passed | {kinds[('tf', k)][0]} / {kinds[('tf', k)][1]} | "
-                 f"{kinds[('mp', k)][0]} / {kinds[('mp', k)][1]} |")
-    L.append(f"| all checks passed | {totals['tf'][0]} / {totals['tf'][1]} | "
-             f"{totals['mp'][0]} / {totals['mp'][1]} |")
-    for t, tname in TOOLS:
-        vals = [v for _, v in smile[t]]
-        ok = all(v <= 0.1 for v in vals)
-        L.append(f"| no smile raises browDown by more than 0.1 ({tname}) | "
-                 + (f"{'yes' if ok else '**no**'}: max {max(vals):+.3f} over {len(vals)} "
-                    "smile events" if vals else "no smile events") + " | |"
-                 if t == "tf" else
-                 f"| no smile raises browDown by more than 0.1 ({tname}) | | "
-                 + (f"{'yes' if ok else '**no**'}: max {max(vals):+.3f} over {len(vals)} "
-                    "smile events" if vals else "no smile events") + " |")
+        L.append(f"| {k} checks passed | " + " | ".join(
+            f"{kinds[(t, k)][0]} / {kinds[(t, k)][1]}" for t, _ in tools) + " |")
+    L.append("| all checks passed | " + " | ".join(
+        f"{totals[t][0]} / {totals[t][1]}" for t, _ in tools) + " |")
+    cells = []
+    for t, _ in tools:
+        if not smile[t]:
+            cells.append("no smile events")
+            continue
+        worst = max(smile[t], key=lambda e: e[1])
+        n_bad = sum(v > 0.1 for _, v in smile[t])
+        cells.append(f"{'yes' if not n_bad else '**no**'}: {n_bad} of {len(smile[t])} "
+                     f"smiles above; max {worst[1]:+.3f} ({worst[0]})")
+    L.append("| no smile raises browDown by more than 0.1 | " + " | ".join(cells) + " |")
+    L += ["", "browDown (rest subtracted) in each smile event:", "",
+          "| smile event | " + " | ".join(n for _, n in tools) + " |",
+          "|---|" + "---|" * len(tools)]
+    names = [e for e, _ in smile["tf"]]
+    for e in names:
+        cells = []
+        for t, _ in tools:
+            d = dict(smile[t])
+            cells.append(f"{d[e]:+.3f}" if e in d else "-")
+        L.append(f"| {e} | " + " | ".join(cells) + " |")
     L += ["", "Failed checks:", ""]
-    for t, tname in TOOLS:
+    for t, tname in tools:
         L.append(f"* {tname}: " + ("; ".join(fails[t]) if fails[t] else "none"))
     L.append("")
     return "\n".join(L)
