@@ -177,9 +177,9 @@ def _count_free_solves(monkeypatch):
     calls = []
     real = S._free_solve
 
-    def counted(Q, rhs, free, shift=None):
+    def counted(Q, rhs, free, *args):
         calls.append(rhs.shape[0])
-        return real(Q, rhs, free, shift)
+        return real(Q, rhs, free, *args)
 
     monkeypatch.setattr(S, "_free_solve", counted)
     return calls

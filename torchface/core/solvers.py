@@ -78,8 +78,10 @@ def _spd_solve(A: Tensor, b: Tensor) -> Tensor:
     return x
 
 
-def _free_solve(Q: Tensor, rhs: Tensor, free: Tensor, shift: Tensor | None = None) -> Tensor:
-    """Solve ``(Q + shift I)_FF x_F = rhs_F`` per row (``x = 0`` off ``F``). ``Q`` (N,N)|(B,N,N)."""
+def _free_solve(Q: Tensor, rhs: Tensor, free: Tensor, shift: Tensor | None = None,
+                ids: Tensor | None = None) -> Tensor:
+    """Solve ``(Q + shift I)_FF x_F = rhs_F`` per row (``x = 0`` off ``F``). ``Q`` (N,N)|(B,N,N);
+    ``ids``: the rows' indices into a per-row ``Q`` (default: the rows themselves)."""
     B, N = rhs.shape
     out = torch.zeros_like(rhs)
     counts = free.sum(1)
@@ -97,7 +99,8 @@ def _free_solve(Q: Tensor, rhs: Tensor, free: Tensor, shift: Tensor | None = Non
         if Q.ndim == 2:
             sub = Q[idx[:, :, None], idx[:, None, :]]
         else:
-            sub = Q[rows[:, None, None], idx[:, :, None], idx[:, None, :]]
+            qr = rows if ids is None else ids[rows]
+            sub = Q[qr[:, None, None], idx[:, :, None], idx[:, None, :]]
         if shift is not None:
             sub.diagonal(dim1=-2, dim2=-1).add_(shift[rows, None])
         pair = valid[:, :, None] & valid[:, None, :]
@@ -207,48 +210,58 @@ def _solve(Q, q, lo, hi, init, max_iter, tol, shift=None, warm_iters=20):
     pinned = torch.isfinite(lo) & (lo >= hi)
     at_lo |= pinned
     at_hi &= ~pinned
+    span = (hi - lo).nan_to_num(0.0, posinf=0.0).abs().clamp(min=1.0)
+    # the rows still pivoting, and their state, compacted as rows finish; a per-row Q is
+    # never copied (its rows are read through ids)
+    ids = torch.arange(B, device=dev)
+    lor, hir, qr, sr = lo, hi, q, shift
+    L, U, pin = at_lo, at_hi, pinned
+    tol_w = 1e-12 * span
+    tol_g = (q.abs().amax(-1, keepdim=True).clamp_min(1.0)) * tol
     best = torch.full((B,), N + 1, dtype=torch.long, device=dev)
     budget = torch.full((B,), 3, dtype=torch.long, device=dev)
-    rows = torch.arange(B, device=dev)
-    span = (hi - lo).nan_to_num(0.0, posinf=0.0).abs().clamp(min=1.0)
-    scale = (q.abs().amax(-1, keepdim=True).clamp_min(1.0)) * tol
     index = torch.arange(N, device=dev)
     zero = torch.zeros((), dtype=q.dtype, device=dev)
+
+    def product(x):  # (Q + diag(shift)) x for the rows still pivoting
+        if Q.ndim == 2 or ids.numel() == B:
+            return _matvec(Q, x, sr)
+        if 4 * ids.numel() >= B:  # most rows: all of Q at once beats copying its rows
+            full = x.new_zeros(B, N)
+            full[ids] = x
+            out = _matvec(Q, full)[ids]
+            return out if sr is None else out + sr.unsqueeze(-1) * x
+        return _matvec(Q[ids], x, sr)
+
     for _ in range(max_iter):
-        if rows.numel() == 0:
+        if ids.numel() == 0:
             break
-        whole = rows.numel() == B
-        Qr = Q if Q.ndim == 2 else (Q if whole else Q[rows])
-        sr = None if shift is None else (shift if whole else shift[rows])
-        lor, hir, qr = (lo, hi, q) if whole else (lo[rows], hi[rows], q[rows])
-        L, U = (at_lo, at_hi) if whole else (at_lo[rows], at_hi[rows])
         fixed = torch.where(L, lor, torch.where(U, hir, zero))
         free = ~(L | U)
         # (with lower = 0 and none at the upper bound, as is usual, the product is zero)
-        rhs = -(qr + _matvec(Qr, fixed, sr)) if bool(fixed.any()) else -qr
-        wr = torch.where(free, _free_solve(Qr, rhs, free, sr), fixed)
-        gr = _matvec(Qr, wr, sr) + qr
-        tol_w = 1e-12 * (span if whole else span[rows])
-        tol_g = scale if whole else scale[rows]
+        rhs = -(qr + product(fixed)) if bool(fixed.any()) else -qr
+        wr = torch.where(free, _free_solve(Q, rhs, free, sr, ids), fixed)
+        gr = product(wr) + qr
         below = free & (wr < lor - tol_w)
         above = free & (wr > hir + tol_w)
         bad = below | above | (L & (gr < -tol_g)) | (U & (gr > tol_g))
-        bad &= ~(pinned if whole else pinned[rows])
+        bad &= ~pin
         nbad = bad.sum(1)
-        w[rows] = wr
-        done = nbad == 0
+        w[ids] = wr
         # backup rule: full exchange while the infeasible count falls (or within 3 tries)
-        br = best[rows]
-        improved = nbad < br
-        best[rows] = torch.where(improved, nbad, br)
-        bud = torch.where(improved, torch.full_like(nbad, 3), budget[rows] - 1)
-        budget[rows] = bud
-        full = improved | (bud >= 0)
+        improved = nbad < best
+        best = torch.where(improved, nbad, best)
+        budget = torch.where(improved, torch.full_like(nbad, 3), budget - 1)
+        full = improved | (budget >= 0)
         last = torch.where(bad, index, torch.full_like(index, -1)).amax(1, keepdim=True)
         flip = torch.where(full.unsqueeze(1), bad, index == last)
-        at_lo[rows] = torch.where(flip, below, L)
-        at_hi[rows] = torch.where(flip, above, U)
-        rows = rows[~done]
+        L = torch.where(flip, below, L)
+        U = torch.where(flip, above, U)
+        left = nbad > 0
+        if not bool(left.all()):
+            ids, lor, hir, qr, L, U, pin = (t[left] for t in (ids, lor, hir, qr, L, U, pin))
+            tol_w, tol_g, best, budget = (t[left] for t in (tol_w, tol_g, best, budget))
+            sr = None if sr is None else sr[left]
     return torch.minimum(torch.maximum(w, lo), hi)
 
 
