@@ -334,15 +334,14 @@ class SequenceSolver(NeutralEstimation):
             H[partial] = exact(cx[partial], cy[partial])
         return H
 
-    def _linearise(self, uv, mask, pose, w0):
-        """The image residual at ``(pose, w0)``, in rig units at each point's depth: the
-        pieces :meth:`_weight_qp` builds its Gauss-Newton step from (a dict)."""
+    def _linearise(self, uv, mask, R, t, w0):
+        """The image residual at the pose ``(R (B, 3, 3), t (B, 3))`` and weights ``w0``, in
+        rig units at each point's depth: the pieces :meth:`_gn_step` builds its step from."""
         cam = self.camera.to(uv)
         f = cam[0, 0]
         x = (uv[..., 0] - cam[0, 2]) / f
         y = -(uv[..., 1] - cam[1, 2]) / f
-        R = axis_angle_to_matrix(pose[:, :3])
-        P = self.lifter.shape(w0) @ R.transpose(-1, -2) + pose[:, None, 3:]
+        P = self.lifter.shape(w0) @ R.transpose(-1, -2) + t[:, None]
         d = (-P[..., 2]).clamp_min(1e-9)
         px, py = P[..., 0] / d, P[..., 1] / d
         m = mask.to(uv.dtype)
@@ -355,11 +354,12 @@ class SequenceSolver(NeutralEstimation):
         return {"R": R, "P": P, "px": px, "py": py, "m": m, "cx": cx, "cy": cy, "ex": ex,
                 "ey": ey}
 
-    def _pose_block(self, lin, pose):
+    @staticmethod
+    def _pose_block(lin, t):
         """``(Jpx, Jpy, Hpp, gp)``: the residual's derivative in the pose (rotation update,
         translation; rig units), its damped normal matrix and gradient."""
         P, px, py, m, ex, ey = (lin[k] for k in ("P", "px", "py", "m", "ex", "ey"))
-        a = P - pose[:, None, 3:]
+        a = P - t[:, None]
         ax, ay, az = a.unbind(-1)
         one, zero = torch.ones_like(px), torch.zeros_like(px)
         Jpx = torch.stack([px * ay, az - px * ax, -ay, one, zero, px], -1) * m[..., None]
@@ -369,46 +369,39 @@ class SequenceSolver(NeutralEstimation):
         gp = Jpx.transpose(-1, -2) @ ex[..., None] + Jpy.transpose(-1, -2) @ ey[..., None]
         return Jpx, Jpy, Hpp, gp
 
-    @staticmethod
-    def _step_pose(pose, R, step):
-        R_new = axis_angle_to_matrix(step[:, :3]) @ R
-        return torch.cat([matrix_to_axis_angle(R_new), pose[:, 3:] + step[:, 3:]], -1)
-
-    def _weight_qp(self, uv, mask, pose, w0, lam, upper, joint=False, cols=None):
-        """The box-QP of the weights on the image residual linearised at ``(pose, w0)``.
-
-        ``joint=True``: one Gauss-Newton step of pose and weights together: the residual is
-        linearised in the pose as well, the pose step eliminated (its normal equations solved
-        for any weights: the Schur complement), the box-QP solved on what remains, and the
-        pose step recovered from the weights; returns ``(weights, pose)``.
-
-        ``cols``: only those shapes (a LongTensor; the refit's supports) are solved for; the
-        others must be zero in ``w0`` and stay zero. Empty: a step of the pose alone."""
+    def _gn_step(self, uv, mask, R, t, w0, lam, upper, joint=False, cols=None):
+        """One Gauss-Newton step from the pose ``(R, t)`` and weights ``w0``:
+        ``(weights, R, t)`` (the pose unchanged unless ``joint``); see :meth:`_weight_qp`."""
         from torchface.core.solvers import solve_box_qp
 
-        lin = self._linearise(uv, mask, pose, w0)
+        lin = self._linearise(uv, mask, R, t, w0)
         if cols is not None and cols.numel() == 0:  # nothing to solve but the pose
             if not joint:
-                return w0.clone()
-            _, _, Hpp, gp = self._pose_block(lin, pose)
-            return w0.clone(), self._step_pose(pose, lin["R"], -torch.linalg.solve(Hpp, gp)[..., 0])
+                return w0.clone(), R, t
+            _, _, Hpp, gp = self._pose_block(lin, t)
+            step = -torch.linalg.solve(Hpp, gp)[..., 0]
+            return w0.clone(), axis_angle_to_matrix(step[:, :3]) @ R, t + step[:, 3:]
         Dt = self._dt if cols is None else self._dt[..., cols]  # (K, 3, S)
         w0s = w0 if cols is None else w0[:, cols]
         cx, cy, ex, ey = lin["cx"], lin["cy"], lin["ex"], lin["ey"]
-        H = self._weight_gram(lin["R"], lin["px"], lin["py"], cx, cy, lin["m"], cols)
+        H = self._weight_gram(R, lin["px"], lin["py"], cx, cy, lin["m"], cols)
         if self.damping:
-            H = H + self.damping * torch.diag_embed(H.diagonal(dim1=-2, dim2=-1))
-        # J^T e: (1, 3K) @ (3K, N) per frame (a batched product, so each frame's sum runs in
-        # one thread: the same numbers whatever the thread count)
+            diag = H.diagonal(dim1=-2, dim2=-1)
+            diag.add_(self.damping * diag)
         B, K, N = uv.shape[0], Dt.shape[0], Dt.shape[-1]
-        v = (cx * ex[..., None] + cy * ey[..., None]).reshape(B, 1, K * 3)
-        g = torch.bmm(v, Dt.reshape(K * 3, N).expand(B, -1, -1)).transpose(-1, -2)  # (B, N, 1)
+        # J^T e, (1, 3K) @ (3K, N) per frame, and with joint=True the coupling
+        # C = J_p^T J = sum_k (J_px^T c_x + J_py^T c_y)_k D_k, (6, 3K) @ (3K, N), in one
+        # batched product (so each frame's sums run in one thread: the same numbers whatever
+        # the thread count)
+        rows = (cx * ex[..., None] + cy * ey[..., None]).reshape(B, 1, K * 3)
         if joint:
-            Jpx, Jpy, Hpp, gp = self._pose_block(lin, pose)
-            # the coupling C = J_p^T J = sum_k (J_px^T c_x + J_py^T c_y)_k D_k, one rig axis
-            # at a time: (B, 6, K) @ (K, N), batched
-            C = sum(torch.bmm((Jpx * cx[..., j:j + 1] + Jpy * cy[..., j:j + 1]).transpose(-1, -2),
-                              Dt[:, j].expand(B, -1, -1)) for j in range(3))  # (B, 6, N)
+            Jpx, Jpy, Hpp, gp = self._pose_block(lin, t)
+            A = Jpx[..., :, None] * cx[..., None, :] + Jpy[..., :, None] * cy[..., None, :]
+            rows = torch.cat([rows, A.permute(0, 2, 1, 3).reshape(B, 6, K * 3)], 1)
+        prod = torch.bmm(rows, Dt.reshape(K * 3, N).expand(B, -1, -1))  # (B, 1 | 7, N)
+        g = prod[:, :1].transpose(-1, -2)  # (B, N, 1)
+        if joint:
+            C = prod[:, 1:]  # (B, 6, N)
             Gp = torch.linalg.solve(Hpp, torch.cat([C, gp], -1))  # (B, 6, N + 1)
             # the Schur complement: the weights' problem with the pose step optimal for them
             H = H - C.transpose(-1, -2) @ Gp[..., :-1]
@@ -417,7 +410,7 @@ class SequenceSolver(NeutralEstimation):
         # 1.5: two of three coordinates are seen; keeps lambda on the scale of a 3D sketch
         scale = 1.5 / (n * self._s2)
         Q = 2 * scale * H
-        q = 2 * scale[..., 0] * (g[..., 0] - (H @ w0s[..., None])[..., 0]) + lam
+        q = 2 * scale[..., 0] * (g[..., 0] - (w0s[:, None, :] @ H)[:, 0]) + lam
         if self.gamma:
             Q = Q + 2 * lam * self.gamma * torch.eye(Q.shape[-1], dtype=Q.dtype,
                                                      device=Q.device)
@@ -430,9 +423,23 @@ class SequenceSolver(NeutralEstimation):
             w = torch.zeros_like(w0)
             w[:, cols] = ws
         if not joint:
-            return w
+            return w, R, t
         step = -(Gp[..., -1] + (Gp[..., :-1] @ (ws - w0s)[..., None]).squeeze(-1))
-        return w, self._step_pose(pose, lin["R"], step)
+        return w, axis_angle_to_matrix(step[:, :3]) @ R, t + step[:, 3:]
+
+    def _weight_qp(self, uv, mask, pose, w0, lam, upper, joint=False, cols=None):
+        """The box-QP of the weights on the image residual linearised at ``(pose, w0)``.
+
+        ``joint=True``: one Gauss-Newton step of pose and weights together: the residual is
+        linearised in the pose as well, the pose step eliminated (its normal equations solved
+        for any weights: the Schur complement), the box-QP solved on what remains, and the
+        pose step recovered from the weights; returns ``(weights, pose)``.
+
+        ``cols``: only those shapes (a LongTensor; the refit's supports) are solved for; the
+        others must be zero in ``w0`` and stay zero. Empty: a step of the pose alone."""
+        w, R, t = self._gn_step(uv, mask, axis_angle_to_matrix(pose[:, :3]), pose[:, 3:], w0,
+                                lam, upper, joint, cols)
+        return (w, torch.cat([matrix_to_axis_angle(R), t], -1)) if joint else w
 
     def _solve_joint(self, uv, mask, init=None):
         B = uv.shape[0]
@@ -447,21 +454,27 @@ class SequenceSolver(NeutralEstimation):
         upper = self.upper
         # with the refit, the penalty only chooses the support: a stronger one
         lam = self.lam * (self.refit_select if self.refit else 1.0)
+        # the pose as rotation matrix and translation while it is stepped (one conversion to
+        # axis-angle at the end)
+        R, t = axis_angle_to_matrix(pose[:, :3]), pose[:, 3:].clone()
         # frames still moving: each iteration steps only those (a frame whose weights moved
         # less than tol after its second step is done; the others do not wait for it)
         live = torch.arange(B)
-        w, pose = w.clone(), pose.clone()  # stepped in place, frame by frame
+        w = w.clone()  # stepped in place, frame by frame
         for it in range(self.max_iter):
             if live.numel() == 0:
                 break
-            u, mk, p0, w0 = uv[live], mask[live], pose[live], w[live]
+            u, mk, w0 = uv[live], mask[live], w[live]
             if self.joint_step:
-                w_new, p_new = self._weight_qp(u, mk, p0, w0, lam, upper, joint=True)
+                w_new, R[live], t[live] = self._gn_step(u, mk, R[live], t[live], w0, lam,
+                                                        upper, joint=True)
             else:
-                w_new = self._weight_qp(u, mk, p0, w0, lam, upper)
-                p_new = self._pose(u, mk, w_new, init=p0, iterations=2)
+                w_new = self._weight_qp(u, mk, self._pose_of(R[live], t[live]), w0, lam, upper)
+                R[live], t[live] = self._rigid_of(self._pose(u, mk, w_new,
+                                                             init=self._pose_of(R[live], t[live]),
+                                                             iterations=2))
             moved = (w_new - w0).abs().amax(-1)
-            w[live], pose[live] = w_new, p_new
+            w[live] = w_new
             if it:
                 live = live[moved >= self.tol]
         if self.refit:
@@ -474,13 +487,24 @@ class SequenceSolver(NeutralEstimation):
             cols = (support > 0).any(0).nonzero().flatten()
             for _ in range(2):
                 if self.joint_step:
-                    w, pose = self._weight_qp(uv, mask, pose, w, self.refit_scale * self.lam,
-                                              support, joint=True, cols=cols)
+                    w, R, t = self._gn_step(uv, mask, R, t, w, self.refit_scale * self.lam,
+                                            support, joint=True, cols=cols)
                 else:
-                    w = self._weight_qp(uv, mask, pose, w, self.refit_scale * self.lam,
-                                        support, cols=cols)
-                    pose = self._pose(uv, mask, w, init=pose, iterations=2)
-        return pose, w
+                    w = self._weight_qp(uv, mask, self._pose_of(R, t), w,
+                                        self.refit_scale * self.lam, support, cols=cols)
+                    R, t = self._rigid_of(self._pose(uv, mask, w, init=self._pose_of(R, t),
+                                                     iterations=2))
+        return self._pose_of(R, t), w
+
+    @staticmethod
+    def _pose_of(R, t):
+        """``(B, 6)`` axis-angle and translation of a rotation matrix and translation."""
+        return torch.cat([matrix_to_axis_angle(R), t], -1)
+
+    @staticmethod
+    def _rigid_of(pose):
+        """``(R (B, 3, 3), t (B, 3))`` of ``(B, 6)`` poses."""
+        return axis_angle_to_matrix(pose[:, :3]), pose[:, 3:]
 
     def _solve_alternate(self, uv, z, mask):
         L = self.lifter
