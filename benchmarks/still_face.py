@@ -19,11 +19,13 @@ and counted through wrappers around the box-QP solver's internals (no change to 
   ``pivot rows``: the frames those held (a frame's pivoting iterations, summed);
 * ``spd solves``: batched Cholesky solves of free-set blocks (one per size bucket and pivoting
   iteration), ``spd rows`` the blocks in them;
-* ``gn rounds`` / ``gn rows``: Gauss-Newton steps (``SequenceSolver._weight_qp`` calls) and the
-  frames they stepped.
+* ``gn rounds`` / ``gn rows``: Gauss-Newton steps (``SequenceSolver._gn_step`` calls, or
+  ``_weight_qp`` in a checkout without it) and the frames they stepped.
 
 Also: the weight MAE against the truth (all shapes and the 8 active ones), and the ratio of
-the two tracks' times (paired: one process, alternating, ``--rounds`` rounds).
+the two tracks' times (paired: one process, alternating, ``--rounds`` rounds), as wall time and
+as the process's CPU time (``time.process_time``; one torch thread, so on a machine shared with
+other jobs it is the steadier of the two).
 
     python benchmarks/still_face.py [--frames 1000] [--rounds 1] [--out FILE.md]
 """
@@ -69,12 +71,14 @@ def counting():
     from torchface.video.fitting.solver import SequenceSolver
 
     c = dict.fromkeys(COUNTERS, 0)
-    saved = S._free_solve, S._spd_solve, S.solve_box_qp, SequenceSolver._weight_qp
+    # the Gauss-Newton step: _gn_step, or _weight_qp in checkouts before it
+    step_name = "_gn_step" if hasattr(SequenceSolver, "_gn_step") else "_weight_qp"
+    saved = S._free_solve, S._spd_solve, S.solve_box_qp, getattr(SequenceSolver, step_name)
 
-    def free_solve(Q, rhs, free, shift=None):
+    def free_solve(Q, rhs, free, *args):
         c["pivots"] += 1
         c["pivot rows"] += rhs.shape[0]
-        return saved[0](Q, rhs, free, shift)
+        return saved[0](Q, rhs, free, *args)
 
     def spd_solve(A, b):
         c["spd solves"] += 1
@@ -86,18 +90,18 @@ def counting():
         c["qp rows"] += q.shape[0] if q.ndim == 2 else 1
         return saved[2](Q, q, *a, **k)
 
-    def weight_qp(self, uv, *a, **k):
+    def gn_step(self, uv, *a, **k):
         c["gn rounds"] += 1
         c["gn rows"] += uv.shape[0]
         return saved[3](self, uv, *a, **k)
 
     S._free_solve, S._spd_solve, S.solve_box_qp = free_solve, spd_solve, box_qp
-    SequenceSolver._weight_qp = weight_qp
+    setattr(SequenceSolver, step_name, gn_step)
     try:
         yield c
     finally:
         S._free_solve, S._spd_solve, S.solve_box_qp = saved[:3]
-        SequenceSolver._weight_qp = saved[3]
+        setattr(SequenceSolver, step_name, saved[3])
 
 
 def run_one(rig, lt, W, count: bool) -> dict:
@@ -107,12 +111,12 @@ def run_one(rig, lt, W, count: bool) -> dict:
 
     ctx = counting() if count else contextlib.nullcontext(None)
     with ctx as c:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = track(lt, rig)
-        dt = time.perf_counter() - t0
+        dt, ct = time.perf_counter() - t0, time.process_time() - c0
     w = res.weights.double().numpy()
     act = [rig.index(n) for n in ACTIVE]
-    out = {"s": dt, "fps": len(w) / dt, "mae": float(np.abs(w - W).mean()),
+    out = {"s": dt, "cpu": ct, "fps": len(w) / dt, "mae": float(np.abs(w - W).mean()),
            "mae_active": float(np.abs(w - W)[:, act].mean()), "weights": w}
     if c is not None:
         out.update(c)
@@ -133,9 +137,12 @@ def main(argv=None) -> int:
     tracks = make_tracks(rig, args.frames)
     counted = {name: run_one(rig, lt, W, count=True) for name, (lt, W) in tracks.items()}
     times: dict[str, list] = {name: [] for name in tracks}
+    cpu: dict[str, list] = {name: [] for name in tracks}
     for _ in range(args.rounds):
         for name, (lt, W) in tracks.items():
-            times[name].append(run_one(rig, lt, W, count=False)["s"])
+            r = run_one(rig, lt, W, count=False)
+            times[name].append(r["s"])
+            cpu[name].append(r["cpu"])
     lines = [f"`{' '.join(['python', 'benchmarks/still_face.py', *(argv or sys.argv[1:])])}`: "
              f"{args.frames} frames, 68 points, ICT rig, `track` defaults, 1 torch thread, "
              f"torch {torch.__version__}.", "",
@@ -144,13 +151,16 @@ def main(argv=None) -> int:
     for name, r in counted.items():
         lines.append(f"| {name} | " + " | ".join(str(r[k]) for k in COUNTERS)
                      + f" | {r['mae']:.4f} | {r['mae_active']:.4f} |")
-    lines += ["", "| track | s per run (uncounted) | median s | frames/s |", "|---|---|---|---|"]
-    med = {}
+    lines += ["", "| track | wall s per run (uncounted) | median wall s | frames/s (wall) | "
+              "CPU s per run | frames/s (CPU) |", "|---|---|---|---|---|---|"]
+    med, medc = {}, {}
     for name, ts in times.items():
-        med[name] = statistics.median(ts)
+        med[name], medc[name] = statistics.median(ts), statistics.median(cpu[name])
         lines.append(f"| {name} | {', '.join(f'{t:.2f}' for t in ts)} | {med[name]:.2f} | "
-                     f"{args.frames / med[name]:.0f} |")
-    lines += ["", f"still / moving time: {med['still'] / med['moving']:.2f}"]
+                     f"{args.frames / med[name]:.0f} | {', '.join(f'{t:.2f}' for t in cpu[name])} | "
+                     f"{args.frames / medc[name]:.0f} |")
+    lines += ["", f"still / moving time: {med['still'] / med['moving']:.2f} (wall), "
+              f"{medc['still'] / medc['moving']:.2f} (CPU)"]
     text = "\n".join(lines)
     print(text)
     if args.out:
