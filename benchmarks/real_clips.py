@@ -29,7 +29,12 @@ Every run is cached under ``--work`` (mirrored clips, each tool's curves, a stam
 command and its time), so a re-run only re-scores.
 
     .venv/bin/python benchmarks/real_clips.py --work /tmp/rc_work [--threads 1]
-        [--mediapipe-venv /tmp/mpvenv] [--sheets] [--out benchmarks/results/real_clips.md]
+        [--mediapipe-venv /tmp/mpvenv] [--torchface-rev HEAD] [--also NAME=ARGS ...]
+        [--sheets] [--out benchmarks/results/real_clips.md]
+
+torchface runs from a ``git archive`` of ``--torchface-rev`` (so edits made to the working
+tree meanwhile do not reach the runs); ``--also`` adds further torchface settings as
+diagnosis beside the defaults (the report has a column each).
 """
 
 from __future__ import annotations
@@ -162,7 +167,7 @@ def _env(threads: str) -> dict:
     return env
 
 
-def _cached(out: Path, cmd: list, env: dict, product: Path) -> dict:
+def _cached(out: Path, cmd: list, env: dict, product: Path, cwd: Path | None = None) -> dict:
     """Run ``cmd`` unless ``out/stamp.json`` says the same command already finished."""
     stamp = out / "stamp.json"
     if stamp.exists() and product.exists():
@@ -172,7 +177,7 @@ def _cached(out: Path, cmd: list, env: dict, product: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     print(f"  running {' '.join(map(str, cmd))}", file=sys.stderr, flush=True)
     t0 = time.perf_counter()
-    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=cwd)
     wall = time.perf_counter() - t0
     if r.returncode != 0:
         raise RuntimeError(f"{' '.join(map(str, cmd))} failed ({r.returncode}): "
@@ -184,12 +189,29 @@ def _cached(out: Path, cmd: list, env: dict, product: Path) -> dict:
     return st
 
 
-def run_torchface(src: Path, out: Path, threads: str, extra: list = ()) -> dict:
-    tf = Path(sys.executable).parent / "torchface"
-    cmd = [str(tf)] if tf.exists() else [sys.executable, "-m", "torchface.cli"]
-    cmd += ["track", str(src), "--out", str(out / "track"), "--no-preview", *extra]
-    st = _cached(out, cmd, _env(threads), out / "track" / "live_link.csv")
-    return st
+def torchface_copy(rev: str, work: Path) -> tuple[str, Path]:
+    """The package as committed at ``rev`` (``git archive``), in ``work/src/<sha>``: the
+    runs use that copy, so edits others make to the working tree meanwhile do not reach
+    them. Returns (sha, folder)."""
+    sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--verify", f"{rev}^{{commit}}"],
+                         capture_output=True, text=True, check=True).stdout.strip()
+    dst = work / "src" / sha[:12]
+    if not (dst / "torchface" / "__main__.py").exists():
+        dst.mkdir(parents=True, exist_ok=True)
+        arc = subprocess.run(["git", "-C", str(ROOT), "archive", sha, "torchface"],
+                             capture_output=True, check=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(dst)], input=arc, check=True)
+    return sha, dst
+
+
+def run_torchface(src: Path, out: Path, threads: str, copy: Path, extra: list = ()) -> dict:
+    """``python -m torchface track SRC --out OUT/track --no-preview EXTRA`` from ``copy``
+    (its folder first on the path; cwd there too, since ``-m`` puts cwd first)."""
+    cmd = [sys.executable, "-m", "torchface", "track", str(src), "--out", str(out / "track"),
+           "--no-preview", *extra]
+    env = _env(threads)
+    env["PYTHONPATH"] = str(copy)
+    return _cached(out, cmd, env, out / "track" / "live_link.csv", cwd=copy)
 
 
 def parse_also(specs: list) -> list[tuple[str, str]]:
@@ -452,6 +474,8 @@ def main(argv=None) -> int:
                     help="a further torchface setting, as diagnosis beside the defaults "
                     "(repeatable): NAME=ARGS, e.g. 'given-neutral=--neutral-frames {rest}' "
                     "({rest}: the clip's labelled rest window A:B; clips without one skip it)")
+    ap.add_argument("--torchface-rev", default="HEAD",
+                    help="the commit whose torchface runs (exported into --work; default HEAD)")
     ap.add_argument("--sheets", action="store_true",
                     help="also write the labelling pages (work/pages) and the contact sheets")
     ap.add_argument("--mediapipe-only", action="store_true",
@@ -459,7 +483,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "real_clips.md")
     args = ap.parse_args(argv)
     also = parse_also(args.also)
-    work = args.work
+    work = args.work = args.work.resolve()
     work.mkdir(parents=True, exist_ok=True)
 
     from track_vs_mediapipe import ensure_mediapipe
@@ -481,6 +505,8 @@ def main(argv=None) -> int:
         if args.sheets:
             make_sheets(work, labels)
         return 0
+    sha, copy = torchface_copy(args.torchface_rev, work)
+    args.sha = sha
     tools = [("tf", "torchface", "")] + [(f"tf:{n}", f"torchface {n}", e) for n, e in also]
     for key, _, extra in tools:
         for clip in CLIPS:
@@ -490,8 +516,8 @@ def main(argv=None) -> int:
             suffix = "" if key == "tf" else "__" + key[3:]
             for v in VARIANTS:
                 src = source_of(clip, v, work)
-                out = work / "tf" / f"{_stem(clip)}_{v}{suffix}"
-                runs[(key, clip, v)] = run_torchface(src, out, args.threads, ex)
+                out = work / "tf" / sha[:12] / f"{_stem(clip)}_{v}{suffix}"
+                runs[(key, clip, v)] = run_torchface(src, out, args.threads, copy, ex)
                 curves[(key, clip, v)] = read_torchface(out)[0]
     if args.sheets:
         make_sheets(work, labels)
@@ -507,8 +533,9 @@ def main(argv=None) -> int:
 def report(args, runs, curves, labels, tools, also) -> str:
     cmd = (f".venv/bin/python benchmarks/real_clips.py --work {args.work} --threads "
            f"{args.threads} --mediapipe-venv {args.mediapipe_venv} --rise {args.rise} "
-           f"--quiet {args.quiet}" + "".join(f" --also '{a}'" for a in args.also))
-    tf_cmd = " ".join(runs[("tf", CLIPS[0], "orig")]["cmd"][1:]).replace(str(ROOT) + "/", "")
+           f"--quiet {args.quiet} --torchface-rev {args.sha[:12]}"
+           + "".join(f" --also '{a}'" for a in args.also))
+    tf_cmd = " ".join(runs[("tf", CLIPS[0], "orig")]["cmd"][3:]).replace(str(ROOT) + "/", "")
     L = ["# Real clips: mirror consistency and labelled events, torchface vs MediaPipe",
          "",
          f"Command: `{cmd}` (add `--sheets` to rewrite the contact sheets).",
@@ -516,7 +543,9 @@ def report(args, runs, curves, labels, tools, also) -> str:
          f"Machine: {machine()}; Python {platform.python_version()}; "
          f"date {time.strftime('%Y-%m-%d %H:%M')}.",
          "",
-         f"torchface: `torchface {tf_cmd}` per clip and variant (defaults; `--no-preview` "
+         f"torchface at commit {args.sha[:12]} (`git archive` of it into the work folder, "
+         "run from there: edits made to the working tree meanwhile do not reach it): "
+         f"`torchface {tf_cmd}` per clip and variant (defaults; `--no-preview` "
          f"only skips the preview video), OMP/MKL threads {args.threads}; curves from "
          "`live_link.csv` (its ARKit curves but tongueOut: the 51 MediaPipe also gives), "
          "frames with `face_found = 0` in `weights.csv` left out. MediaPipe: Tasks 0.10.21 "
@@ -609,7 +638,8 @@ def report(args, runs, curves, labels, tools, also) -> str:
                  for e in lab.get("events", []) + lab.get("quiet", [])}
         L += [f"### {_stem(clip)}", "",
               "rest: " + ", ".join(f"{n} {sc[t]['rest']}" for t, n in here)
-              + f"; labelled rest windows {lab.get('rest', [])}.", "",
+              + f"; labelled rest windows {lab.get('rest', [])}."
+              + (f" {lab['notes']}" if lab.get("notes") else ""), "",
               "| check | frames | channels | what is seen | "
               + " | ".join(n for _, n in here) + " |",
               "|---|---|---|---|" + "---|" * len(here)]
@@ -661,6 +691,9 @@ def report(args, runs, curves, labels, tools, also) -> str:
     for t, tname in tools:
         L.append(f"* {tname}: " + ("; ".join(fails[t]) if fails[t] else "none"))
     L.append("")
+    reading = DATA / "reading.md"
+    if reading.exists():  # the hand-written reading of these numbers
+        L += [reading.read_text().rstrip(), ""]
     return "\n".join(L)
 
 
