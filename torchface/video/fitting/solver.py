@@ -129,6 +129,12 @@ class SequenceSolver(NeutralEstimation):
         #: not move the fit's fixed point, and keeps the box-QP well conditioned where the
         #: pose and a shape explain the same motion (and the Gram expansion's small error)
         self.damping = 1e-2
+        #: how far the Gram expansion's fitted point matrices may miss positive
+        #: semi-definiteness before their depth term is raised (:meth:`_weight_gram`): 0.05,
+        #: above what the real clip and the known-truth tracks show at their estimated focal
+        #: lengths (0.003-0.02, where pivoting finishes), below the wide-angle cases where it
+        #: cycled (0.055-0.08)
+        self.gram_gap = 5e-2
         if basis not in BASES:
             raise ValueError(f"unknown basis {basis!r}; expected one of {BASES}")
         if neutral_model not in NEUTRAL_MODELS:
@@ -278,6 +284,7 @@ class SequenceSolver(NeutralEstimation):
             try:  # one thread: the same sums (and fits) whatever the caller's thread count
                 torch.set_num_threads(1)
                 self._phi_pinv = torch.linalg.pinv(phi.double()).to(like)  # (4, K)
+                self._phi = phi.to(like)  # (K, 4)
                 self._gram = torch.einsum("kl,kin,kjm->lijnm", phi.double(), Dt.double(),
                                           Dt.double()).reshape(36, -1).to(like)  # (36, N^2)
             finally:
@@ -326,6 +333,15 @@ class SequenceSolver(NeutralEstimation):
         const = torch.zeros_like(fitted[:, :1])
         const[..., 0] = 1.0  # M_0's weight is 1 at every point: exactly the function 1
         a = torch.cat([const, fitted], 1)  # (B, 4 terms, 4 functions)
+        # each point's fitted matrix [[1, 0, px], [0, 1, py], [px, py, s]] (in the rotated
+        # frame) is positive semi-definite only where s >= px^2 + py^2; where the expansion
+        # misses that by more than gram_gap somewhere (a face near a wide-angle camera), the
+        # depth term is raised until it holds everywhere: a ridge on what the points see of
+        # depth, without which the box-QP's matrix is indefinite there and block pivoting
+        # cycles to its iteration cap
+        f = torch.bmm(fitted, self._phi.T.expand(B, -1, -1))  # (B, 3, K) at the points
+        gap = (f[:, 2] - f[:, 0] * f[:, 0] - f[:, 1] * f[:, 1]).amin(-1)
+        a[:, 3, 0] += torch.where(gap < -self.gram_gap, -gap, torch.zeros_like(gap))
         c = torch.einsum("btl,btij->blij", a, M).reshape(B, 1, 36)
         # batched, so that each frame's sum runs in one thread (thread-count independent)
         H = torch.bmm(c, gram.to(c).expand(B, -1, -1)).reshape(B, N, N)
@@ -372,8 +388,6 @@ class SequenceSolver(NeutralEstimation):
     def _gn_step(self, uv, mask, R, t, w0, lam, upper, joint=False, cols=None):
         """One Gauss-Newton step from the pose ``(R, t)`` and weights ``w0``:
         ``(weights, R, t)`` (the pose unchanged unless ``joint``); see :meth:`_weight_qp`."""
-        from torchface.core.solvers import solve_box_qp
-
         lin = self._linearise(uv, mask, R, t, w0)
         if cols is not None and cols.numel() == 0:  # nothing to solve but the pose
             if not joint:
@@ -416,7 +430,7 @@ class SequenceSolver(NeutralEstimation):
                                                      device=Q.device)
         if cols is not None and torch.is_tensor(upper):
             upper = upper[:, cols]
-        ws = solve_box_qp(Q, q, self.lower, upper, init=w0s)
+        ws = self._box_qp(Q, q, upper, w0s)
         if cols is None:
             w = ws
         else:
@@ -426,6 +440,26 @@ class SequenceSolver(NeutralEstimation):
             return w, R, t
         step = -(Gp[..., -1] + (Gp[..., :-1] @ (ws - w0s)[..., None]).squeeze(-1))
         return w, axis_angle_to_matrix(step[:, :3]) @ R, t + step[:, 3:]
+
+    def _box_qp(self, Q, q, upper, init):
+        """The exact box-QP of the weights; a frame whose pivoting did not finish (its
+        matrix is not positive definite: the Gram expansion's error where the face is near a
+        wide-angle camera) is solved again with its matrix's spectrum raised to 1e-6 of its
+        largest eigenvalue (an exact minimiser of that convex QP, not a cycle's last
+        iterate)."""
+        from torchface.core.solvers import kkt_residual, solve_box_qp
+
+        w = solve_box_qp(Q, q, self.lower, upper, init=init)
+        bad = kkt_residual(Q, q, w, self.lower, upper) > 1e-4 * q.abs().amax(-1).clamp_min(1.0)
+        if bool(bad.any()):
+            Qb = Q[bad]
+            e = torch.linalg.eigvalsh(Qb.double())
+            lift = (1e-6 * e[:, -1].abs() - e[:, 0]).clamp_min(0).to(Q.dtype)
+            Qb = Qb + lift[:, None, None] * torch.eye(Q.shape[-1], dtype=Q.dtype,
+                                                      device=Q.device)
+            ub = upper[bad] if torch.is_tensor(upper) else upper
+            w[bad] = solve_box_qp(Qb, q[bad], self.lower, ub, init=w[bad])
+        return w
 
     def _weight_qp(self, uv, mask, pose, w0, lam, upper, joint=False, cols=None):
         """The box-QP of the weights on the image residual linearised at ``(pose, w0)``.
