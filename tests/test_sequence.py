@@ -406,3 +406,105 @@ def test_gram_hessian_reaches_the_exact_fit(ict_rig, mediapipe_2d):
     assert float((a["weights"] - b["weights"]).abs().max()) < 5e-3
     with pytest.raises(ValueError, match="hessian"):
         SequenceSolver(ict_rig, "mediapipe478", lt.image_size, hessian="approx")
+
+
+def _qp_matrices(monkeypatch):
+    """Record the box-QPs the video fit solves: ``(Q, pivoting rounds)`` per call."""
+    import torchface.core.solvers as S
+
+    calls, rounds = [], []
+    real_qp, real_free = S.solve_box_qp, S._free_solve
+
+    def qp(Q, q, *a, **k):
+        rounds.clear()
+        w = real_qp(Q, q, *a, **k)
+        calls.append((Q.detach().clone(), len(rounds)))
+        return w
+
+    def free(*a):
+        rounds.append(1)
+        return real_free(*a)
+
+    monkeypatch.setattr(S, "solve_box_qp", qp)
+    monkeypatch.setattr(S, "_free_solve", free)
+    return calls
+
+
+def test_still_face_pivots_once(ict_rig, monkeypatch):
+    """A still neutral face with detector jitter (weights hovering at zero, the refit's
+    support empty): every box-QP finishes in one pivoting round, the weights are zero and the
+    refit's rounds step the pose alone (no weights' QP). Its refit QPs used to take 13-15
+    rounds, flipping the weights pinned at zero between free and bound."""
+    from torchface.video.fitting.solver import SequenceSolver
+
+    T = 64
+    pose = np.zeros((T, 6))
+    pose[:, 5] = -60.0
+    lt = synthesize_landmarks(ict_rig, np.zeros((T, ict_rig.num_shapes)), pose, noise_px=0.5,
+                              seed=0)
+    sol = SequenceSolver(ict_rig, "ibug68", lt.image_size)
+    calls = _qp_matrices(monkeypatch)
+    r = sol.solve(torch.as_tensor(lt.landmarks))
+    assert float(r["weights"].abs().max()) == 0.0
+    assert [n for _, n in calls] == [1, 1], [n for _, n in calls]  # the fit's two rounds
+    assert float(r["pose"][:, 5].double().sub(-60.0).abs().max()) < 0.5
+
+
+def test_face_near_a_wide_angle_camera_keeps_a_convex_qp(ict_rig, monkeypatch):
+    """A face 30 cm from a 500 px camera (strong perspective): the Gram expansion's point
+    matrices are far from positive semi-definite, so without the depth ridge the box-QP's
+    matrix is indefinite (where block pivoting can cycle to its cap); with it every QP matrix
+    is positive definite and the fit stays accurate."""
+    from torchface.video.fitting.solver import SequenceSolver
+
+    T = 24
+    t = np.arange(T) / 30.0
+    W = np.zeros((T, ict_rig.num_shapes))
+    W[:, ict_rig.index("jawOpen")] = 0.4 + 0.3 * np.sin(t)
+    W[:, ict_rig.index("mouthSmile_L")] = 0.5
+    pose = np.zeros((T, 6))
+    pose[:, 1] = 0.3 * np.sin(2 * t)
+    pose[:, 5] = -30.0
+    lt = synthesize_landmarks(ict_rig, W, pose, focal=500, noise_px=0.5, seed=0)
+    pts = torch.as_tensor(lt.landmarks)
+    least = {}
+    for gap in (float("inf"), None):
+        sol = SequenceSolver(ict_rig, "ibug68", lt.image_size, focal=500)
+        if gap is not None:
+            sol.gram_gap = gap
+        calls = _qp_matrices(monkeypatch)
+        r = sol.solve(pts)
+        e = [torch.linalg.eigvalsh(Q.double()) for Q, _ in calls if Q.ndim == 3]
+        least[gap] = min(float((v[:, 0] / v[:, -1]).min()) for v in e)
+        monkeypatch.undo()
+    assert least[float("inf")] < -1e-3, least  # the expansion alone: indefinite
+    assert least[None] > 0, least  # the default: positive definite
+    assert float((r["weights"].double() - torch.as_tensor(W)).abs().mean()) < 2e-3
+
+
+def test_box_qp_that_cannot_finish_is_solved_shifted():
+    """A frame whose box-QP block pivoting cannot finish (an indefinite matrix) is solved
+    again with its spectrum raised to positive: the exact minimiser of that convex QP, in the
+    box; frames that finished keep their answers."""
+    from types import SimpleNamespace
+
+    from torchface.core.solvers import kkt_residual, solve_box_qp
+    from torchface.video.fitting.solver import SequenceSolver
+
+    g = torch.Generator().manual_seed(5)
+    N = 12
+    A = torch.randn(2 * N, N, generator=g, dtype=torch.float64)
+    e, V = torch.linalg.eigh(A.T @ A)
+    e[0] = -0.05 * e[-1]  # one negative eigenvalue
+    Q = ((V * e) @ V.T).expand(4, N, N).contiguous()
+    q = torch.randn(4, N, generator=g, dtype=torch.float64)
+    init = torch.zeros(4, N, dtype=torch.float64)
+    plain = solve_box_qp(Q, q, 0.0, 1.0, init=init)
+    stuck = kkt_residual(Q, q, plain, 0.0, 1.0) > 1e-6
+    assert stuck.any() and not stuck.all()
+    w = SequenceSolver._box_qp(SimpleNamespace(lower=0.0), Q, q, 1.0, init)
+    assert ((w >= 0) & (w <= 1)).all()
+    torch.testing.assert_close(w[~stuck], plain[~stuck], atol=0, rtol=0)
+    lift = 1e-6 * e[-1] - e[0]
+    shifted = Q[stuck] + lift * torch.eye(N, dtype=Q.dtype)
+    assert kkt_residual(shifted, q[stuck], w[stuck], 0.0, 1.0).max() < 1e-9
