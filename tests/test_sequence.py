@@ -433,8 +433,8 @@ def _qp_matrices(monkeypatch):
 def test_still_face_pivots_once(ict_rig, monkeypatch):
     """A still neutral face with detector jitter (weights hovering at zero, the refit's
     support empty): every box-QP finishes in one pivoting round, the weights are zero and the
-    refit's rounds step the pose alone (no weights' QP). Its refit QPs used to take 13-15
-    rounds, flipping the weights pinned at zero between free and bound."""
+    refit's rounds step the pose alone (their QP has no weights). Its refit QPs used to take
+    13-15 rounds, flipping the weights pinned at zero between free and bound."""
     from torchface.video.fitting.solver import SequenceSolver
 
     T = 64
@@ -446,7 +446,8 @@ def test_still_face_pivots_once(ict_rig, monkeypatch):
     calls = _qp_matrices(monkeypatch)
     r = sol.solve(torch.as_tensor(lt.landmarks))
     assert float(r["weights"].abs().max()) == 0.0
-    assert [n for _, n in calls] == [1, 1], [n for _, n in calls]  # the fit's two rounds
+    rounds = [(Q.shape[-1], n) for Q, n in calls]
+    assert rounds == [(53, 1), (53, 1), (0, 0), (0, 0)], rounds  # the refit's QPs are empty
     assert float(r["pose"][:, 5].double().sub(-60.0).abs().max()) < 0.5
 
 
@@ -481,30 +482,3 @@ def test_face_near_a_wide_angle_camera_keeps_a_convex_qp(ict_rig, monkeypatch):
     assert least[None] > 0, least  # the default: positive definite
     assert float((r["weights"].double() - torch.as_tensor(W)).abs().mean()) < 2e-3
 
-
-def test_box_qp_that_cannot_finish_is_solved_shifted():
-    """A frame whose box-QP block pivoting cannot finish (an indefinite matrix) is solved
-    again with its spectrum raised to positive: the exact minimiser of that convex QP, in the
-    box; frames that finished keep their answers."""
-    from types import SimpleNamespace
-
-    from torchface.core.solvers import kkt_residual, solve_box_qp
-    from torchface.video.fitting.solver import SequenceSolver
-
-    g = torch.Generator().manual_seed(5)
-    N = 12
-    A = torch.randn(2 * N, N, generator=g, dtype=torch.float64)
-    e, V = torch.linalg.eigh(A.T @ A)
-    e[0] = -0.05 * e[-1]  # one negative eigenvalue
-    Q = ((V * e) @ V.T).expand(4, N, N).contiguous()
-    q = torch.randn(4, N, generator=g, dtype=torch.float64)
-    init = torch.zeros(4, N, dtype=torch.float64)
-    plain = solve_box_qp(Q, q, 0.0, 1.0, init=init)
-    stuck = kkt_residual(Q, q, plain, 0.0, 1.0) > 1e-6
-    assert stuck.any() and not stuck.all()
-    w = SequenceSolver._box_qp(SimpleNamespace(lower=0.0), Q, q, 1.0, init)
-    assert ((w >= 0) & (w <= 1)).all()
-    torch.testing.assert_close(w[~stuck], plain[~stuck], atol=0, rtol=0)
-    lift = 1e-6 * e[-1] - e[0]
-    shifted = Q[stuck] + lift * torch.eye(N, dtype=Q.dtype)
-    assert kkt_residual(shifted, q[stuck], w[stuck], 0.0, 1.0).max() < 1e-9

@@ -201,3 +201,23 @@ def test_pinned_weights_stay_put(monkeypatch):
     calls.clear()
     zero = solve_box_qp(Q, q, 0.0, torch.zeros_like(q), init=torch.zeros_like(q))
     assert torch.equal(zero, torch.zeros_like(q)) and len(calls) == 1
+
+
+def test_a_row_that_cannot_finish_is_solved_lifted():
+    # an indefinite Q (one negative eigenvalue): block pivoting cycles on some rows to its cap;
+    # those are solved once more with the spectrum raised to 1e-6 of the largest eigenvalue
+    # (the exact minimiser of that convex problem, in the box), the others are the plain QP's
+    g = torch.Generator().manual_seed(5)
+    N = 12
+    A = torch.randn(2 * N, N, generator=g, dtype=torch.float64)
+    e, V = torch.linalg.eigh(A.T @ A)
+    e[0] = -0.05 * e[-1]
+    Q = (V * e) @ V.T
+    q = torch.randn(4, N, generator=g, dtype=torch.float64)
+    lifted = Q + (1e-6 * e[-1] - e[0]) * torch.eye(N, dtype=Q.dtype)
+    for Qs in (Q.expand(4, N, N).contiguous(), Q):  # per-row and shared (started cold)
+        w = solve_box_qp(Qs, q, 0.0, 1.0, init=torch.zeros_like(q), warm_iters=0)
+        assert ((w >= 0) & (w <= 1)).all()
+        plain = kkt_residual(Q, q, w, 0.0, 1.0) < 1e-9
+        assert plain.any() and not plain.all(), plain
+        assert kkt_residual(lifted, q[~plain], w[~plain], 0.0, 1.0).max() < 1e-9

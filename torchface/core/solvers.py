@@ -262,13 +262,32 @@ def _solve(Q, q, lo, hi, init, max_iter, tol, shift=None, warm_iters=20):
             ids, lor, hir, qr, L, U, pin = (t[left] for t in (ids, lor, hir, qr, L, U, pin))
             tol_w, tol_g, best, budget = (t[left] for t in (tol_w, tol_g, best, budget))
             sr = None if sr is None else sr[left]
-    return torch.minimum(torch.maximum(w, lo), hi)
+    return torch.minimum(torch.maximum(w, lo), hi), ids
+
+
+def _solve_lifted(Q, q, lo, hi, init, max_iter, tol, shift=None, warm_iters=20):
+    """:func:`_solve`; the rows whose pivoting did not finish within ``max_iter`` (block
+    pivoting can cycle where ``Q`` is not positive definite) are solved once more from where
+    they stopped, with ``Q``'s spectrum raised to ``1e-6`` of its largest eigenvalue where it
+    is lower: the exact minimiser of that convex problem, not a cycle's last iterate."""
+    w, left = _solve(Q, q, lo, hi, init, max_iter, tol, shift, warm_iters)
+    if left.numel() == 0:
+        return w
+    Ql = Q if Q.ndim == 2 else Q[left]
+    e = torch.linalg.eigvalsh(Ql.double())
+    e = e.expand(left.numel(), -1) if e.ndim == 1 else e
+    if shift is not None:
+        e = e + shift[left, None].double()
+    lift = (1e-6 * e[:, -1].abs() - e[:, 0]).clamp_min(0).to(q.dtype)
+    sl = lift if shift is None else shift[left] + lift
+    w[left], _ = _solve(Ql, q[left], lo[left], hi[left], w[left], max_iter, tol, sl, 0)
+    return w
 
 
 class _BoxQP(torch.autograd.Function):
     @staticmethod
     def forward(ctx, Q, q, shift, lo, hi, init, max_iter, tol, warm_iters):
-        w = _solve(
+        w = _solve_lifted(
             Q.detach(),
             q.detach(),
             lo,
@@ -324,7 +343,10 @@ def solve_box_qp(
         init: ``(B, N)`` starting point (clipped to the box; e.g. the previous frame); with
             per-row ``Q`` it is the first guess of the active set.
         warm_iters: with a shared ``Q``, ADMM steps from ``init`` (or 0) that guess it.
-        max_iter: pivoting iterations (sparse problems take 2-10).
+        max_iter: pivoting iterations (sparse problems take 2-10). A row that has not
+            finished by then (block pivoting can cycle where ``Q`` is not positive definite)
+            is solved once more from there with ``Q``'s spectrum raised to ``1e-6`` of its
+            largest eigenvalue where it is lower (the exact minimiser of that convex problem).
         tol: relative tolerance of the KKT test on the gradient.
 
     Returns:
@@ -355,6 +377,8 @@ def solve_box_qp(
         shift = torch.as_tensor(shift, dtype=q.dtype, device=q.device).flatten()
         shift = torch.broadcast_to(shift, (q.shape[0],))
     lo, hi = _bounds(lower, upper, q)
+    if q.shape[-1] == 0:  # nothing to solve (e.g. an empty support)
+        return q.clone()[0] if squeeze else q.clone()
     if init is not None:
         init = torch.broadcast_to(init.detach().to(q), q.shape)
     w = _BoxQP.apply(Q, q, shift, lo.contiguous(), hi.contiguous(), init, max_iter, tol, warm_iters)

@@ -17,8 +17,7 @@ neutral at the landmark vertices, ``D`` the rig's deltas there) seen through a p
   own objective, so brows and pitch settle elsewhere).
 * ``fit="alternate"``: the earlier fixed alternation: pose on the current face, lift the
   landmarks to 3D at the face's depth (:class:`~torchface.video.fitting.lift.Lifter`), eq (9) on
-  that
-  3D sketch, ``iterations`` times.
+  that 3D sketch, ``iterations`` times.
 
 Against the L1 penalty's shrinkage, ``refit=True`` (default) chooses each frame's support
 with a penalty three times ``lambda`` (fewer false activations) and re-solves the weights on
@@ -120,31 +119,24 @@ class SequenceSolver(NeutralEstimation):
                  hessian: str = "gram") -> None:
         from torchface.core.fit import default_lambda
 
-        if fit not in FITS:
-            raise ValueError(f"unknown fit {fit!r}; expected one of {FITS}")
-        if hessian not in HESSIANS:
-            raise ValueError(f"unknown hessian {hessian!r}; expected one of {HESSIANS}")
+        for what, value, allowed in (("fit", fit, FITS), ("hessian", hessian, HESSIANS),
+                                     ("basis", basis, BASES),
+                                     ("neutral model", neutral_model, NEUTRAL_MODELS)):
+            if value not in allowed:
+                raise ValueError(f"unknown {what} {value!r}; expected one of {allowed}")
+        if neutral_model == "identity" and getattr(rig, "identity_modes", None) is None:
+            raise ValueError("neutral_model='identity' needs a rig with identity modes "
+                             "(rig.identity_modes; e.g. ict_face.npz's)")
         self.hessian = hessian
         #: Levenberg-Marquardt damping of the weights' block (relative to its diagonal): it does
         #: not move the fit's fixed point, and keeps the box-QP well conditioned where the
         #: pose and a shape explain the same motion (and the Gram expansion's small error)
         self.damping = 1e-2
-        #: how far the Gram expansion's fitted point matrices may miss positive
-        #: semi-definiteness before their depth term is raised (:meth:`_weight_gram`): 0.05,
-        #: above what the real clip and the known-truth tracks show at their estimated focal
-        #: lengths (0.003-0.02, where pivoting finishes), below the wide-angle cases where it
-        #: cycled (0.055-0.08)
+        #: how far the Gram expansion's point matrices may miss positive semi-definiteness
+        #: before their depth term is raised (:meth:`_weight_gram`): above the real clip's and
+        #: the known-truth tracks' 0.003-0.02, below the wide-angle cases that cycled (0.055+)
         self.gram_gap = 5e-2
-        if basis not in BASES:
-            raise ValueError(f"unknown basis {basis!r}; expected one of {BASES}")
-        if neutral_model not in NEUTRAL_MODELS:
-            raise ValueError(f"unknown neutral model {neutral_model!r}; expected one of "
-                             f"{NEUTRAL_MODELS}")
-        if neutral_model == "identity" and getattr(rig, "identity_modes", None) is None:
-            raise ValueError("neutral_model='identity' needs a rig with identity modes "
-                             "(rig.identity_modes; e.g. ict_face.npz's)")
-        self.rig = rig
-        self.scheme = scheme
+        self.rig, self.scheme = rig, scheme
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.point_ids, self.vertex_ids = correspondence(rig, scheme)
         if self.point_ids.numel() < 6:
@@ -155,34 +147,14 @@ class SequenceSolver(NeutralEstimation):
         else:
             self.camera = camera_matrix(self.image_size, focal, dtype=rig.dtype)
         self.lifter = Lifter(rig, self.vertex_ids.to(rig.device), self.camera)
-        self.neutral_model = neutral_model
-        self.identity_ridge = float(identity_ridge)
+        self.neutral_model, self.identity_ridge = neutral_model, float(identity_ridge)
         self.identity_coefficients = None
         if neutral_model == "identity":
-            self._modes = rig.identity_modes[:, self.vertex_ids.to(rig.device)].to(rig.dtype)
-            # the modes start from where the network reports the rig's own neutral
-            self._id_base = self.lifter.rig_neutral.clone()
-            if scheme.startswith("mediapipe") and identity_offset:
-                from torchface.video.fitting.detector_basis import detector_neutral_offset
-
-                try:
-                    self._id_base = self._id_base + detector_neutral_offset(
-                        rig, scheme, self.point_ids, self.vertex_ids,
-                        models_dir=models_dir).to(self._id_base)
-                except (FileNotFoundError, ValueError, RuntimeError) as exc:
-                    import warnings
-
-                    warnings.warn(f"the network's offset on the rig is unavailable ({exc}); "
-                                  "the identity modes start from the rig's neutral",
-                                  stacklevel=2)
+            self._init_identity(identity_offset, models_dir)
         K = self.point_ids.numel()
         self.lam = default_lambda(K) if lam is None else float(lam)
-        self.gamma = float(gamma)
-        self.lower, self.upper = lower, upper
-        self.solver = solver
-        self.iterations = max(1, int(iterations))
-        self.fit_mode = fit
-        self.refit = bool(refit)
+        self.gamma, self.lower, self.upper, self.solver = float(gamma), lower, upper, solver
+        self.iterations, self.fit_mode, self.refit = max(1, int(iterations)), fit, bool(refit)
         # refit: support = weights over refit_min at refit_select x lambda, then refitted at
         # refit_scale x lambda (tried on the known-truth clips: 1e-3 / 1 / 0.1 loses to the
         # plain fit, 0.1 / 3 / 0 wins; docs/tracking.md)
@@ -196,31 +168,55 @@ class SequenceSolver(NeutralEstimation):
         self.calibration_solve_frames = 120
         #: the joint fit's stopping tolerance while the neutral is estimated
         self.calibration_tol = 1e-2
-        self.max_iter = int(max_iter)
-        self.tol = float(tol)
+        self.max_iter, self.tol = int(max_iter), float(tol)
         self.uses_z = scheme.startswith("mediapipe")
         D = self.lifter.deltas
         self._s2 = float(D.double().pow(2).sum() / (K * D.shape[0]))
         self.basis = basis if scheme.startswith("mediapipe") else "rig"
         if self.basis != "rig":
-            from torchface.video.fitting.detector_basis import detector_deltas, shape_gains
-
-            try:
-                Dd = detector_deltas(rig, scheme, self.point_ids, self.vertex_ids,
-                                     models_dir=models_dir).to(D)
-            except (FileNotFoundError, ValueError, RuntimeError) as exc:
-                import warnings
-
-                warnings.warn(f"basis {basis!r} unavailable ({exc}); using the rig's deltas",
-                              stacklevel=3)
-                Dd, self.basis = D, "rig"
-            self.lifter.deltas = Dd if self.basis == "detector" else (
-                D * shape_gains(D, Dd)[:, None, None])
+            self._init_basis(models_dir)
         width = float(rig.neutral[:, 0].max() - rig.neutral[:, 0].min())
         # a frontal face filling 40 % of the frame: the pose shown before any face was seen
         self.rest_pose = torch.tensor(
             [0, 0, 0, 0, 0, -float(self.camera[0, 0]) * width / (0.4 * self.image_size[0])],
             dtype=rig.dtype)
+
+    def _init_identity(self, offset: bool, models_dir) -> None:
+        """``neutral_model="identity"``: the modes at the landmarks, and where they start."""
+        rig, scheme = self.rig, self.scheme
+        self._modes = rig.identity_modes[:, self.vertex_ids.to(rig.device)].to(rig.dtype)
+        # the modes start from where the network reports the rig's own neutral
+        self._id_base = self.lifter.rig_neutral.clone()
+        if scheme.startswith("mediapipe") and offset:
+            from torchface.video.fitting.detector_basis import detector_neutral_offset
+
+            try:
+                self._id_base = self._id_base + detector_neutral_offset(
+                    rig, scheme, self.point_ids, self.vertex_ids,
+                    models_dir=models_dir).to(self._id_base)
+            except (FileNotFoundError, ValueError, RuntimeError) as exc:
+                import warnings
+
+                warnings.warn(f"the network's offset on the rig is unavailable ({exc}); "
+                              "the identity modes start from the rig's neutral", stacklevel=3)
+
+    def _init_basis(self, models_dir) -> None:
+        """``basis="detector" | "gain"``: the lifter's deltas as the network reports them
+        (the rig's, with a warning, where the network is not available)."""
+        from torchface.video.fitting.detector_basis import detector_deltas, shape_gains
+
+        D = self.lifter.deltas
+        try:
+            Dd = detector_deltas(self.rig, self.scheme, self.point_ids, self.vertex_ids,
+                                 models_dir=models_dir).to(D)
+        except (FileNotFoundError, ValueError, RuntimeError) as exc:
+            import warnings
+
+            warnings.warn(f"basis {self.basis!r} unavailable ({exc}); using the rig's deltas",
+                          stacklevel=4)
+            Dd, self.basis = D, "rig"
+        self.lifter.deltas = Dd if self.basis == "detector" else (
+            D * shape_gains(D, Dd)[:, None, None])
 
     def set_camera(self, camera: Tensor) -> None:
         """Use ``(3, 3)`` intrinsics from now on."""
@@ -294,19 +290,18 @@ class SequenceSolver(NeutralEstimation):
 
     def _weight_gram(self, R: Tensor, px: Tensor, py: Tensor, cx: Tensor, cy: Tensor,
                      m: Tensor, cols: Tensor | None = None) -> Tensor:
-        r"""``(B, N, N)``: the weights' block of the Gauss-Newton matrix,
-        ``H = sum_k D_k^T (c_xk c_xk^T + c_yk c_yk^T) D_k`` with the rows
-        ``c_xk = R_0 + p_xk R_2``, ``c_yk = R_1 + p_yk R_2`` (``p`` the point's ray slope;
-        ``cx, cy (B, K, 3)`` those rows, masked by ``m``); with ``cols`` only those shapes'
-        rows and columns, ``(B, S, S)``.
+        r"""``(B, N, N)`` (with ``cols`` only those shapes: ``(B, S, S)``): the weights' block
+        of the Gauss-Newton matrix, ``H = sum_k D_k^T (c_xk c_xk^T + c_yk c_yk^T) D_k`` with
+        the rows ``c_xk = R_0 + p_xk R_2``, ``c_yk = R_1 + p_yk R_2`` (``p`` the point's ray
+        slope; ``cx, cy (B, K, 3)`` those rows, masked by ``m``).
 
         ``hessian="exact"`` sums over the points (``2 B K N^2``). ``"gram"`` (default) expands
         the rows' products, ``M_0 + p_x M_1 + p_y M_2 + (p_x^2 + p_y^2) M_3`` (``M`` 3 x 3
         from ``R``), fits each slope term over the points by ``1, X, Y, Z`` of the rig's
-        landmark positions (least squares; what it leaves is second order in the face's
-        depth over its distance) and sums the basis' precomputed weighted Gram matrices:
-        ``36 B N^2``, about 25x less on 478 points. Frames with missing points are summed
-        exactly. The gradient is always exact, so the fit's fixed point is the same."""
+        landmark positions (least squares; what it leaves is second order in the face's depth
+        over its distance) and sums the basis' precomputed weighted Gram matrices: ``36 B
+        N^2``, 25x less on 478 points. Frames with missing points are summed exactly. The
+        gradient is always exact, so the fit's fixed point is the same."""
         Dt = self._dt if cols is None else self._dt[..., cols]
 
         def exact(cx, cy):
@@ -314,13 +309,11 @@ class SequenceSolver(NeutralEstimation):
             Jy = torch.einsum("bkj,kjn->bkn", cy, Dt)
             return Jx.transpose(-1, -2) @ Jx + Jy.transpose(-1, -2) @ Jy
 
-        if self.hessian == "exact":
+        B, N, n = R.shape[0], Dt.shape[-1], self._dt.shape[-1]
+        if self.hessian == "exact" or N == 0:  # (no shapes: nothing to expand)
             return exact(cx, cy)
-        B, N = R.shape[0], Dt.shape[-1]
-        gram = self._gram
-        if cols is not None:
-            n = self._dt.shape[-1]
-            gram = gram.view(36, n, n)[:, cols][:, :, cols].reshape(36, N * N)
+        gram = self._gram if cols is None else (
+            self._gram.view(36, n, n)[:, cols][:, :, cols].reshape(36, N * N))
         r0, r1, r2 = R[:, 0], R[:, 1], R[:, 2]
 
         def outer(u, v):
@@ -333,12 +326,9 @@ class SequenceSolver(NeutralEstimation):
         const = torch.zeros_like(fitted[:, :1])
         const[..., 0] = 1.0  # M_0's weight is 1 at every point: exactly the function 1
         a = torch.cat([const, fitted], 1)  # (B, 4 terms, 4 functions)
-        # each point's fitted matrix [[1, 0, px], [0, 1, py], [px, py, s]] (in the rotated
-        # frame) is positive semi-definite only where s >= px^2 + py^2; where the expansion
-        # misses that by more than gram_gap somewhere (a face near a wide-angle camera), the
-        # depth term is raised until it holds everywhere: a ridge on what the points see of
-        # depth, without which the box-QP's matrix is indefinite there and block pivoting
-        # cycles to its iteration cap
+        # a point's fitted matrix [[1, 0, px], [0, 1, py], [px, py, s]] (rotated frame) is PSD
+        # only where s >= px^2 + py^2: where that fails by over gram_gap (a face near a wide-
+        # angle camera; else the QP's matrix is indefinite) the depth term is raised to hold
         f = torch.bmm(fitted, self._phi.T.expand(B, -1, -1))  # (B, 3, K) at the points
         gap = (f[:, 2] - f[:, 0] * f[:, 0] - f[:, 1] * f[:, 1]).amin(-1)
         a[:, 3, 0] += torch.where(gap < -self.gram_gap, -gap, torch.zeros_like(gap))
@@ -350,66 +340,45 @@ class SequenceSolver(NeutralEstimation):
             H[partial] = exact(cx[partial], cy[partial])
         return H
 
-    def _linearise(self, uv, mask, R, t, w0):
-        """The image residual at the pose ``(R (B, 3, 3), t (B, 3))`` and weights ``w0``, in
-        rig units at each point's depth: the pieces :meth:`_gn_step` builds its step from."""
+    def _gn_step(self, uv, mask, R, t, w0, lam, upper, joint=False, cols=None):
+        """The box-QP of the weights on the image residual linearised at the pose ``(R, t)``
+        and weights ``w0``: ``(weights, R, t)``. ``joint=True``: one Gauss-Newton step of
+        pose and weights together (the pose step eliminated by the Schur complement of its
+        normal equations, the box-QP solved on what remains, the pose step recovered from the
+        weights). ``cols``: only those shapes (the refit's supports) are solved for; the
+        others are zero in ``w0`` and stay so (none: the pose's step alone)."""
+        from torchface.core.solvers import solve_box_qp
+
         cam = self.camera.to(uv)
-        f = cam[0, 0]
-        x = (uv[..., 0] - cam[0, 2]) / f
-        y = -(uv[..., 1] - cam[1, 2]) / f
+        x, y = (uv[..., 0] - cam[0, 2]) / cam[0, 0], -(uv[..., 1] - cam[1, 2]) / cam[0, 0]
         P = self.lifter.shape(w0) @ R.transpose(-1, -2) + t[:, None]
         d = (-P[..., 2]).clamp_min(1e-9)
-        px, py = P[..., 0] / d, P[..., 1] / d
-        m = mask.to(uv.dtype)
-        # d proj / d P, times the depth (the residual in rig units at the point's depth), as
-        # a row per point applied to that point's deltas: J_x = (R_0 + px R_2) D_k, ...
-        self._deltas_t(uv)  # (K, 3, N), cached
-        cx = (R[:, None, 0] + px[..., None] * R[:, None, 2]) * m[..., None]
-        cy = (R[:, None, 1] + py[..., None] * R[:, None, 2]) * m[..., None]
-        ex, ey = (px - x) * d * m, (py - y) * d * m
-        return {"R": R, "P": P, "px": px, "py": py, "m": m, "cx": cx, "cy": cy, "ex": ex,
-                "ey": ey}
-
-    @staticmethod
-    def _pose_block(lin, t):
-        """``(Jpx, Jpy, Hpp, gp)``: the residual's derivative in the pose (rotation update,
-        translation; rig units), its damped normal matrix and gradient."""
-        P, px, py, m, ex, ey = (lin[k] for k in ("P", "px", "py", "m", "ex", "ey"))
-        a = P - t[:, None]
-        ax, ay, az = a.unbind(-1)
-        one, zero = torch.ones_like(px), torch.zeros_like(px)
-        Jpx = torch.stack([px * ay, az - px * ax, -ay, one, zero, px], -1) * m[..., None]
-        Jpy = torch.stack([py * ay - az, -py * ax, ax, zero, one, py], -1) * m[..., None]
-        Hpp = Jpx.transpose(-1, -2) @ Jpx + Jpy.transpose(-1, -2) @ Jpy
-        Hpp = Hpp + 1e-6 * torch.diag_embed(Hpp.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12))
-        gp = Jpx.transpose(-1, -2) @ ex[..., None] + Jpy.transpose(-1, -2) @ ey[..., None]
-        return Jpx, Jpy, Hpp, gp
-
-    def _gn_step(self, uv, mask, R, t, w0, lam, upper, joint=False, cols=None):
-        """One Gauss-Newton step from the pose ``(R, t)`` and weights ``w0``:
-        ``(weights, R, t)`` (the pose unchanged unless ``joint``); see :meth:`_weight_qp`."""
-        lin = self._linearise(uv, mask, R, t, w0)
-        if cols is not None and cols.numel() == 0:  # nothing to solve but the pose
-            if not joint:
-                return w0.clone(), R, t
-            _, _, Hpp, gp = self._pose_block(lin, t)
-            step = -torch.linalg.solve(Hpp, gp)[..., 0]
-            return w0.clone(), axis_angle_to_matrix(step[:, :3]) @ R, t + step[:, 3:]
+        px, py, m = P[..., 0] / d, P[..., 1] / d, mask.to(uv.dtype)
+        ex, ey = (px - x) * d * m, (py - y) * d * m  # in rig units at the point's depth
+        # d proj / d P, times the depth, as a row per point applied to that point's deltas:
+        # J_x = (R_0 + px R_2) D_k, ...
+        self._deltas_t(uv)
         Dt = self._dt if cols is None else self._dt[..., cols]  # (K, 3, S)
         w0s = w0 if cols is None else w0[:, cols]
-        cx, cy, ex, ey = lin["cx"], lin["cy"], lin["ex"], lin["ey"]
-        H = self._weight_gram(R, lin["px"], lin["py"], cx, cy, lin["m"], cols)
-        if self.damping:
-            diag = H.diagonal(dim1=-2, dim2=-1)
-            diag.add_(self.damping * diag)
+        cx = (R[:, None, 0] + px[..., None] * R[:, None, 2]) * m[..., None]
+        cy = (R[:, None, 1] + py[..., None] * R[:, None, 2]) * m[..., None]
+        H = self._weight_gram(R, px, py, cx, cy, m, cols)
+        diag = H.diagonal(dim1=-2, dim2=-1)
+        diag.add_(self.damping * diag)
         B, K, N = uv.shape[0], Dt.shape[0], Dt.shape[-1]
-        # J^T e, (1, 3K) @ (3K, N) per frame, and with joint=True the coupling
-        # C = J_p^T J = sum_k (J_px^T c_x + J_py^T c_y)_k D_k, (6, 3K) @ (3K, N), in one
-        # batched product (so each frame's sums run in one thread: the same numbers whatever
-        # the thread count)
+        # J^T e, (1, 3K) @ (3K, N) per frame, and (joint) the coupling C = J_p^T J =
+        # sum_k (J_px^T c_x + J_py^T c_y)_k D_k, (6, 3K) @ (3K, N): one batched product (each
+        # frame's sums in one thread: the same numbers whatever the thread count)
         rows = (cx * ex[..., None] + cy * ey[..., None]).reshape(B, 1, K * 3)
         if joint:
-            Jpx, Jpy, Hpp, gp = self._pose_block(lin, t)
+            # d(residual)/d(rotation update, translation), and its damped normal equations
+            ax, ay, az = (P - t[:, None]).unbind(-1)
+            one, zero = torch.ones_like(px), torch.zeros_like(px)
+            Jpx = torch.stack([px * ay, az - px * ax, -ay, one, zero, px], -1) * m[..., None]
+            Jpy = torch.stack([py * ay - az, -py * ax, ax, zero, one, py], -1) * m[..., None]
+            Hpp = Jpx.transpose(-1, -2) @ Jpx + Jpy.transpose(-1, -2) @ Jpy
+            Hpp = Hpp + 1e-6 * torch.diag_embed(Hpp.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12))
+            gp = Jpx.transpose(-1, -2) @ ex[..., None] + Jpy.transpose(-1, -2) @ ey[..., None]
             A = Jpx[..., :, None] * cx[..., None, :] + Jpy[..., :, None] * cy[..., None, :]
             rows = torch.cat([rows, A.permute(0, 2, 1, 3).reshape(B, 6, K * 3)], 1)
         prod = torch.bmm(rows, Dt.reshape(K * 3, N).expand(B, -1, -1))  # (B, 1 | 7, N)
@@ -420,97 +389,52 @@ class SequenceSolver(NeutralEstimation):
             # the Schur complement: the weights' problem with the pose step optimal for them
             H = H - C.transpose(-1, -2) @ Gp[..., :-1]
             g = g - C.transpose(-1, -2) @ Gp[..., -1:]
-        n = mask.sum(-1).clamp_min(1).to(uv.dtype)[:, None, None]
         # 1.5: two of three coordinates are seen; keeps lambda on the scale of a 3D sketch
-        scale = 1.5 / (n * self._s2)
+        scale = 1.5 / (mask.sum(-1).clamp_min(1).to(uv.dtype)[:, None, None] * self._s2)
         Q = 2 * scale * H
         q = 2 * scale[..., 0] * (g[..., 0] - (w0s[:, None, :] @ H)[:, 0]) + lam
         if self.gamma:
-            Q = Q + 2 * lam * self.gamma * torch.eye(Q.shape[-1], dtype=Q.dtype,
-                                                     device=Q.device)
+            Q = Q + 2 * lam * self.gamma * torch.eye(N, dtype=Q.dtype, device=Q.device)
         if cols is not None and torch.is_tensor(upper):
             upper = upper[:, cols]
-        ws = self._box_qp(Q, q, upper, w0s)
-        if cols is None:
-            w = ws
-        else:
-            w = torch.zeros_like(w0)
-            w[:, cols] = ws
+        ws = solve_box_qp(Q, q, self.lower, upper, init=w0s)
+        w = ws if cols is None else torch.zeros_like(w0).index_copy_(1, cols, ws)
         if not joint:
             return w, R, t
         step = -(Gp[..., -1] + (Gp[..., :-1] @ (ws - w0s)[..., None]).squeeze(-1))
         return w, axis_angle_to_matrix(step[:, :3]) @ R, t + step[:, 3:]
 
-    def _box_qp(self, Q, q, upper, init):
-        """The exact box-QP of the weights; a frame whose pivoting did not finish (its
-        matrix is not positive definite: the Gram expansion's error where the face is near a
-        wide-angle camera) is solved again with its matrix's spectrum raised to 1e-6 of its
-        largest eigenvalue (an exact minimiser of that convex QP, not a cycle's last
-        iterate)."""
-        from torchface.core.solvers import kkt_residual, solve_box_qp
-
-        w = solve_box_qp(Q, q, self.lower, upper, init=init)
-        bad = kkt_residual(Q, q, w, self.lower, upper) > 1e-4 * q.abs().amax(-1).clamp_min(1.0)
-        if bool(bad.any()):
-            Qb = Q[bad]
-            e = torch.linalg.eigvalsh(Qb.double())
-            lift = (1e-6 * e[:, -1].abs() - e[:, 0]).clamp_min(0).to(Q.dtype)
-            Qb = Qb + lift[:, None, None] * torch.eye(Q.shape[-1], dtype=Q.dtype,
-                                                      device=Q.device)
-            ub = upper[bad] if torch.is_tensor(upper) else upper
-            w[bad] = solve_box_qp(Qb, q[bad], self.lower, ub, init=w[bad])
-        return w
-
-    def _weight_qp(self, uv, mask, pose, w0, lam, upper, joint=False, cols=None):
-        """The box-QP of the weights on the image residual linearised at ``(pose, w0)``.
-
-        ``joint=True``: one Gauss-Newton step of pose and weights together: the residual is
-        linearised in the pose as well, the pose step eliminated (its normal equations solved
-        for any weights: the Schur complement), the box-QP solved on what remains, and the
-        pose step recovered from the weights; returns ``(weights, pose)``.
-
-        ``cols``: only those shapes (a LongTensor; the refit's supports) are solved for; the
-        others must be zero in ``w0`` and stay zero. Empty: a step of the pose alone."""
-        w, R, t = self._gn_step(uv, mask, axis_angle_to_matrix(pose[:, :3]), pose[:, 3:], w0,
-                                lam, upper, joint, cols)
-        return (w, torch.cat([matrix_to_axis_angle(R), t], -1)) if joint else w
+    def _step(self, uv, mask, R, t, w0, lam, upper, cols=None):
+        """One iteration of the joint fit (or of the block fit: the weights' QP, then the
+        pose on them): ``(weights, R, t)``."""
+        if self.joint_step:
+            return self._gn_step(uv, mask, R, t, w0, lam, upper, True, cols)
+        w = self._gn_step(uv, mask, R, t, w0, lam, upper, False, cols)[0]
+        pose = self._pose(uv, mask, w, init=torch.cat([matrix_to_axis_angle(R), t], -1),
+                          iterations=2)
+        return w, axis_angle_to_matrix(pose[:, :3]), pose[:, 3:]
 
     def _solve_joint(self, uv, mask, init=None):
-        B = uv.shape[0]
-        N = self.rig.num_shapes
-        dtype = uv.dtype
         if init is None:
-            pose = self._pose(uv, mask)
-            w = torch.zeros(B, N, dtype=dtype)
+            pose, w = self._pose(uv, mask), uv.new_zeros(uv.shape[0], self.rig.num_shapes)
         else:
-            pose, w = init
-            pose = self._pose(uv, mask, w, init=pose)
-        upper = self.upper
+            pose = self._pose(uv, mask, init[1], init=init[0])
+            w = init[1]
         # with the refit, the penalty only chooses the support: a stronger one
         lam = self.lam * (self.refit_select if self.refit else 1.0)
         # the pose as rotation matrix and translation while it is stepped (one conversion to
-        # axis-angle at the end)
-        R, t = axis_angle_to_matrix(pose[:, :3]), pose[:, 3:].clone()
-        # frames still moving: each iteration steps only those (a frame whose weights moved
-        # less than tol after its second step is done; the others do not wait for it)
-        live = torch.arange(B)
-        w = w.clone()  # stepped in place, frame by frame
+        # axis-angle at the end); frames still moving: each iteration steps only those (a
+        # frame whose weights moved less than tol after its second step is done)
+        R, t, w = axis_angle_to_matrix(pose[:, :3]), pose[:, 3:].clone(), w.clone()
+        live = torch.arange(uv.shape[0])
         for it in range(self.max_iter):
             if live.numel() == 0:
                 break
-            u, mk, w0 = uv[live], mask[live], w[live]
-            if self.joint_step:
-                w_new, R[live], t[live] = self._gn_step(u, mk, R[live], t[live], w0, lam,
-                                                        upper, joint=True)
-            else:
-                w_new = self._weight_qp(u, mk, self._pose_of(R[live], t[live]), w0, lam, upper)
-                R[live], t[live] = self._rigid_of(self._pose(u, mk, w_new,
-                                                             init=self._pose_of(R[live], t[live]),
-                                                             iterations=2))
-            moved = (w_new - w0).abs().amax(-1)
-            w[live] = w_new
+            w0 = w[live]
+            w[live], R[live], t[live] = self._step(uv[live], mask[live], R[live], t[live], w0,
+                                                   lam, self.upper)
             if it:
-                live = live[moved >= self.tol]
+                live = live[(w[live] - w0).abs().amax(-1) >= self.tol]
         if self.refit:
             # the penalty picked the support; its shrinkage of the weights is undone
             hi = self.upper if self.upper is not None else float("inf")
@@ -520,25 +444,9 @@ class SequenceSolver(NeutralEstimation):
             # none: the steps are the pose's alone)
             cols = (support > 0).any(0).nonzero().flatten()
             for _ in range(2):
-                if self.joint_step:
-                    w, R, t = self._gn_step(uv, mask, R, t, w, self.refit_scale * self.lam,
-                                            support, joint=True, cols=cols)
-                else:
-                    w = self._weight_qp(uv, mask, self._pose_of(R, t), w,
-                                        self.refit_scale * self.lam, support, cols=cols)
-                    R, t = self._rigid_of(self._pose(uv, mask, w, init=self._pose_of(R, t),
-                                                     iterations=2))
-        return self._pose_of(R, t), w
-
-    @staticmethod
-    def _pose_of(R, t):
-        """``(B, 6)`` axis-angle and translation of a rotation matrix and translation."""
-        return torch.cat([matrix_to_axis_angle(R), t], -1)
-
-    @staticmethod
-    def _rigid_of(pose):
-        """``(R (B, 3, 3), t (B, 3))`` of ``(B, 6)`` poses."""
-        return axis_angle_to_matrix(pose[:, :3]), pose[:, 3:]
+                w, R, t = self._step(uv, mask, R, t, w, self.refit_scale * self.lam, support,
+                                     cols)
+        return torch.cat([matrix_to_axis_angle(R), t], -1), w
 
     def _solve_alternate(self, uv, z, mask):
         L = self.lifter
