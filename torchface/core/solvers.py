@@ -14,7 +14,7 @@ free set do not care. The free sets of sparse expressions are small, so the ``Q_
 are gathered into padded batches per size bucket (2, 4, 6, 8, 11, 16, 23, 32, N) and
 factored together by one batched ``cholesky_ex``: a batch of 10,000 frames costs a few
 batched factorisations of blocks of 2 to 32 per iteration instead of 10,000 factorisations
-of size ``N``.
+of size ``N`` (with a ``Q`` per row, the buckets are 8, 16, 32, N: fewer gathers a round).
 
 The solve is differentiable by implicit differentiation on the final active set: with ``F`` the
 free variables, ``w_F = -Q_FF^{-1} (q_F + Q_FA w_A)``, so ``dL/dq = -v`` with
@@ -31,6 +31,9 @@ from torch import Tensor
 __all__ = ["kkt_residual", "minimize_box_lbfgs", "solve_box_qp"]
 
 _BUCKETS = (2, 4, 6, 8, 11, 16, 23, 32)
+#: coarser buckets where every row has its own Q (the video fit: a few hundred rows, most free
+#: sets of 1-8): fewer gathers per pivoting round matter more there than padding's flops
+_ROW_BUCKETS = (8, 16, 32)
 
 
 def _bounds(lower, upper, like: Tensor) -> tuple[Tensor, Tensor]:
@@ -89,7 +92,7 @@ def _free_solve(Q: Tensor, rhs: Tensor, free: Tensor, shift: Tensor | None = Non
     order = torch.argsort((~free).to(torch.int8), dim=1, stable=True)
     zero = torch.zeros((), dtype=rhs.dtype, device=rhs.device)
     prev = 0
-    for size in (*[b for b in _BUCKETS if b < N], N):
+    for size in (*[b for b in (_BUCKETS if Q.ndim == 2 else _ROW_BUCKETS) if b < N], N):
         rows = ((counts > prev) & (counts <= size)).nonzero().flatten()
         prev = size
         if rows.numel() == 0:
