@@ -6,7 +6,9 @@ trust-region-reflective ``lsqlin``; here it is an active-set method, block princ
 (Judice & Pires 1994; Kim & Park 2011): guess which weights sit at a bound, solve the others
 *exactly*, swap every weight that breaks a KKT condition, repeat. Once the active set is right
 the answer is exact to round-off; sparse expressions need a handful of iterations and no line
-search.
+search. Pivoting is finite for a positive definite ``Q``; on an indefinite one it can cycle, so
+a row still pivoting after ``max_iter`` rounds is solved once more from there with ``Q``'s
+spectrum lifted to ``1e-6`` of its largest eigenvalue (``_solve_lifted``).
 
 The Hessian of eq (9) on 68 landmarks has a condition number of about 2.5e5
 (``docs/method.md``, "What is hard"): first-order methods crawl there, exact solves on the
@@ -346,10 +348,7 @@ def solve_box_qp(
         init: ``(B, N)`` starting point (clipped to the box; e.g. the previous frame); with
             per-row ``Q`` it is the first guess of the active set.
         warm_iters: with a shared ``Q``, ADMM steps from ``init`` (or 0) that guess it.
-        max_iter: pivoting iterations (sparse problems take 2-10). A row that has not
-            finished by then (block pivoting can cycle where ``Q`` is not positive definite)
-            is solved once more from there with ``Q``'s spectrum raised to ``1e-6`` of its
-            largest eigenvalue where it is lower (the exact minimiser of that convex problem).
+        max_iter: pivoting iterations (sparse problems take 2-10; rows left: _solve_lifted).
         tol: relative tolerance of the KKT test on the gradient.
 
     Returns:
