@@ -27,7 +27,7 @@ the two tracks' times (paired: one process, alternating, ``--rounds`` rounds), a
 as the process's CPU time (``time.process_time``; one torch thread, so on a machine shared with
 other jobs it is the steadier of the two).
 
-    python benchmarks/still_face.py [--frames 1000] [--rounds 1] [--out FILE.md]
+    python benchmarks/still_face.py [--frames 1000] [--rounds 1] [--focal F] [--out FILE.md]
 """
 
 from __future__ import annotations
@@ -104,7 +104,7 @@ def counting():
         setattr(SequenceSolver, step_name, saved[3])
 
 
-def run_one(rig, lt, W, count: bool) -> dict:
+def run_one(rig, lt, W, count: bool, focal=None) -> dict:
     from test_sequence import ACTIVE
 
     from torchface.video.tracking.tracker import track
@@ -112,7 +112,7 @@ def run_one(rig, lt, W, count: bool) -> dict:
     ctx = counting() if count else contextlib.nullcontext(None)
     with ctx as c:
         t0, c0 = time.perf_counter(), time.process_time()
-        res = track(lt, rig)
+        res = track(lt, rig, focal=focal)
         dt, ct = time.perf_counter() - t0, time.process_time() - c0
     w = res.weights.double().numpy()
     act = [rig.index(n) for n in ACTIVE]
@@ -127,6 +127,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--rounds", type=int, default=1, help="timed rounds (alternating)")
+    ap.add_argument("--focal", type=float, help="give track this focal length (pixels; default: "
+                    "estimated, as track does): 640 is a face near a wide-angle camera")
     ap.add_argument("--out", type=Path, help="also write the tables here (Markdown)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -135,16 +137,17 @@ def main(argv=None) -> int:
 
     rig = torchface.load_rig("ict")
     tracks = make_tracks(rig, args.frames)
-    counted = {name: run_one(rig, lt, W, count=True) for name, (lt, W) in tracks.items()}
+    counted = {name: run_one(rig, lt, W, True, args.focal) for name, (lt, W) in tracks.items()}
     times: dict[str, list] = {name: [] for name in tracks}
     cpu: dict[str, list] = {name: [] for name in tracks}
     for _ in range(args.rounds):
         for name, (lt, W) in tracks.items():
-            r = run_one(rig, lt, W, count=False)
+            r = run_one(rig, lt, W, False, args.focal)
             times[name].append(r["s"])
             cpu[name].append(r["cpu"])
     lines = [f"`{' '.join(['python', 'benchmarks/still_face.py', *(argv or sys.argv[1:])])}`: "
-             f"{args.frames} frames, 68 points, ICT rig, `track` defaults, 1 torch thread, "
+             f"{args.frames} frames, 68 points, ICT rig, `track` defaults"
+             f"{'' if args.focal is None else f' but focal={args.focal:g}'}, 1 torch thread, "
              f"torch {torch.__version__}.", "",
              "| track | " + " | ".join(COUNTERS) + " | MAE (all) | MAE (active) |",
              "|---" * (len(COUNTERS) + 3) + "|"]
