@@ -139,35 +139,173 @@ def calibration_window(items, options) -> list:
     return pending
 
 
-def estimate_focal(solver, points: Tensor, image_size, max_frames: int = 48) -> float:
-    """The focal length (pixels) that best explains frames ``points (T, P, D)`` (faces).
+#: the focal length's prior, log-normal (docs/tracking.md, "The focal estimate when the head
+#: barely moves"): its median in units of max(W, H) (45 degrees across the long side: a focal
+#: length too short reads perspective as expression, one too long costs little) and the
+#: standard deviation of log focal (95 %: 0.5-2.9 x, 90-19 degrees)
+FOCAL_PRIOR_MEDIAN = 1.2
+FOCAL_PRIOR_SIGMA = 0.45
+#: the rigid residual's relative rise counted as one standard deviation (the landmark
+#: network's own clip / mirror disagreement on a moving head is 0.5-2 %)
+FOCAL_NOISE = 0.01
+#: the data's information on log focal, over the prior's, below which the prior's median is
+#: the estimate (the network's landmarks of heads turning +-15 degrees: 0.45-1.15; the ICT
+#: rig's own 68 points, 1.5 px noise, the tests' head motion: 2.3 and more)
+FOCAL_MIN_INFORMATION = 1.6
+#: the share of the landmarks (the most rigid, by the solver's rigidity weights) the focal
+#: length is scored on
+FOCAL_RIGID_SHARE = 0.5
 
-    Tries :data:`FOCAL_GRID` x ``max(W, H)``; at each the frames are fitted by one rigid face
-    (:meth:`~torchface.video.fitting.solver.SequenceSolver.rigid_residual`) and the error
-    kept; a parabola through the best three (in log focal) refines the minimum. The solver's
-    camera is left at the result.
+
+def focal_prior(image_size) -> float:
+    """The prior's median focal length (pixels): :data:`FOCAL_PRIOR_MEDIAN` x ``max(W, H)``."""
+    return FOCAL_PRIOR_MEDIAN * float(max(image_size))
+
+
+def fov_of_focal(focal: float, image_size) -> float:
+    """Horizontal field of view (degrees) of a focal length ``focal`` (pixels) over ``W``
+    pixels (the inverse of :func:`focal_from_fov`)."""
+    return math.degrees(2 * math.atan(0.5 * float(image_size[0]) / float(focal)))
+
+
+@dataclass(frozen=True)
+class FocalEvidence:
+    """What the calibration frames say about the focal length (:func:`focal_evidence`).
+
+    Attributes:
+        focal: pixels, the estimate: the MAP of error and prior (``source == "data"``) or the
+            prior's median (``source == "prior"``, the data do not constrain it).
+        source: ``"data"`` or ``"prior"``.
+        least_error: pixels, where the error alone is least (its spline through the grid: the
+            estimate without the prior).
+        prior: pixels, the prior's median.
+        grid: pixels, the focal lengths tried; errors: the rigid residual (pixels) at each.
+        curvature: of the relative error ``e / min(e) - 1`` in log focal, over the prior's
+            plausible range (``d^2 / d(log f)^2``).
+        information: the data's information on log focal over the prior's
+            (``curvature / FOCAL_NOISE`` against ``2 / FOCAL_PRIOR_SIGMA^2``); below
+            :data:`FOCAL_MIN_INFORMATION` the prior's median is taken.
+        rise: the relative error's largest rise over the plausible range.
+        sigma_log: the posterior's standard deviation of log focal (the prior's where
+            ``source == "prior"``).
+        frames: calibration frames used.
     """
+
+    focal: float
+    source: str
+    least_error: float
+    prior: float
+    grid: tuple
+    errors: tuple
+    curvature: float
+    information: float
+    rise: float
+    sigma_log: float
+    frames: int
+
+    def fov(self, image_size) -> float:
+        """The estimate's horizontal field of view (degrees)."""
+        return fov_of_focal(self.focal, image_size)
+
+    def as_dict(self) -> dict:
+        """Plain numbers (lists for ``grid`` / ``errors``), for ``run.json``."""
+        d = dict(self.__dict__)
+        d["grid"], d["errors"] = list(self.grid), list(self.errors)
+        return d
+
+
+def _relative_curve(grid: np.ndarray, errs: np.ndarray):
+    """``(x, r)``: log focal and the relative error ``e / min(e) - 1`` of the finite points."""
+    ok = np.isfinite(errs) & (errs > 0)
+    x, e = np.log(grid[ok]), errs[ok]
+    return x, (e / e.min() - 1 if e.size else e)
+
+
+def _curvature(x: np.ndarray, r: np.ndarray, centre: float, half: float) -> tuple:
+    """``(curvature, rise)`` of ``r(x)`` over ``|x - centre| <= half`` (a least-squares
+    parabola; all points where fewer than 4 lie inside): a curve that only tilts (the still
+    head's) has none."""
+    inside = np.abs(x - centre) <= half + 1e-9
+    if inside.sum() < 4:
+        inside = np.ones_like(inside)
+    xi, ri = x[inside] - centre, r[inside]
+    c2 = np.polyfit(xi, ri, 2)[0]
+    return max(0.0, 2.0 * float(c2)), float(ri.max() - ri.min())
+
+
+def focal_evidence(solver, points: Tensor, image_size, max_frames: int = 48) -> FocalEvidence:
+    """How well frames ``points (T, P, D)`` (faces) constrain the focal length, and the
+    estimate that follows (docs/tracking.md, "The focal estimate when the head barely moves").
+
+    At each of :data:`FOCAL_GRID` x ``max(W, H)`` the frames' image points are fitted by one
+    rigid face (:meth:`~torchface.video.fitting.solver.SequenceSolver.rigid_residual` on the
+    most rigid :data:`FOCAL_RIGID_SHARE` of the points; the network's depth left out). In log
+    focal ``x`` the relative error ``r = e / min(e) - 1`` and the prior (log-normal, median
+    :data:`FOCAL_PRIOR_MEDIAN` x ``max(W, H)``, sigma :data:`FOCAL_PRIOR_SIGMA`) make
+    ``J(x) = r(x) / FOCAL_NOISE + ((x - mu) / sigma)^2``.
+    The data's information is the curvature of ``r`` over the prior's plausible range
+    (``mu +- 2 sigma``) divided by :data:`FOCAL_NOISE`, against the prior's ``2 / sigma^2``;
+    where it is below :data:`FOCAL_MIN_INFORMATION` (a flat or merely tilted curve: a head
+    that barely moves) the estimate is the prior's median, else the minimum of ``J``. The
+    solver's camera is left at the estimate.
+    """
+    from scipy.interpolate import CubicSpline
+
     if points.shape[0] > max_frames:
         points = points[torch.linspace(0, points.shape[0] - 1, max_frames).long()]
-    base = max(image_size)
+    # image points only: the network's depth is a weak-perspective guess (no focal length in
+    # it) that pulls the estimate towards the longest focal length tried
+    points = points[..., :2]
+    if FOCAL_RIGID_SHARE < 1:
+        # the most rigid points only: expression the rigid face cannot follow biases the
+        # error's least towards longer focal lengths
+        rigidity = solver.lifter.rigidity.detach().float().cpu()
+        cut = torch.quantile(rigidity, 1 - FOCAL_RIGID_SHARE)
+        points = points.clone()
+        points[:, solver.point_ids.cpu()[rigidity < cut]] = float("nan")
+    base = float(max(image_size))
     cx, cy = (float(v) / 2 for v in image_size)
+    grid = np.asarray(FOCAL_GRID, np.float64) * base
     errs = []
-    for g in FOCAL_GRID:
-        f = g * base
-        solver.set_camera(torch.tensor([[f, 0, cx], [0, f, cy], [0, 0, 1]]))
-        errs.append(solver.rigid_residual(points))
-    k = int(np.argmin(errs))
-    logf = np.log(np.asarray(FOCAL_GRID) * base)
-    best = float(logf[k])
-    if 0 < k < len(errs) - 1:
-        a, b, c = errs[k - 1], errs[k], errs[k + 1]
-        den = a - 2 * b + c
-        if den > 0:
-            h = (logf[k + 1] - logf[k - 1]) / 2
-            best = float(logf[k] + np.clip(0.5 * h * (a - c) / den, -h, h))
-    f = float(np.exp(best))
-    solver.set_camera(torch.tensor([[f, 0, cx], [0, f, cy], [0, 0, 1]]))
-    return f
+    for f in grid:
+        solver.set_camera(_intrinsics(f, cx, cy))
+        errs.append(float(solver.rigid_residual(points)) if points.shape[0] else math.nan)
+    errs = np.asarray(errs, np.float64)
+    prior = focal_prior(image_size)
+    mu, sig = math.log(prior), FOCAL_PRIOR_SIGMA
+    x, r = _relative_curve(grid, errs)
+    least, curvature, rise, info = math.nan, 0.0, 0.0, 0.0
+    focal, source, sigma_log = prior, "prior", sig
+    if x.size >= 3:
+        xs = np.linspace(x[0], x[-1], 1024)
+        rs = CubicSpline(x, r)(xs) if x.size >= 4 else np.interp(xs, x, r)
+        least = float(np.exp(xs[int(np.argmin(rs))]))
+        curvature, rise = _curvature(x, r, mu, 2 * sig)
+        info = curvature / FOCAL_NOISE / (2 / sig**2)
+        if info >= FOCAL_MIN_INFORMATION:
+            J = rs / FOCAL_NOISE + ((xs - mu) / sig) ** 2
+            focal, source = float(np.exp(xs[int(np.argmin(J))])), "data"
+            sigma_log = math.sqrt(2.0 / (curvature / FOCAL_NOISE + 2 / sig**2))
+    solver.set_camera(_intrinsics(focal, cx, cy))
+    return FocalEvidence(focal=focal, source=source, least_error=least, prior=prior,
+                         grid=tuple(float(g) for g in grid),
+                         errors=tuple(float(e) for e in errs), curvature=curvature,
+                         information=float(info), rise=rise, sigma_log=sigma_log,
+                         frames=int(points.shape[0]))
+
+
+def _intrinsics(f: float, cx: float, cy: float) -> Tensor:
+    return torch.tensor([[f, 0, cx], [0, f, cy], [0, 0, 1]])
+
+
+def estimate_focal(solver, points: Tensor, image_size, max_frames: int = 48) -> float:
+    """The focal length (pixels) for face frames ``points (T, P, D)``: :func:`focal_evidence`'s
+    estimate (the MAP of the rigid-fit error and a field-of-view prior, or the prior's median
+    where the frames do not constrain it). The solver's camera is left at the result, and
+    the :class:`FocalEvidence` kept as ``solver.focal_evidence``."""
+    ev = focal_evidence(solver, points, image_size, max_frames)
+    solver.focal_evidence = ev
+    return ev.focal
 
 
 def _readout_reference(solver, readout, P, frames, first_index, neutral_frame):
