@@ -91,7 +91,7 @@ def test_calibration_saved_and_given_back_tracks_the_same(ict_rig, tmp_path):
     first = track(lm, ict_rig, rotation="fit")
     cal = first.info.calibration
     assert isinstance(cal, Calibration) and cal.neutral.shape == first.neutral.shape
-    assert cal.focal_source in ("estimated", "file")
+    assert cal.focal_source in ("estimated", "prior")
     path = tmp_path / "track_state.npz"
     cal.save(path, scheme=first.info.scheme, fps=first.info.fps,
              image_size=first.info.image_size, options=TrackOptions().to_json())

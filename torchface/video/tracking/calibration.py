@@ -41,7 +41,9 @@ class Calibration:
         neutral: ``(K, 3)`` the person's neutral landmarks (rig frame, rig units).
         camera: ``(3, 3)`` intrinsics (pixels), or ``None`` (a neutral from another clip:
             the camera is resolved as for a fresh run).
-        focal_source: ``"given"``, ``"file"``, ``"estimated"`` or ``"default"``.
+        focal_source: ``"given"``, ``"file"``, ``"estimated"`` (from the frames), ``"prior"``
+            (the frames do not constrain it: the field-of-view prior's median) or
+            ``"default"``.
         neutral_frames: the frames the neutral was estimated from (``None``: given).
         neutral_activation: how expressive those frames look against the rig's neutral.
         readout_reference: :class:`~torchface.video.fitting.readout.ReadoutReference`
@@ -399,7 +401,10 @@ def calibrate(solver, P: np.ndarray, valid: np.ndarray, frames: list, options, *
         raise ValueError(f"neutral frame {options.neutral_frame} has no face")
     if estimate:
         estimate_focal(solver, Pt[vt], solver.image_size)
-        focal_source = "estimated"
+        evidence = getattr(solver, "focal_evidence", None)
+        # "prior": the frames do not constrain the focal length (a still head), its prior taken
+        focal_source = "prior" if evidence is not None and evidence.source == "prior" \
+            else "estimated"
     solver.calibrate(Pt, vt, options.neutral_frame, frames[0],
                      neutral_frames=options.neutral_frames)
     reference = None

@@ -23,7 +23,8 @@ class TrackInfo:
         scheme: landmark scheme fitted (``"ibug68"``, ``"mediapipe468"``, ``"mediapipe478"``).
         camera: ``(3, 3)`` intrinsics used (:mod:`torchface.geometry.camera`).
         focal_source: where the focal length came from: ``"given"``, ``"file"`` (the
-            landmark file's intrinsics), ``"estimated"`` (from the sequence) or ``"default"``.
+            landmark file's intrinsics), ``"estimated"`` (from the sequence), ``"prior"``
+            (the sequence does not constrain it: the field-of-view prior) or ``"default"``.
         neutral: ``(K, 3)`` the person's neutral landmarks (rig frame, rig units).
         neutral_frames: the frames the neutral was estimated from (``None``: given).
         neutral_activation: those frames' mean summed weights against the rig's neutral
