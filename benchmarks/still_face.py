@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "tests" / "video"))  # test_sequence: the known-truth curves
 
 COUNTERS = ("qp calls", "qp rows", "pivots", "pivot rows", "spd solves", "spd rows",
             "gn rounds", "gn rows")

@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "tests" / "video"))  # test_sequence: the known-truth curves
 VIDEO = ROOT / ".media" / "feat" / "tests" / "data" / "WolfgangLanger_Pexels.mp4"
 MEDIAPIPE_REQ = "mediapipe==0.10.21"
 VIDEO_TARGET = 1.5  # MediaPipe time / torchface time >= this

@@ -45,7 +45,7 @@ def test_package_data_ships_every_data_file():
 
     tomllib = pytest.importorskip("tomllib", reason="Python 3.11's TOML reader")
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     patterns = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"][
         "package-data"]["torchface"]
     data = [p.relative_to(root / "torchface").as_posix()

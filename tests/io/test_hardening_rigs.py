@@ -23,7 +23,7 @@ import torch
 from torchface.core.rig import BlendshapeRig
 from torchface.io.rigs import load_rig, save_rig
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ENV = "TORCHFACE_MAX_RIG_MB"
 
 

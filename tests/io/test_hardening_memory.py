@@ -4,7 +4,7 @@ block by block.
 
 Run as a script for the numbers at 10k, 50k and 100k frames::
 
-    PYTHONPATH=. python tests/test_hardening_memory.py 10000 50000 100000
+    PYTHONPATH=. python tests/io/test_hardening_memory.py 10000 50000 100000
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def make_track(path: Path, T: int) -> Path:

@@ -17,7 +17,7 @@ import pytest
 
 from torchface.cli import main
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _need_models():

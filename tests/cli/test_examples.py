@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-EX = Path(__file__).resolve().parents[1] / "examples"
+EX = Path(__file__).resolve().parents[2] / "examples"
 
 
 def _run(name, argv, capsys):

@@ -25,7 +25,7 @@ from torchface.cli import build_parser, main
 from torchface.cli._safety import number
 from torchface.jobs.outputs import LOCK_NAME
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 # --------------------------------------------------------------------------------------------

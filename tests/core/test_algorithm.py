@@ -5,12 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 
+from tests._sketches import known_au_sketches
 from torchface.core.algorithm import ExpressionResult, laplacian_deformer, optimize_expression
 from torchface.core.fit import default_lambda, fit_weights, sweep_gamma
 from torchface.core.laplacian import LaplacianDeformer
 from torchface.core.regression import rms_error
-
-from ._sketches import known_au_sketches
 
 
 @pytest.fixture(scope="module")

@@ -406,7 +406,7 @@ def test_tracker_fits_the_pose_correction_on_a_real_clip(feat_media, models_dir,
 
 
 # ------------------------------------------------------------------ the manifest
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "benchmarks" / "train_readout.py"
 
 

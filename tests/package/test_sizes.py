@@ -12,7 +12,7 @@ import ast
 import fnmatch
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PACKAGE = ROOT / "torchface"
 
 MAX_MODULE_LINES = 500

@@ -2,7 +2,8 @@
 a still head's give the field-of-view prior's median, and a clip and its mirror the same
 (docs/tracking.md, "The focal estimate when the head barely moves").
 
-Known truth: the ICT rig driven by the tests' weight bumps (``tests/test_sequence.py``'s
+Known truth: the ICT rig driven by the tests' weight bumps
+(``tests/video/test_sequence.py``'s
 ``truth_curves``), a different identity, 68 iBUG points through a 1280 x 720 pinhole camera of
 known focal length, 1.5 px noise; the calibration frames as the tracker picks them."""
 
@@ -14,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.test_sequence import truth_curves
+from tests.video.test_sequence import truth_curves
 from torchface.synthetic import synthesize_landmarks
 from torchface.video.tracking.calibration import (
     FOCAL_MIN_INFORMATION,
@@ -108,7 +109,7 @@ def test_a_moving_head_gives_the_focal_length(case, focal_x):
 
 
 def test_the_tests_track_gives_the_focal_length(case):
-    # the head motion of tests/test_sequence.py (yaw +-17, pitch +-9 degrees)
+    # the head motion of tests/video/test_sequence.py (yaw +-17, pitch +-9 degrees)
     f, ev, _ = case(1.0)
     assert ev.source == "data", ev
     assert abs(f / 1280 - 1) < 0.10, f

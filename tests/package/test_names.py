@@ -109,16 +109,12 @@ def test_cli_fit_reports_facs_names(ict_rig, tmp_path, capsys):
 
 
 def test_cli_track_writes_facs_weights(ict_rig, ict_face_path, tmp_path, capsys):
-    import sys
-    from pathlib import Path
 
+    from tests.video.test_sequence import truth_curves
     from torchface.cli import main
     from torchface.export.csv import read_weights_csv
     from torchface.synthetic import synthesize_landmarks
     from torchface.video import write_landmarks
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from test_sequence import truth_curves
 
     W, pose = truth_curves(ict_rig, T=20)
     lm = write_landmarks(tmp_path / "face.npz", synthesize_landmarks(ict_rig, W, pose, seed=1))

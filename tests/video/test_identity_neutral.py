@@ -3,20 +3,15 @@ real ICT rig: modes carried by the loader, the projection, and a clip that never
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
+from tests.video.test_sequence import truth_curves  # noqa: E402
 from torchface.core.rig import BlendshapeRig
 from torchface.synthetic import synthesize_landmarks
 from torchface.video.fitting.solver import SequenceSolver
 from torchface.video.tracking.tracker import track
-
-sys.path.insert(0, str(Path(__file__).parent))
-from test_sequence import truth_curves  # noqa: E402
 
 #: held throughout the no-rest clip (the clip has no neutral face)
 HELD = {"mouthSmile_L": 0.5, "mouthSmile_R": 0.5, "browInnerUp_L": 0.4, "browInnerUp_R": 0.4}

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pytest
 
-PACKAGE = Path(__file__).resolve().parents[1] / "torchface"
+PACKAGE = Path(__file__).resolve().parents[2] / "torchface"
 
 ABOVE_CORE = {"retarget", "video", "render", "io", "export", "cli", "builtin", "synthetic",
               "batch", "jobs"}
@@ -95,7 +95,7 @@ def test_every_module_is_in_a_layer():
     """A folder or top-level module the table above does not place is an error, not a pass."""
     known = set(FORBIDDEN) | {"video", "render", "io", "export", "builtin", "synthetic"}
     stray = sorted(m for _, m in MODULES if m != "torchface" and _layer(m) not in known)
-    assert not stray, f"modules in no layer of tests/test_layering.py: {stray}"
+    assert not stray, f"modules in no layer of tests/package/test_layering.py: {stray}"
     loose = sorted(m for _, m in MODULES if _layer(m) == "video" and m != "torchface.video"
                    and _stage(m) not in STAGES + ("data",))
     assert not loose, f"video modules outside the stages {STAGES}: {loose}"

@@ -2,16 +2,11 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from tests.video.test_sequence import truth_curves  # noqa: E402
 from torchface.cli import main
-
-sys.path.insert(0, str(Path(__file__).parent))
-from test_sequence import truth_curves  # noqa: E402
 
 ICT = ["--rig"]
 

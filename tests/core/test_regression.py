@@ -4,12 +4,11 @@ import torch
 from scipy.optimize import minimize
 
 import torchface
+from tests._sketches import known_au_sketches
 from torchface import ExpressionRegression, fit_weights, rms_error, sweep_gamma
 from torchface.core.fit import system
 from torchface.core.rig import BlendshapeRig
 from torchface.core.solvers import kkt_residual
-
-from ._sketches import known_au_sketches
 
 
 @pytest.fixture(scope="module")
