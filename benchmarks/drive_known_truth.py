@@ -76,7 +76,7 @@ PATHS = ("names", "facs", "transfer")
 #: the issue's targets: MAE over active channels per drive path; driving's share of the time
 TARGETS = {"names": 0.05, "facs": 0.05, "transfer": 0.07}
 SPEED_TARGET = 0.20
-#: the re-meshed identity (the seed and size of tests/test_drive.py's avatar)
+#: the re-meshed identity (the seed and size of tests/retarget/test_drive.py's avatar)
 AVATAR_SEED, AVATAR_VERTICES = 3, 6000
 
 

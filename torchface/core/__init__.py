@@ -4,5 +4,5 @@ every result of the package builds on.
 
 This layer depends on torch, numpy, scipy, cholespy and :mod:`torchface.geometry` only; every
 other part of torchface stands on it, and it imports nothing from them
-(``tests/test_layering.py``).
+(``tests/package/test_layering.py``).
 """

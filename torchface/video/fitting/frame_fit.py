@@ -21,7 +21,8 @@ float64 NumPy with OpenCV's Rodrigues formula:
   again without it (2 more rounds), as the solver does.
 
 It agrees with ``SequenceSolver.solve(points, init=...)`` within 2e-3 in the weights (float32
-there; ``tests/test_live.py``) in much less time (docs/tracking.md, "Measurements and history").
+there; ``tests/video/test_live.py``) in much less time (docs/tracking.md, "Measurements and
+history").
 """
 
 from __future__ import annotations
@@ -310,7 +311,7 @@ class FrameRotation:
     taken over the calibration frames, which a live run does not have ahead of time), and the
     fused rotation the chordal mean of the fit's and the offset network's, with share
     ``weight`` for the latter. The same numbers as :func:`~torchface.video.fitting.orientation.
-    fuse_pose` with that offset (tests/test_orientation.py).
+    fuse_pose` with that offset (tests/video/test_orientation.py).
 
     Args:
         rig_points: ``(K, 3)`` the rig's neutral at the landmark vertices (rig frame).
