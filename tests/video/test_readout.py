@@ -623,3 +623,25 @@ def test_train_script_trains_a_readout_for_another_rig(tmp_path, models_dir):
     res = track(read_landmarks(tmp_path / "w" / "rand200_auto.landmarks.npz"), rig,
                 readout=out)
     assert res.info.readout.startswith("on")
+
+
+def test_tracker_refuses_a_readout_trained_for_another_rig():
+    """The same shape names and landmarks on other geometry (another face): the shipped
+    read-out's manifest names the ICT face, so the tracker leaves it off (auto) or refuses it
+    (given), and a float64 copy of the ICT face is still the ICT face."""
+    from torchface import load_rig
+    from torchface.core.rig import BlendshapeRig
+    from torchface.video import LandmarkTrack
+    from torchface.video.tracking.tracker import SequenceTracker
+
+    ict = load_rig("ict")
+    pts = np.random.default_rng(0).uniform(200, 300, (4, 478, 3))
+    lm = LandmarkTrack(pts, "mediapipe478", 30.0, (640, 480), np.ones(4, bool))
+    assert SequenceTracker(lm, ict).info.readout == "on"
+    assert SequenceTracker(lm, ict.as_dtype(torch.float64)).info.readout == "on"
+    other = BlendshapeRig(ict.neutral, ict.deltas * 1.1, names=ict.names, faces=ict.faces,
+                          landmarks=ict.landmarks)
+    off = SequenceTracker(lm, other).info.readout
+    assert off.startswith("off: it was trained for another rig"), off
+    with pytest.raises(ValueError, match="another rig"):
+        SequenceTracker(lm, other, readout=SHIPPED_FILE)

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from torchface.io.atomic import atomic_path, write_text_atomic
+from torchface.io.fingerprint import rig_fingerprint
 from torchface.jobs import JobError
 
 __all__ = ["LOCK_NAME", "MANIFEST_NAME", "OutputLock", "atomic_path", "check_output_files",
@@ -210,23 +211,6 @@ def source_fingerprint(source) -> dict:
             size += f.stat().st_size
         return {"path": str(p.resolve()), "sha256": h.hexdigest(), "bytes": size}
     return {"path": str(p.resolve()), "sha256": file_sha256(p), "bytes": p.stat().st_size}
-
-
-def rig_fingerprint(rig) -> str:
-    """sha256 of what a rig computes with: names, neutral, deltas, faces, landmark sets (the
-    same rig from a ``.npz``, a folder or another copy hashes the same)."""
-    import numpy as np
-
-    h = hashlib.sha256()
-    h.update("\0".join(rig.names).encode())
-    for t in (rig.neutral, rig.deltas, rig.faces):
-        a = np.ascontiguousarray(t.detach().cpu().numpy())
-        h.update(str(a.dtype).encode() + str(a.shape).encode())
-        h.update(a.tobytes())
-    for k in sorted(rig.landmarks):
-        h.update(k.encode())
-        h.update(np.ascontiguousarray(rig.landmarks[k].cpu().numpy(), np.int64).tobytes())
-    return h.hexdigest()
 
 
 MANIFEST_NAME = "run.json"

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchface.io.fingerprint import rig_fingerprint
 from torchface.video.fitting.smoothing import _fill, smoothing_margin
 from torchface.video.fitting.solver import SequenceSolver, correspondence
 from torchface.video.landmarks.schemes import EYE_CORNERS, SCHEMES
@@ -39,23 +40,10 @@ from torchface.video.tracking.calibration import (
 from torchface.video.tracking.options import TrackOptions
 from torchface.video.tracking.results import TrackChunk, TrackInfo, TrackResult
 
-__all__ = [
-    "track",
-    "track_iter",
-    "SequenceTracker",
-    "SequenceSolver",
-    "TrackOptions",
-    "Calibration",
-    "TrackResult",
-    "TrackChunk",
-    "TrackInfo",
-    "SCHEME_POINTS",
-    "EYE_CORNERS",
-    "LANDMARK_SUFFIXES",
-    "FOCAL_GRID",
-    "NO_NEUTRAL_ACTIVATION",
-    "READOUT_POSE_FRAMES",
-]
+__all__ = ["track", "track_iter", "SequenceTracker", "SequenceSolver", "TrackOptions",
+           "Calibration", "TrackResult", "TrackChunk", "TrackInfo", "SCHEME_POINTS",
+           "EYE_CORNERS", "LANDMARK_SUFFIXES", "FOCAL_GRID", "NO_NEUTRAL_ACTIVATION",
+           "READOUT_POSE_FRAMES"]
 
 #: landmark count of each scheme (:data:`torchface.video.landmarks.schemes.SCHEMES`)
 SCHEME_POINTS = SCHEMES
@@ -169,7 +157,8 @@ class SequenceTracker:
                              f"{readout!r}")
         if shapes:
             model = model.with_channels(shapes)
-        why = model.applies_to(scheme, sol.point_ids, sol.vertex_ids, self.rig.names)
+        why = model.applies_to(scheme, sol.point_ids, sol.vertex_ids, self.rig.names,
+                               rig_sha256=rig_fingerprint(self.rig))  # the manifest's rig
         if why is None and cal is not None and cal.readout_reference is None:
             why = "a neutral was given without its read-out reference"
         if why is not None:
