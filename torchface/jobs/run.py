@@ -29,7 +29,7 @@ def _settings(job) -> dict:
     return {**job.options.to_json(), "drive": str(job.drive)}
 
 
-def _given_neutral(job):
+def _given_neutral(job, rig):
     """``--neutral FILE``: the neutral (with its read-out reference and rotation offset) of an
     earlier run's ``track_state.npz``, without its camera (another clip's), or ``None``."""
     from torchface.video.tracking.calibration import Calibration
@@ -37,7 +37,7 @@ def _given_neutral(job):
     if not job.neutral:
         return None
     try:
-        return Calibration.load(job.neutral, camera=False)
+        return Calibration.load(job.neutral, rig.dtype, camera=False)
     except (OSError, KeyError, ValueError) as exc:
         raise JobError(f"--neutral {job.neutral}: not a track_state.npz with a 'neutral' "
                        f"array ({exc})") from None
@@ -76,7 +76,7 @@ def run_locked(job, rig, source, src, out, tracker=None, took_over=None, driver=
     if took_over:
         print(f"torchface track: note: took over the lock of a run that is gone "
               f"({describe_holder(took_over)})", file=sys.stderr)
-    calibration = begun.calibration or _given_neutral(job)
+    calibration = begun.calibration or _given_neutral(job, rig)
     info, acc = _track(job, rig, src, out, tracker, begun, settings, calibration, driver)
     return _finish(job, rig, src, out, begun.writer, info, acc, driver)
 
@@ -84,15 +84,16 @@ def run_locked(job, rig, source, src, out, tracker=None, took_over=None, driver=
 def _check_readout_shapes(job) -> None:
     """``--readout-shapes`` that match none of the read-out's shapes: one line, before any
     output is touched."""
-    from torchface.video.fitting.readout import SHIPPED_FILE, Readout
+    from torchface.video.fitting.readout import Readout, shipped_readout
 
     o = job.options
     if not o.readout_shapes or o.readout in (None, False, "off") or not isinstance(
             o.readout, str):
         return
     try:
-        Readout.load(SHIPPED_FILE if o.readout == "auto" else o.readout).with_channels(
-            o.readout_shapes)
+        model = shipped_readout() if o.readout == "auto" else Readout.load(o.readout)
+        if model is not None:
+            model.with_channels(o.readout_shapes)
     except (OSError, ValueError) as exc:
         raise JobError(f"--readout-shapes: {exc}") from None
 

@@ -310,7 +310,7 @@ def estimate_focal(solver, points: Tensor, image_size, max_frames: int = 48) -> 
     return ev.focal
 
 
-def _readout_reference(solver, readout, P, frames, first_index, neutral_frame):
+def _readout_reference(solver, readout, P, frames, neutral_frame):
     """The person's neutral in the read-out's terms from the neutral frames' fit, or
     ``(None, why)``."""
     from torchface.video.fitting.readout import neutral_reference
@@ -409,7 +409,7 @@ def calibrate(solver, P: np.ndarray, valid: np.ndarray, frames: list, options, *
                      neutral_frames=options.neutral_frames)
     reference = None
     if readout is not None:
-        reference, why = _readout_reference(solver, readout, P, frames, frames[0],
+        reference, why = _readout_reference(solver, readout, P, frames,
                                             options.neutral_frame)
         if why:
             notes["readout"] = why

@@ -136,7 +136,7 @@ class SequenceTracker:
     def _resolve_readout(self, readout, scheme):
         """The :class:`~torchface.video.fitting.readout.Readout` to use, or ``None``;
         ``info.readout`` says which and, when none, why."""
-        from torchface.video.fitting.readout import SHIPPED_FILE, Readout, shipped_readout
+        from torchface.video.fitting.readout import Readout, shipped_readout
 
         sol, shapes, cal = self.solver, self.options.readout_shapes, self.calibration
         if readout is None or readout is False or readout == "off":
@@ -144,7 +144,7 @@ class SequenceTracker:
             return None
         explicit = readout != "auto"
         if not explicit:
-            model = shipped_readout() if not shapes else Readout.load(SHIPPED_FILE)
+            model = shipped_readout()  # loaded once; with_channels below makes a copy
             if model is None:
                 self.info.readout = "off: the shipped read-out file is missing"
                 return None
@@ -238,9 +238,7 @@ class SequenceTracker:
     def _calibrate(self, pending) -> None:
         """The run's :class:`Calibration` from its calibration frames, once."""
         P, valid = self._stack(pending)
-        if self.options.neutral_frame is not None and not valid.any():
-            raise ValueError(f"neutral frame {self.options.neutral_frame} has no face")
-        if not valid.any():  # no face anywhere: nothing to calibrate from
+        if not valid.any() and self.options.neutral_frame is None:  # nothing to calibrate from
             if self.info.rotation == "fused":
                 self.info.rotation = "fit: no calibration frame has a face"
             return
